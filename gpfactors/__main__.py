@@ -1,0 +1,3 @@
+from gpfactors.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""The ``gpfactors`` command (also ``python -m gpfactors``).
+
+Each verb lives in its own module ``gpfactors.commands.<verb>`` that defines
+``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Modules are
+imported lazily, so ``gpfactors --help`` stays fast and one verb's heavy imports
+(torch, pybullet) do not slow down another.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# verb -> module under gpfactors.commands (module names avoid clashing with builtins)
+VERBS = {
+    "demo": "demo",
+    "simulate": "simulate",
+    "train": "train",
+    "evaluate": "evaluate",
+    "replay": "replay",
+    "imitate": "imitate",
+}
+
+
+def _load(verb: str):
+    try:
+        return importlib.import_module(f"gpfactors.commands.{VERBS[verb]}")
+    except ModuleNotFoundError as err:
+        if err.name == f"gpfactors.commands.{VERBS[verb]}":
+            return None
+        raise
+
+
+def build_parser(wanted: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with ``wanted`` set, only that verb's module is imported."""
+    parser = argparse.ArgumentParser(
+        prog="gpfactors",
+        description="Nonparametric factors for GTSAM: GP dynamics, NBP, mixtures of GP experts.",
+    )
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for verb in VERBS:
+        if wanted in VERBS and verb != wanted:
+            sub.add_parser(verb)
+            continue
+        module = _load(verb)
+        if module is None:
+            continue
+        p = sub.add_parser(verb, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 0 if args.verb is None else 2
+    return int(args._run(args) or 0)
