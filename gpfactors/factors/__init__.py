@@ -1,5 +1,8 @@
 """GTSAM factors with a batched fast path (see ``BatchedFactor`` for the contract)."""
 
 from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.factors.protocols import GPPredictor
 
-__all__ = ["BatchedFactor", "key_name"]
+# concrete factors (foundation work) are imported below this line
+
+__all__ = ["BatchedFactor", "GPPredictor", "key_name"]

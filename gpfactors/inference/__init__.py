@@ -1,1 +1,11 @@
-"""gpfactors.inference."""
+"""Algorithms over any ``gtsam.NonlinearFactorGraph``: MAP, NBP, Gibbs.
+
+Never imports ``gpfactors.models``: the bridge is the factor graph.
+"""
+
+# each part adds its own import line(s) and __all__ entries below its marker
+# -- optimize (foundation) --
+# -- nbp --
+# -- gibbs --
+
+__all__: list[str] = []
