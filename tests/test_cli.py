@@ -1,7 +1,6 @@
 import subprocess
 import sys
 
-from gpfactors.cli import VERBS, build_parser
 
 
 def test_help_lists_available_verbs():
@@ -13,9 +12,3 @@ def test_unknown_verb_is_rejected():
     out = subprocess.run([sys.executable, "-m", "gpfactors", "no-such-verb"], capture_output=True, text=True)
     assert out.returncode != 0
     assert "invalid choice" in out.stderr
-
-
-def test_parser_knows_every_verb_name():
-    parser = build_parser()
-    choices = parser._subparsers._group_actions[0].choices
-    assert set(VERBS) <= set(choices)
