@@ -126,9 +126,23 @@ class BatchedFactor(gtsam.CustomFactor):
         return out
 
     def _gtsam_error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
-        batch = self.check_batch(self.values_batch(values))
+        # The per-callback hot path of graph.linearize / graph.error: read the values
+        # directly (S = 1), skip the generic batch validation, and check the result once.
+        batch = {}
+        for key in self.key_list:
+            try:
+                vec = values.atVector(key)
+            except RuntimeError as err:
+                raise ValueError(
+                    f"values has no vector entry for key {key_name(key)} of {type(self).__name__}: {err}"
+                ) from None
+            batch[key] = np.reshape(vec, (1, -1))
         r, jac = self.residual(batch, jacobians=H is not None)
+        if not np.isfinite(r).all():
+            bad = [key_name(k) for k in self.key_list if not np.isfinite(batch[k]).all()]
+            where = f"values of {bad}" if bad else "finite values"
+            raise ValueError(f"{type(self).__name__} residual is not finite at {where}")
         if H is not None:
             for i, block in enumerate(jac):
-                H[i] = np.ascontiguousarray(block[0])
+                H[i] = block[0]
         return r[0]

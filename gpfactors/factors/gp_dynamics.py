@@ -1,0 +1,162 @@
+"""GP dynamics factor: the next state given inputs under a trained GP predictor."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.factors.validation import as_key, as_vector, check_prediction, check_predictor, distinct_keys
+
+
+class GPDynamicsFactor(BatchedFactor):
+    r"""``x_next ~ N(x_base + mean(z), diag(var(z)))`` with ``z = [inputs..., control]``.
+
+    The GP input ``z: (q,)`` concatenates the values of the ``inputs`` keys, in order,
+    followed by an optional fixed ``control`` vector (a known control ``u_t``). With a
+    ``base`` key the GP predicts the *change* of the state (delta target,
+    ``x_next = x_base + mean``); without one it predicts ``x_next`` itself.
+
+    Residual (whitened, ``D = predictor.output_dim``)::
+
+        r(z) = (x_next - x_base - mean(z)) / sqrt(var(z))          r: (D,)
+
+    so ``error = 0.5 ||r||^2`` and ``log_potential = -error``. The Gaussian normaliser
+    ``-0.5 * sum(log(2 pi var(z)))`` is *omitted*: gtsam errors are least-squares
+    terms, so MAP with this factor minimises the Mahalanobis term only (its Jacobians
+    do include ``d var / d z``, the variance's dependence on the inputs).
+
+    Parameters
+    ----------
+    predictor : GPPredictor
+        Trained model, ``input_dim = sum(input_dims) + len(control)``,
+        ``output_dim = D``.
+    target : int
+        Key of ``x_next``, a ``(D,)`` vector.
+    inputs : sequence of int
+        Keys whose values form the GP input, in order (e.g. ``[x_{t-1}, x_t]`` for
+        CGPDM, ``[s_t, a_t]`` for the imitation DBN).
+    input_dims : sequence of int, optional
+        Dimension of each input key; default ``D`` for every key.
+    control : (u,) array, optional
+        Fixed vector appended to the GP input (a known control).
+    base : int, optional
+        Key of ``x_base`` (``D``-vector) for a delta target, typically one of ``inputs``.
+
+    Use :meth:`second_order` for the CGPDM case ``x_{t+1} | x_{t-1}, x_t, u_t``.
+    """
+
+    def __init__(
+        self,
+        predictor,
+        target: int,
+        inputs: Sequence[int],
+        *,
+        input_dims: Sequence[int] | None = None,
+        control=None,
+        base: int | None = None,
+    ):
+        q, D = check_predictor("predictor", predictor)
+        target = as_key("target", target)
+        inputs = [as_key("inputs", k) for k in inputs]
+        if not inputs:
+            raise ValueError("inputs must name at least one key")
+        distinct_keys("inputs", inputs)
+        if target in inputs:
+            raise ValueError(f"target {key_name(target)} must not be one of the inputs")
+        if input_dims is None:
+            input_dims = [D] * len(inputs)
+        input_dims = [int(d) for d in input_dims]
+        if len(input_dims) != len(inputs) or any(d < 1 for d in input_dims):
+            raise ValueError(f"input_dims must give one positive dimension per input key, got {input_dims}")
+        control = np.zeros(0) if control is None else as_vector("control", control)
+        if sum(input_dims) + control.shape[0] != q:
+            raise ValueError(
+                f"inputs (dims {input_dims}) plus control ({control.shape[0]},) give a GP input of "
+                f"{sum(input_dims) + control.shape[0]}, but predictor.input_dim is {q}"
+            )
+        if base is not None:
+            base = as_key("base", base)
+            if base == target:
+                raise ValueError(f"base {key_name(base)} must differ from target")
+            if base in inputs and input_dims[inputs.index(base)] != D:
+                raise ValueError(f"base {key_name(base)} must have the output dimension {D}")
+        keys = [target, *inputs]
+        dims = [D, *input_dims]
+        if base is not None and base not in inputs:
+            keys.append(base)
+            dims.append(D)
+        super().__init__(keys, dims, D)
+        self.predictor = predictor
+        self.target = target
+        self.inputs = tuple(inputs)
+        self.input_dims = tuple(input_dims)
+        self.control = control
+        self.base = base
+        self.sample_targets = (target,)
+        # column slice of each input key inside z
+        stops = np.cumsum(input_dims)
+        self._slices = [slice(int(s - d), int(s)) for s, d in zip(stops, input_dims)]
+        self._base_index = None if base is None else keys.index(base)
+
+    @classmethod
+    def second_order(cls, predictor, x_prev: int, x_curr: int, x_next: int, control=None) -> "GPDynamicsFactor":
+        """CGPDM dynamics ``x_{t+1} = x_t + mean([x_{t-1}, x_t, u_t]) + noise``.
+
+        ``control: (u,)`` is the known control ``u_t`` (omit for an autonomous model).
+        """
+        return cls(predictor, x_next, [x_prev, x_curr], control=control, base=x_curr)
+
+    # ---- math ---------------------------------------------------------------------
+    def gp_inputs(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
+        """The GP inputs ``Z: (S, q)`` of a (validated) batch."""
+        parts = [batch[k] for k in self.inputs]
+        if self.control.shape[0]:
+            S = parts[0].shape[0]
+            parts.append(np.broadcast_to(self.control, (S, self.control.shape[0])))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+
+    def residual(self, batch, jacobians=False):
+        Z = self.gp_inputs(batch)
+        S, D = Z.shape[0], self.residual_dim
+        if jacobians:
+            mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)
+        else:
+            mean, var = self.predictor.mean_var(Z)
+        check_prediction(type(self).__name__, mean, var, (S, D))
+        err = batch[self.target] - mean
+        if self.base is not None:
+            err = err - batch[self.base]
+        inv_sd = 1.0 / np.sqrt(var)
+        r = err * inv_sd
+        if not jacobians:
+            return r, None
+        # dr/dz = -(dmean + 0.5 r dvar / sd) / sd, shape (S, D, q)
+        dz = -(dmean + (0.5 * r * inv_sd)[:, :, None] * dvar) * inv_sd[:, :, None]
+        diag = np.zeros((S, D, D))
+        idx = np.arange(D)
+        diag[:, idx, idx] = inv_sd
+        blocks = [diag]
+        for sl in self._slices:
+            blocks.append(np.array(dz[:, :, sl]))
+        if self._base_index is not None:
+            if self._base_index < len(blocks):
+                blocks[self._base_index] = blocks[self._base_index] - diag
+            else:
+                blocks.append(-diag)
+        return r, blocks
+
+    def sample(self, target_key, batch, rng):
+        """Draw ``x_next: (S, D)`` from the GP predictive given the inputs (and base)."""
+        if target_key != self.target:
+            return super().sample(target_key, batch, rng)
+        keys = [k for k in self.key_list if k != self.target]
+        batch = self.check_batch(batch, keys)
+        Z = self.gp_inputs(batch)
+        mean, var = self.predictor.mean_var(Z)
+        check_prediction(type(self).__name__, mean, var, (Z.shape[0], self.residual_dim))
+        draw = mean + np.sqrt(var) * rng.standard_normal(mean.shape)
+        if self.base is not None:
+            draw = draw + batch[self.base]
+        return draw

@@ -1,0 +1,98 @@
+"""GPDynamicsFactor: contract tests (analytic and trained-GP predictors) and bad input."""
+
+import gtsam
+import numpy as np
+import pytest
+from analytic_predictor import AnalyticPredictor
+from factor_contract import FactorContract
+from gtsam.symbol_shorthand import U, X
+
+from gpfactors.factors import GPDynamicsFactor
+
+D, U_DIM = 3, 2
+
+
+class TestSecondOrderWithControl(FactorContract):
+    """CGPDM case: x_{t+1} | x_{t-1}, x_t with a fixed control, delta on x_t."""
+
+    def make_factor(self):
+        predictor = AnalyticPredictor(2 * D + U_DIM, D, seed=1)
+        return GPDynamicsFactor.second_order(predictor, X(0), X(1), X(2), control=np.array([0.3, -0.2]))
+
+
+class TestKeysOnlyNoDelta(FactorContract):
+    """Imitation DBN case: s_{t+1} | s_t, a_t (different dims), no delta."""
+
+    def make_factor(self):
+        predictor = AnalyticPredictor(D + 2, D, seed=2)
+        return GPDynamicsFactor(predictor, X(1), [X(0), U(0)], input_dims=[D, 2])
+
+
+class TestBaseOutsideInputs(FactorContract):
+    """Delta on a key that is not a GP input (it becomes an extra factor key)."""
+
+    def make_factor(self):
+        predictor = AnalyticPredictor(2, D, seed=3)
+        return GPDynamicsFactor(predictor, X(2), [U(0)], input_dims=[2], base=X(1))
+
+
+def test_second_order_layout():
+    f = TestSecondOrderWithControl().make_factor()
+    assert f.key_list == (X(2), X(0), X(1))
+    assert f.inputs == (X(0), X(1)) and f.base == X(1) and f.sample_targets == (X(2),)
+    Z = f.gp_inputs({X(0): np.ones((2, D)), X(1): 2 * np.ones((2, D)), X(2): np.zeros((2, D))})
+    np.testing.assert_array_equal(Z[1], [1, 1, 1, 2, 2, 2, 0.3, -0.2])
+
+
+def test_residual_is_the_whitened_delta():
+    f = TestSecondOrderWithControl().make_factor()
+    rng = np.random.default_rng(0)
+    batch = {k: rng.normal(size=(5, D)) for k in f.key_list}
+    mean, var = f.predictor.mean_var(f.gp_inputs(batch))
+    r, _ = f.residual(batch)
+    np.testing.assert_allclose(r, (batch[X(2)] - batch[X(1)] - mean) / np.sqrt(var), rtol=1e-13)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(inputs=[X(0), X(1)], control=np.ones(3)), "predictor.input_dim is 8"),
+        (dict(inputs=[X(0), X(1)], control=[np.nan, 0.0]), "control contains NaN"),
+        (dict(inputs=[X(0), X(0)], control=np.ones(2)), "inputs must be distinct"),
+        (dict(inputs=[X(2), X(1)], control=np.ones(2)), "target x2 must not be one of the inputs"),
+        (dict(inputs=[X(0), X(1)], input_dims=[3], control=np.ones(2)), "input_dims"),
+        (dict(inputs=[X(0), X(1)], control=np.ones(2), base=X(2)), "base x2 must differ"),
+        (dict(inputs=[], control=np.ones(2)), "inputs must name at least one key"),
+        (dict(inputs=[X(0), -1], control=np.ones(2)), "inputs must be a gtsam key"),
+    ],
+)
+def test_bad_construction_names_the_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GPDynamicsFactor(AnalyticPredictor(2 * D + U_DIM, D), X(2), **kwargs)
+
+
+def test_not_a_predictor_is_rejected():
+    with pytest.raises(ValueError, match="predictor must implement the GPPredictor protocol"):
+        GPDynamicsFactor(object(), X(1), [X(0)])
+
+
+def test_non_positive_predictive_variance_is_reported():
+    predictor = AnalyticPredictor(D, D, v0=-1.0, v1=0.1)
+    f = GPDynamicsFactor(predictor, X(1), [X(0)], base=X(0))
+    with pytest.raises(ValueError, match="non-positive or NaN variance"):
+        f.log_potential({X(0): np.zeros((2, D)), X(1): np.zeros((2, D))})
+
+
+def test_sample_only_the_target():
+    f = TestSecondOrderWithControl().make_factor()
+    with pytest.raises(NotImplementedError, match="not a conditional density of x0"):
+        f.sample(X(0), {X(1): np.zeros((1, D)), X(2): np.zeros((1, D))}, np.random.default_rng(0))
+
+
+def test_unknown_key_in_values_is_a_value_error():
+    f = TestSecondOrderWithControl().make_factor()
+    values = gtsam.Values()
+    values.insert(X(0), np.zeros(D))
+    values.insert(X(2), np.zeros(D))
+    with pytest.raises(ValueError, match="no vector entry for key x1"):
+        f.error(values)
