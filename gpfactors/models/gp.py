@@ -1,0 +1,538 @@
+r"""Exact multi-output GP regression (the cloth paper's Eqs. 12-15), torch for training,
+numpy for prediction.
+
+Model. Inputs ``X: (N, q)``, outputs ``Y: (N, D)``. All D outputs share one kernel matrix
+
+.. math:: K = k(X, X) + \sigma^2 I \qquad (N, N)
+
+(``k`` any kernel of :mod:`gpfactors.models.kernels`, :math:`\sigma^2` the noise variance)
+and output d has covariance :math:`K / w_d^2`, with output scales ``w: (D,)``
+(:math:`W = \mathrm{diag}(w)`). The likelihood of Eq. 13/15 is
+
+.. math:: p(Y | X) = \frac{|W|^N \exp[-\tfrac12 \mathrm{tr}(K^{-1} Y W^2 Y^T)]}
+                          {\sqrt{(2\pi)^{N D} |K|^D}}
+
+so the negative log marginal likelihood is
+
+.. math:: \mathrm{NLL} = \tfrac12 \mathrm{tr}(K^{-1} Y W^2 Y^T) + \tfrac{D}{2} \log|K|
+          - N \sum_d \log w_d + \tfrac{N D}{2} \log 2\pi,
+
+computed from ONE Cholesky factor of ``K`` for all outputs (:func:`multi_output_nll`).
+
+Prediction at a new input ``z`` (``k_* = k(X, z)``, ``alpha = K^{-1} Y``):
+mean ``m + k_*^T alpha`` (``m`` the constant mean, see :class:`GPRegression`) and the
+predictive variance of a new *output* (noise included), per output d,
+``var_d = (k(z, z) + sigma^2 - k_*^T K^{-1} k_*) / w_d^2``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import numpy as np
+import scipy.linalg as sla
+import torch
+from torch import nn
+
+from gpfactors.models.kernels import Kernel, NumpyKernel, kernel_from_spec, softplus_inverse
+from gpfactors.models.linalg import NumericalError, safe_cholesky
+
+__all__ = [
+    "multi_output_nll",
+    "GPRegression",
+    "FitResult",
+    "ExactGPPredictor",
+    "NumericalError",
+]
+
+DTYPE = torch.float64
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _as_tensor(value, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        if value.dtype != DTYPE:
+            raise ValueError(f"{name}: expected a float64 tensor, got {value.dtype}")
+        return value
+    try:
+        return torch.as_tensor(np.asarray(value, dtype=np.float64), dtype=DTYPE)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a float64 array, got {type(value).__name__}") from exc
+
+
+def _check_XY(X: torch.Tensor, Y: torch.Tensor, input_dim: int | None) -> tuple[int, int]:
+    if X.ndim != 2:
+        raise ValueError(f"X: expected shape (N, q), got {tuple(X.shape)}")
+    if Y.ndim != 2:
+        raise ValueError(f"Y: expected shape (N, D) (use Y.reshape(-1, 1) for one output), got {tuple(Y.shape)}")
+    if X.shape[0] != Y.shape[0]:
+        raise ValueError(f"Y: expected as many rows as X ({X.shape[0]}), got {Y.shape[0]}")
+    if X.shape[0] == 0:
+        raise ValueError("X: expected at least one row, got 0")
+    if Y.shape[1] == 0:
+        raise ValueError("Y: expected at least one column, got 0")
+    if input_dim is not None and X.shape[1] != input_dim:
+        raise ValueError(f"X: expected {input_dim} columns (the kernel's input_dim), got {X.shape[1]}")
+    if not bool(torch.isfinite(X).all()):
+        raise ValueError("X: contains NaN or inf")
+    if not bool(torch.isfinite(Y).all()):
+        raise ValueError("Y: contains NaN or inf")
+    return int(X.shape[0]), int(Y.shape[1])
+
+
+def multi_output_nll(
+    kernel: Kernel,
+    noise_var,
+    X: torch.Tensor,
+    Y: torch.Tensor,
+    output_scales,
+    name: str = "GP",
+) -> torch.Tensor:
+    r"""Exact negative log of Eq. 13/15 (constants included), differentiable in everything.
+
+    .. math:: \tfrac12 \sum_d w_d^2 y_d^T K^{-1} y_d + \tfrac{D}{2}\log|K|
+              - N\sum_d \log w_d + \tfrac{ND}{2}\log 2\pi, \quad K = k(X,X) + \sigma^2 I
+
+    Parameters
+    ----------
+    kernel : Kernel
+        Torch kernel with ``input_dim == q``.
+    noise_var : scalar tensor or float
+        :math:`\sigma^2 > 0`.
+    X : (N, q) float64 tensor
+        Inputs; may require grad (CGPDM optimises latent X).
+    Y : (N, D) float64 tensor
+        Outputs (already centred if a constant mean is wanted).
+    output_scales : (D,) tensor or array
+        :math:`w > 0`.
+    name : str
+        Named in the error if ``K`` is not positive definite (see
+        :func:`gpfactors.models.linalg.safe_cholesky` for the jitter policy).
+
+    Returns
+    -------
+    scalar float64 tensor
+    """
+    X = _as_tensor(X, "X")
+    Y = _as_tensor(Y, "Y")
+    N, D = _check_XY(X, Y, kernel.input_dim)
+    w = _as_tensor(output_scales, "output_scales")
+    if w.shape != (D,):
+        raise ValueError(f"output_scales: expected shape ({D},), got {tuple(w.shape)}")
+    noise = _as_tensor(noise_var, "noise_var")
+    if noise.numel() != 1:
+        raise ValueError(f"noise_var: expected a scalar, got shape {tuple(noise.shape)}")
+    if not bool((noise > 0).all()) or not bool(torch.isfinite(noise).all()):
+        raise ValueError(f"noise_var: expected a positive finite scalar, got {float(noise)}")
+    if not bool((w > 0).all()) or not bool(torch.isfinite(w).all()):
+        raise ValueError("output_scales: expected positive finite values")
+    K = kernel(X, X)
+    K = K + noise.reshape(()) * torch.eye(N, dtype=DTYPE)
+    L, _ = safe_cholesky(K, name=name)
+    V = torch.linalg.solve_triangular(L, Y, upper=False)  # (N, D): ||V[:, d]||^2 = y_d^T K^-1 y_d
+    quad = ((V * V).sum(0) * (w * w)).sum()
+    logdet = 2.0 * torch.log(torch.diagonal(L)).sum()
+    return 0.5 * quad + 0.5 * D * logdet - N * torch.log(w).sum() + 0.5 * N * D * _LOG_2PI
+
+
+class FitResult(NamedTuple):
+    """What :meth:`GPRegression.fit` returns.
+
+    losses : (n,) ndarray
+        NLL at each objective evaluation: ``losses[0]`` at the initial parameters, then
+        one per L-BFGS function evaluation (line-search trials included) or per Adam
+        step, and ``losses[-1]`` the NLL of the state the model is left in (the best
+        finite state seen).
+    converged : bool
+        True if the optimiser stopped on its tolerance before ``max_iter``.
+    stop_reason : str
+        ``"converged"``, ``"max_iter"``, or ``"numerical: ..."`` when an evaluation gave a
+        non-finite loss/gradient or a hopeless kernel matrix (fitting then stops).
+        In every case the model ends in the best finite state seen, never NaN.
+    """
+
+    losses: np.ndarray
+    converged: bool
+    stop_reason: str
+
+
+class _StopFit(Exception):
+    pass
+
+
+class GPRegression(nn.Module):
+    r"""Exact multi-output GP (Eq. 13/15) with trainable kernel, noise and output scales.
+
+    Parameters
+    ----------
+    X : (N, q) array or tensor
+        Training inputs (stored as a float64 buffer, not trained).
+    Y : (N, D) array or tensor
+        Training outputs.
+    kernel : Kernel
+        Torch kernel with ``input_dim == q`` (its parameters are trained by :meth:`fit`).
+    noise_var : float
+        Initial noise variance :math:`\sigma^2 > 0` (stored raw, ``softplus``).
+    output_scales : float or (D,) array, optional
+        Initial :math:`w > 0` (stored raw, ``softplus``). Default: ``1 / std(Y[:, d])``
+        (1 where an output is constant), so every scaled output has unit variance.
+    center : bool
+        Constant mean: if True the mean ``m = Y.mean(0)`` is subtracted before fitting and
+        added back by predictions (``m`` is fixed, not trained); if False ``m = 0``.
+    name : str
+        Named in numerical errors (e.g. ``"latent expert 3"``).
+
+    Trainable raw parameters: the kernel's, ``raw_noise ()``, ``raw_output_scales (D,)``.
+    Positive values: ``noise_var``, ``output_scales`` (properties).
+    """
+
+    def __init__(self, X, Y, kernel: Kernel, noise_var: float = 1e-2, output_scales=None,
+                 center: bool = True, name: str = "GP"):
+        super().__init__()
+        if not isinstance(kernel, Kernel):
+            raise ValueError(f"kernel: expected a gpfactors Kernel, got {type(kernel).__name__}")
+        X = _as_tensor(X, "X").detach().clone()
+        Y = _as_tensor(Y, "Y").detach().clone()
+        N, D = _check_XY(X, Y, kernel.input_dim)
+        nv = float(noise_var)
+        if not (math.isfinite(nv) and nv > 0):
+            raise ValueError(f"noise_var: expected a positive finite number, got {noise_var}")
+        if output_scales is None:
+            std = Y.std(0, unbiased=False).numpy() if N > 1 else np.ones(D)
+            w = np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 1.0)
+        else:
+            w = np.asarray(output_scales, dtype=np.float64)
+            if w.ndim == 0:
+                w = np.full(D, float(w))
+            if w.shape != (D,):
+                raise ValueError(f"output_scales: expected a scalar or shape ({D},), got shape {w.shape}")
+            if not (np.isfinite(w).all() and (w > 0).all()):
+                raise ValueError(f"output_scales: expected positive finite values, got {w}")
+        self.name = str(name)
+        self.kernel = kernel
+        self.center = bool(center)
+        self.register_buffer("X", X)
+        self.register_buffer("Y", Y)
+        self.register_buffer("y_mean", Y.mean(0) if self.center else torch.zeros(D, dtype=DTYPE))
+        self.raw_noise = nn.Parameter(torch.as_tensor(softplus_inverse(np.float64(nv)), dtype=DTYPE))
+        self.raw_output_scales = nn.Parameter(torch.as_tensor(softplus_inverse(w), dtype=DTYPE))
+
+    # -- parameters ----------------------------------------------------------------------
+    @property
+    def noise_var(self) -> torch.Tensor:
+        """Noise variance :math:`\\sigma^2`, scalar tensor."""
+        return nn.functional.softplus(self.raw_noise)
+
+    @property
+    def output_scales(self) -> torch.Tensor:
+        """Output scales ``w: (D,)``; output d has covariance ``K / w_d^2``."""
+        return nn.functional.softplus(self.raw_output_scales)
+
+    @property
+    def input_dim(self) -> int:
+        return int(self.X.shape[1])
+
+    @property
+    def output_dim(self) -> int:
+        return int(self.Y.shape[1])
+
+    # -- objective -----------------------------------------------------------------------
+    def nll(self) -> torch.Tensor:
+        """Negative log marginal likelihood (Eq. 13/15, constants included), scalar tensor."""
+        return multi_output_nll(self.kernel, self.noise_var, self.X, self.Y - self.y_mean,
+                                self.output_scales, name=self.name)
+
+    def _finite_state(self) -> bool:
+        return all(bool(torch.isfinite(p).all()) for p in self.parameters())
+
+    def fit(self, method: str = "lbfgs", max_iter: int = 200, lr: float | None = None,
+            tol: float = 1e-9, callback: Callable[[int, float], None] | None = None) -> FitResult:
+        """Minimise :meth:`nll` over the trainable parameters (those with ``requires_grad``).
+
+        Parameters
+        ----------
+        method : "lbfgs" or "adam"
+            L-BFGS with strong-Wolfe line search (``torch.optim.LBFGS``), or Adam.
+        max_iter : int
+            L-BFGS iterations (at most ``1.25 * max_iter + 25`` evaluations) or Adam steps.
+        lr : float, optional
+            Step size; default 1.0 for L-BFGS, 0.05 for Adam.
+        tol : float
+            L-BFGS: ``tolerance_change`` (stop when the loss or step changes less);
+            Adam: stop when ``|loss_prev - loss| <= tol * max(1, |loss|)``.
+        callback : callable(count, loss), optional
+            Called after each objective evaluation (L-BFGS) or step (Adam).
+
+        Returns
+        -------
+        FitResult
+            Loss history and why it stopped. Never leaves NaN parameters: on a non-finite
+            loss/gradient or a hopeless kernel matrix fitting stops with
+            ``stop_reason = "numerical: ..."``; the model always ends in the best finite
+            state seen.
+
+        Raises
+        ------
+        NumericalError
+            If the NLL is not finite at the initial parameters.
+        """
+        if method not in ("lbfgs", "adam"):
+            raise ValueError(f"method: expected 'lbfgs' or 'adam', got {method!r}")
+        if int(max_iter) != max_iter or max_iter < 0:
+            raise ValueError(f"max_iter: expected a non-negative integer, got {max_iter}")
+        if lr is None:
+            lr = 1.0 if method == "lbfgs" else 0.05
+        if not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr: expected a positive number, got {lr}")
+        params = [p for p in self.parameters() if p.requires_grad]
+        with torch.no_grad():
+            loss0 = float(self.nll())
+        if not math.isfinite(loss0):
+            raise NumericalError(f"{self.name}: NLL is not finite at the initial parameters ({loss0})")
+        losses = [loss0]
+        if not params or max_iter == 0:
+            return FitResult(np.array(losses), False, "max_iter")
+
+        best = {"loss": loss0, "state": [p.detach().clone() for p in params]}
+        n_evals = [0]
+
+        def evaluate() -> torch.Tensor:
+            """NLL with gradient; raises _StopFit on numerical trouble; tracks the best state."""
+            opt.zero_grad()
+            try:
+                loss = self.nll()
+            except NumericalError as exc:
+                raise _StopFit(str(exc)) from exc
+            if not bool(torch.isfinite(loss)):
+                raise _StopFit(f"non-finite NLL ({float(loss)})")
+            loss.backward()
+            if not all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None):
+                raise _StopFit("non-finite gradient")
+            value = float(loss.detach())
+            if value < best["loss"]:
+                best["loss"] = value
+                best["state"] = [p.detach().clone() for p in params]
+            return loss
+
+        stop_reason, converged = "max_iter", False
+        try:
+            if method == "lbfgs":
+                opt = torch.optim.LBFGS(params, lr=lr, max_iter=int(max_iter), max_eval=int(max_iter) * 5 // 4 + 25,
+                                        tolerance_grad=1e-10, tolerance_change=tol, history_size=50,
+                                        line_search_fn="strong_wolfe")
+
+                def closure():
+                    loss = evaluate()
+                    n_evals[0] += 1
+                    losses.append(float(loss.detach()))
+                    if callback is not None:
+                        callback(n_evals[0], losses[-1])
+                    return loss.detach()  # LBFGS reads float(loss); gradients are in p.grad
+
+                opt.step(closure)
+                n_iter = opt.state[opt._params[0]].get("n_iter", 0)
+                if n_iter < max_iter:
+                    stop_reason, converged = "converged", True
+            else:
+                opt = torch.optim.Adam(params, lr=lr)
+                for it in range(int(max_iter)):
+                    loss = float(evaluate().detach())
+                    if it > 0:
+                        losses.append(loss)
+                        if callback is not None:
+                            callback(it, loss)
+                        if abs(losses[-2] - loss) <= tol * max(1.0, abs(loss)):
+                            stop_reason, converged = "converged", True
+                            break
+                    opt.step()
+                    if not self._finite_state():
+                        raise _StopFit("non-finite parameters after an Adam step")
+        except _StopFit as exc:
+            stop_reason = f"numerical: {exc}"
+        # end on the best finite state seen (L-BFGS line searches and Adam may end above it)
+        with torch.no_grad():
+            for p, s in zip(params, best["state"]):
+                p.copy_(s)
+        losses.append(best["loss"])
+        return FitResult(np.array(losses), converged, stop_reason)
+
+    # -- prediction and state ------------------------------------------------------------
+    def predictor(self) -> "ExactGPPredictor":
+        """Numpy predictor with the current hyperparameters (see :class:`ExactGPPredictor`)."""
+        return ExactGPPredictor.from_data(
+            self.kernel.numpy_kernel(),
+            self.X.detach().numpy(),
+            self.Y.detach().numpy(),
+            float(self.noise_var.detach()),
+            self.output_scales.detach().numpy(),
+            mean=self.y_mean.detach().numpy(),
+            name=self.name,
+        )
+
+    def to_state(self) -> dict:
+        """Plain dict (numpy arrays, the kernel spec, flags) that :meth:`from_state` restores exactly."""
+        return {
+            "kernel": self.kernel.to_spec(),
+            "X": self.X.detach().numpy().copy(),
+            "Y": self.Y.detach().numpy().copy(),
+            "raw_noise": self.raw_noise.detach().numpy().copy(),
+            "raw_output_scales": self.raw_output_scales.detach().numpy().copy(),
+            "center": self.center,
+            "name": self.name,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> "GPRegression":
+        """Rebuild a model saved by :meth:`to_state` (identical parameters and predictions)."""
+        for key in ("kernel", "X", "Y", "raw_noise", "raw_output_scales"):
+            if key not in state:
+                raise ValueError(f"state: missing key {key!r}")
+        gp = cls(state["X"], state["Y"], kernel_from_spec(state["kernel"]),
+                 center=bool(state.get("center", True)), name=str(state.get("name", "GP")))
+        with torch.no_grad():
+            gp.raw_noise.copy_(torch.as_tensor(np.asarray(state["raw_noise"], dtype=np.float64)))
+            raw_w = torch.as_tensor(np.asarray(state["raw_output_scales"], dtype=np.float64))
+            if raw_w.shape != gp.raw_output_scales.shape:
+                raise ValueError(f"state['raw_output_scales']: expected shape {tuple(gp.raw_output_scales.shape)}, "
+                                 f"got {tuple(raw_w.shape)}")
+            gp.raw_output_scales.copy_(raw_w)
+        return gp
+
+
+class ExactGPPredictor:
+    """Fast numpy predictor of a trained multi-output GP; implements
+    :class:`gpfactors.factors.protocols.GPPredictor`.
+
+    Build with :meth:`GPRegression.predictor` or :meth:`from_data`. Precomputes
+    ``alpha = K^{-1} (Y - m)`` and ``K^{-1}`` once.
+
+    Attributes
+    ----------
+    input_dim, output_dim : int
+        q and D.
+    X : (N, q), alpha : (N, D), K_inv : (N, N)
+    noise_var : float, output_scales : (D,), mean_offset : (D,)
+    jitter : float
+        Absolute jitter the Cholesky of ``K`` needed (0.0 normally).
+
+    Methods (``Z: (S, q)``): :meth:`mean`, :meth:`mean_var`, :meth:`mean_jacobian`,
+    :meth:`mean_var_jacobian`, and :meth:`mean_one` for one point ``z: (q,)``.
+    """
+
+    def __init__(self, kernel: NumpyKernel, X: np.ndarray, alpha: np.ndarray, K_inv: np.ndarray,
+                 noise_var: float, output_scales: np.ndarray, mean: np.ndarray, jitter: float = 0.0):
+        self.kernel = kernel
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.alpha = np.ascontiguousarray(alpha, dtype=np.float64)
+        self.K_inv = np.ascontiguousarray(K_inv, dtype=np.float64)
+        self.noise_var = float(noise_var)
+        self.output_scales = np.asarray(output_scales, dtype=np.float64).copy()
+        self.inv_w2 = 1.0 / self.output_scales ** 2
+        self.mean_offset = np.asarray(mean, dtype=np.float64).copy()
+        self.jitter = float(jitter)
+        self.input_dim = int(self.X.shape[1])
+        self.output_dim = int(self.alpha.shape[1])
+        self._prepared = kernel.prepare(self.X, self.alpha)
+        self._mean_one = self._prepared.mean_one
+
+    @classmethod
+    def from_data(cls, kernel: NumpyKernel, X: np.ndarray, Y: np.ndarray, noise_var: float,
+                  output_scales, mean=None, name: str = "GP") -> "ExactGPPredictor":
+        """Predictor from a numpy kernel and training data.
+
+        ``X: (N, q)``, ``Y: (N, D)`` (raw; ``mean: (D,)`` is subtracted, default 0),
+        ``noise_var > 0``, ``output_scales: (D,)`` positive.
+        """
+        X = np.asarray(X, dtype=np.float64)
+        Y = np.asarray(Y, dtype=np.float64)
+        _check_XY(torch.from_numpy(X), torch.from_numpy(Y), kernel.input_dim)
+        N, D = Y.shape
+        w = np.asarray(output_scales, dtype=np.float64).reshape(-1)
+        if w.shape != (D,) or not (np.isfinite(w).all() and (w > 0).all()):
+            raise ValueError(f"output_scales: expected ({D},) positive finite values, got {w}")
+        if not (math.isfinite(noise_var) and noise_var > 0):
+            raise ValueError(f"noise_var: expected a positive finite number, got {noise_var}")
+        m = np.zeros(D) if mean is None else np.asarray(mean, dtype=np.float64).reshape(-1)
+        if m.shape != (D,):
+            raise ValueError(f"mean: expected shape ({D},), got {m.shape}")
+        K = kernel(X, X)
+        K[np.diag_indices(N)] += noise_var
+        L, jitter = safe_cholesky(K, name=name)
+        alpha = sla.cho_solve((L, True), Y - m, check_finite=False)
+        L_inv = sla.solve_triangular(L, np.eye(N), lower=True, check_finite=False)
+        K_inv = L_inv.T @ L_inv
+        K_inv = 0.5 * (K_inv + K_inv.T)
+        return cls(kernel, X, alpha, K_inv, noise_var, w, m, jitter=jitter)
+
+    # -- input checks --------------------------------------------------------------------
+    def _check_Z(self, Z) -> np.ndarray:
+        Z = np.asarray(Z, dtype=np.float64)
+        if Z.ndim != 2 or Z.shape[1] != self.input_dim:
+            raise ValueError(f"Z: expected shape (S, {self.input_dim}), got {Z.shape}")
+        if not np.isfinite(Z).all():
+            raise ValueError("Z: contains NaN or inf")
+        return Z
+
+    # -- predictions ---------------------------------------------------------------------
+    def mean(self, Z) -> np.ndarray:
+        """Predictive mean, ``Z: (S, q)`` -> ``(S, D)``."""
+        Z = self._check_Z(Z)
+        out = self._prepared.mean(Z)
+        out += self.mean_offset
+        return out
+
+    def mean_one(self, z: np.ndarray) -> np.ndarray:
+        """Predictive mean at one point, ``z: (q,)`` float64 -> ``(D,)``.
+
+        The lean path for rollouts: NO input checks (pass a finite float64 (q,) array).
+        """
+        return self._mean_one(z) + self.mean_offset
+
+    def _latent_var(self, Z: np.ndarray, K: np.ndarray):
+        B = K @ self.K_inv  # (S, N)
+        quad = np.einsum("ij,ij->i", B, K)
+        lat = self._prepared.diag(Z) - quad
+        clamped = lat < 0.0
+        np.maximum(lat, 0.0, out=lat)
+        return lat, B, clamped
+
+    def mean_var(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean: (S, D)``, ``var: (S, D)``.
+
+        ``var[s, d] = (k(z,z) + noise - k_*^T K^{-1} k_*) / w_d^2`` (new-output variance; the
+        latent part ``k(z,z) - k_*^T K^{-1} k_*`` is clamped at 0 against round-off).
+        """
+        Z = self._check_Z(Z)
+        K, _ = self._prepared.cross(Z)
+        mean = K @ self.alpha
+        mean += self.mean_offset
+        lat, _, _ = self._latent_var(Z, K)
+        lat += self.noise_var
+        return mean, lat[:, None] * self.inv_w2
+
+    def mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean: (S, D)``, ``dmean: (S, D, q)`` (analytic)."""
+        Z = self._check_Z(Z)
+        K, cache = self._prepared.cross(Z)
+        mean = K @ self.alpha
+        mean += self.mean_offset
+        return mean, self._prepared.mean_grad(Z, cache)
+
+    def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean, var: (S, D)``, ``dmean, dvar: (S, D, q)`` (analytic).
+
+        Where the latent variance was clamped at 0, ``dvar`` is 0.
+        """
+        Z = self._check_Z(Z)
+        K, cache = self._prepared.cross(Z)
+        mean = K @ self.alpha
+        mean += self.mean_offset
+        dmean = self._prepared.mean_grad(Z, cache)
+        lat, B, clamped = self._latent_var(Z, K)
+        dlat = self._prepared.diag_grad(Z) - 2.0 * self._prepared.rowwise_grad(Z, cache, B)
+        dlat[clamped] = 0.0
+        lat += self.noise_var
+        var = lat[:, None] * self.inv_w2
+        dvar = dlat[:, None, :] * self.inv_w2[None, :, None]
+        return mean, var, dmean, dvar
