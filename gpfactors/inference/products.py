@@ -1,0 +1,517 @@
+"""Sampling from products of Gaussian mixtures, the core operation of NBP.
+
+The product of k mixtures ``p_j(x) = sum_l w_jl N(x; mu_jl, S_jl)`` is itself a mixture
+over label tuples ``L = (l_1, ..., l_k)``:
+
+    prod_j p_j(x) = sum_L  w_L N(x; mu_L, S_L),
+    S_L^-1 = sum_j S_{j l_j}^-1,   mu_L = S_L sum_j S_{j l_j}^-1 mu_{j l_j},
+    w_L   ~ prod_j w_{j l_j} N(x*; mu_{j l_j}, S_{j l_j}) / N(x*; mu_L, S_L)  (any x*),
+
+with ``prod_j M_j`` terms, far too many to enumerate for NBP-sized messages. Every
+method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L)``
+(importance sampling draws x directly):
+
+``"exact"``
+    Exact draws. Two mixtures: all ``M_1 M_2`` weights. Three mixtures that each share
+    one covariance (kernel density estimates): the label weights factor into unary and
+    pairwise terms, ``log w_L = sum_j u_j(l_j) + sum_{i<j} P_ij(l_i, l_j)``, so the label
+    marginals are matrix products, O(M^3) flops in BLAS but no O(M^3) memory. Otherwise
+    enumeration, refused above ``max_components`` tuples.
+``"gibbs-sequential"``
+    Sudderth et al. (2003): n independent chains; each label ``l_j`` is redrawn given
+    the others with x integrated out, ``p(l_j | L_-j) ~ w_jl N(mu_jl; mu_-j, S_jl + S_-j)``.
+``"gibbs-parallel"``
+    Sudderth et al. (2003): alternate ``x ~ N(mu_L, S_L)`` and, given x, all labels at
+    once, ``p(l_j | x) ~ w_jl N(x; mu_jl, S_jl)``.
+``"importance"``
+    Mixture importance sampling: propose from ``(1/k) sum_j p_j``, weight by
+    ``prod_j p_j / q``, resample.
+``"multiscale"``
+    Multiscale Gibbs sampling after Ihler, Sudderth, Freeman & Willsky (NIPS 2003): a
+    KD-tree over each mixture's components, each node summarised by the moment-matched
+    Gaussian of its components; labels are sampled coarse to fine (Gibbs over all nodes
+    at the coarse levels, then a descent to children), and finished by sequential
+    Gibbs sweeps over the leaves (the original components).
+
+``product(mixtures, n_samples, rng, method=DEFAULT_PRODUCT_METHOD)`` is the one entry
+point; the default ``"exact"`` is exact where it is cheap (two mixtures, or three
+kernel density estimates up to ``exact_limit`` label tuples) and uses ``"multiscale"``
+otherwise (chosen by ``benchmarks/nbp_products.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from scipy.special import logsumexp
+
+from gpfactors.inference.mixture import (
+    GaussianMixture,
+    _as_generator,
+    _check_count,
+    systematic_indices,
+)
+
+PRODUCT_METHODS = ("auto", "exact", "gibbs-sequential", "gibbs-parallel", "importance", "multiscale")
+DEFAULT_PRODUCT_METHOD = "auto"
+_LOG_2PI = np.log(2.0 * np.pi)
+
+
+class ProductResult(NamedTuple):
+    """Draws from a product of mixtures.
+
+    samples : (n, d) draws from the product.
+    mixture : GaussianMixture with n equally weighted components, the Gaussian each
+        draw came from (``N(mu_L, S_L)`` of its label tuple) -- a representation of the
+        product density with no extra kernel bandwidth.
+    labels  : (n, k) the label tuples (component index in each input), or None
+        (importance sampling).
+    method  : the method that produced them (``"auto"`` resolved).
+    """
+
+    samples: np.ndarray
+    mixture: GaussianMixture
+    labels: np.ndarray | None
+    method: str
+
+
+class _Info:
+    """Information form of one mixture: ``log_w (N,)``, ``mu (N, d)``, precisions, ``eta = P mu``."""
+
+    def __init__(self, m: GaussianMixture):
+        self.log_w = m.log_weights
+        self.mu = m.means
+        self.n, self.d = m.means.shape
+        self.shared = m.shared
+        if m.shared:
+            self.cov = m.shared_covariance
+            self.prec = np.linalg.inv(self.cov)
+            self.eta = self.mu @ self.prec  # prec symmetric
+            self.chol = np.linalg.cholesky(self.cov)
+            self.winv = np.linalg.inv(self.chol)
+            self.half_logdet = float(np.sum(np.log(np.diag(self.chol))))
+        else:
+            self.cov = m.covariances
+            self.prec = np.linalg.inv(self.cov)
+            self.eta = np.einsum("nij,nj->ni", self.prec, self.mu)
+            self.chol = np.linalg.cholesky(self.cov)
+            self.winv = np.linalg.inv(self.chol)
+            self.half_logdet = np.sum(np.log(np.diagonal(self.chol, axis1=-2, axis2=-1)), axis=-1)
+
+    def prec_of(self, labels: np.ndarray) -> np.ndarray:
+        return self.prec if self.shared else self.prec[labels]
+
+    def loglik_at(self, x: np.ndarray) -> np.ndarray:
+        """``log w_l + log N(x_c; mu_l, S_l)`` for ``x: (n, d)``: ``(n, N)``."""
+        d = self.d
+        if self.shared:
+            zx = x @ self.winv.T
+            zm = self.mu @ self.winv.T
+            quad = np.maximum((zx**2).sum(1)[:, None] + (zm**2).sum(1)[None, :] - 2.0 * zx @ zm.T, 0.0)
+            return self.log_w[None, :] - 0.5 * quad - self.half_logdet - 0.5 * d * _LOG_2PI
+        diff = x[:, None, :] - self.mu[None, :, :]
+        z = np.einsum("lij,clj->cli", self.winv, diff)
+        return self.log_w[None, :] - 0.5 * (z**2).sum(-1) - self.half_logdet[None, :] - 0.5 * d * _LOG_2PI
+
+
+def _check_mixtures(mixtures) -> list[GaussianMixture]:
+    if isinstance(mixtures, GaussianMixture):
+        mixtures = [mixtures]
+    mixtures = list(mixtures)
+    if not mixtures:
+        raise ValueError("mixtures must be a non-empty sequence of GaussianMixture")
+    for i, m in enumerate(mixtures):
+        if not isinstance(m, GaussianMixture):
+            raise ValueError(f"mixtures[{i}] must be a GaussianMixture, got {type(m).__name__}")
+    d = mixtures[0].dim
+    for i, m in enumerate(mixtures):
+        if m.dim != d:
+            raise ValueError(f"mixtures[{i}] has dimension {m.dim}, mixtures[0] has {d}")
+    return mixtures
+
+
+def _categorical(logp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One draw per row of unnormalized ``logp: (n, N)``: ``(n,)``."""
+    p = np.exp(logp - logp.max(1, keepdims=True))
+    cdf = np.cumsum(p, axis=1)
+    u = rng.random(len(p)) * cdf[:, -1]
+    return np.minimum((cdf < u[:, None]).sum(1), logp.shape[1] - 1)
+
+
+def _label_product(infos: Sequence[_Info], labels: np.ndarray, skip: int | None = None):
+    """Product Gaussian of the selected components per chain (optionally leaving one out).
+
+    Returns ``mean: (n, d)`` and ``cov``: ``(d, d)`` when every used input shares its
+    covariance, else ``(n, d, d)``.
+    """
+    n = labels.shape[0]
+    used = [j for j in range(len(infos)) if j != skip]
+    eta = sum(infos[j].eta[labels[:, j]] for j in used)
+    if all(infos[j].shared for j in used):
+        prec = sum(infos[j].prec for j in used)
+        cov = np.linalg.inv(prec)
+        return eta @ cov, 0.5 * (cov + cov.T)
+    prec = np.zeros((n, infos[0].d, infos[0].d))
+    for j in used:
+        prec = prec + infos[j].prec_of(labels[:, j])
+    cov = np.linalg.inv(prec)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return np.einsum("nij,nj->ni", cov, eta), cov
+
+
+def _draw(mean: np.ndarray, cov: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    eps = rng.standard_normal(mean.shape)
+    if cov.ndim == 2:
+        return mean + eps @ np.linalg.cholesky(cov).T
+    return mean + np.einsum("nij,nj->ni", np.linalg.cholesky(cov), eps)
+
+
+def _result(infos, labels, rng, method) -> ProductResult:
+    mean, cov = _label_product(infos, labels)
+    x = _draw(mean, cov, rng)
+    return ProductResult(x, GaussianMixture(mean, cov), labels, method)
+
+
+# ---- exact ------------------------------------------------------------------------------
+def _pair_log_norm(a_mu, a_cov, b_mu, b_cov):
+    """``log N(a_mu_i; b_mu_j, a_cov_i + b_cov_j)`` for all pairs: ``(Na, Nb)``."""
+    d = a_mu.shape[1]
+    if a_cov.ndim == 2 and b_cov.ndim == 2:
+        s = a_cov + b_cov
+        l = np.linalg.cholesky(s)
+        w = np.linalg.inv(l)
+        za, zb = a_mu @ w.T, b_mu @ w.T
+        quad = np.maximum((za**2).sum(1)[:, None] + (zb**2).sum(1)[None, :] - 2.0 * za @ zb.T, 0.0)
+        return -0.5 * quad - np.sum(np.log(np.diag(l))) - 0.5 * d * _LOG_2PI
+    ac = np.broadcast_to(a_cov, (a_mu.shape[0], d, d)) if a_cov.ndim == 2 else a_cov
+    bc = np.broadcast_to(b_cov, (b_mu.shape[0], d, d)) if b_cov.ndim == 2 else b_cov
+    s = ac[:, None] + bc[None, :]
+    l = np.linalg.cholesky(s)
+    diff = a_mu[:, None, :] - b_mu[None, :, :]
+    z = np.linalg.solve(l, diff[..., None])[..., 0]
+    return -0.5 * (z**2).sum(-1) - np.sum(np.log(np.diagonal(l, axis1=-2, axis2=-1)), -1) - 0.5 * d * _LOG_2PI
+
+
+def exact_product(mixtures: Sequence[GaussianMixture], max_components: int = 2_000_000) -> GaussianMixture:
+    """The product of ``mixtures`` (all ``dim`` d) as one normalized GaussianMixture.
+
+    Enumerates all ``prod_j M_j`` label tuples (ValueError above ``max_components``).
+    Components of shared-covariance inputs share the product covariance.
+    """
+    mixtures = _check_mixtures(mixtures)
+    total = int(np.prod([m.n_components for m in mixtures], dtype=np.float64))
+    if total > max_components:
+        raise ValueError(f"exact product has {total} components, more than max_components={max_components}")
+    acc = mixtures[0]
+    for m in mixtures[1:]:
+        acc = _pair_product(acc, m)
+    return acc
+
+
+def _pair_product(a: GaussianMixture, b: GaussianMixture) -> GaussianMixture:
+    ca = a.shared_covariance if a.shared else a.covariances
+    cb = b.shared_covariance if b.shared else b.covariances
+    logz = _pair_log_norm(a.means, ca, b.means, cb)
+    lw = (a.log_weights[:, None] + b.log_weights[None, :] + logz).ravel()
+    if a.shared and b.shared:
+        pa, pb = np.linalg.inv(ca), np.linalg.inv(cb)
+        cov = np.linalg.inv(pa + pb)
+        mean = ((a.means @ pa)[:, None, :] + (b.means @ pb)[None, :, :]).reshape(-1, a.dim) @ cov
+        return GaussianMixture(mean, cov, log_weights=lw)
+    pa = np.linalg.inv(a.covariances)
+    pb = np.linalg.inv(b.covariances)
+    prec = (pa[:, None] + pb[None, :]).reshape(-1, a.dim, a.dim)
+    eta = (np.einsum("nij,nj->ni", pa, a.means)[:, None, :] + np.einsum("nij,nj->ni", pb, b.means)[None]).reshape(-1, a.dim)
+    cov = np.linalg.inv(prec)
+    return GaussianMixture(np.einsum("nij,nj->ni", cov, eta), cov, log_weights=lw)
+
+
+def _exact_three_shared(infos: Sequence[_Info], n: int, rng: np.random.Generator) -> np.ndarray:
+    """Exact label tuples for three shared-covariance mixtures via matrix products: ``(n, 3)``."""
+    prec = sum(f.prec for f in infos)
+    cov = np.linalg.inv(prec)
+    # unary terms: log w - 0.5 mu' P mu + 0.5 eta' S eta ; pairwise: eta_i' S eta_j
+    unary = [f.log_w - 0.5 * np.einsum("ni,ni->n", f.mu, f.eta) + 0.5 * np.einsum("ni,ij,nj->n", f.eta, cov, f.eta)
+             for f in infos]
+    e0, e1, e2 = (f.eta for f in infos)
+    p01 = e0 @ cov @ e1.T + unary[1][None, :]
+    p02 = e0 @ cov @ e2.T + unary[2][None, :]
+    p12 = e1 @ cov @ e2.T
+    a_shift = p01.max(1, keepdims=True)
+    b_shift = p02.max(1, keepdims=True)
+    c_shift = p12.max()
+    A = np.exp(p01 - a_shift)
+    B = np.exp(p02 - b_shift)
+    C = np.exp(p12 - c_shift)
+    AC = A @ C  # (M0, M2)
+    inner = np.einsum("ik,ik->i", AC, B)
+    with np.errstate(divide="ignore"):
+        log_m0 = unary[0] + a_shift[:, 0] + b_shift[:, 0] + np.log(inner)
+    if not np.any(np.isfinite(log_m0)):
+        raise FloatingPointError("exact three-way product underflowed")
+    l0 = systematic_indices(np.exp(log_m0 - logsumexp(log_m0)), n, rng)
+    # l1 | l0 : A[l0, l1] * sum_l2 C[l1, l2] B[l0, l2]
+    cb = B[l0] @ C.T  # (n, M1)
+    w1 = A[l0] * cb
+    with np.errstate(divide="ignore"):
+        l1 = _categorical(np.log(w1), rng)
+    w2 = B[l0] * C[l1]
+    with np.errstate(divide="ignore"):
+        l2 = _categorical(np.log(w2), rng)
+    return np.stack([l0, l1, l2], axis=1)
+
+
+def _exact_labels(mixtures, infos, n, rng, max_components) -> np.ndarray:
+    k = len(infos)
+    sizes = [f.n for f in infos]
+    if k == 1:
+        return systematic_indices(np.exp(infos[0].log_w), n, rng)[:, None]
+    if k == 3 and all(f.shared for f in infos):
+        return _exact_three_shared(infos, n, rng)
+    total = int(np.prod(sizes, dtype=np.float64))
+    if total > max_components:
+        raise ValueError(
+            f"exact product would enumerate {total} label tuples (max_components={max_components}); "
+            "use method='multiscale' or 'gibbs-sequential'")
+    prod = exact_product(mixtures, max_components=max_components)
+    flat = systematic_indices(prod.weights, n, rng)
+    return np.stack(np.unravel_index(flat, sizes), axis=1)
+
+
+# ---- Gibbs ------------------------------------------------------------------------------
+def _init_labels(infos, n, rng) -> np.ndarray:
+    return np.stack([systematic_indices(np.exp(f.log_w), n, rng) for f in infos], axis=1)
+
+
+def _sequential_conditional(infos, labels, j) -> np.ndarray:
+    """``log p(l_j = l | L_-j)`` up to a constant, ``(n, M_j)``."""
+    f = infos[j]
+    n, d = labels.shape[0], f.d
+    if len(infos) == 1:
+        return np.broadcast_to(f.log_w, (n, f.n))
+    mu_o, cov_o = _label_product(infos, labels, skip=j)
+    if f.shared and cov_o.ndim == 2:
+        s = f.cov + cov_o
+        l = np.linalg.cholesky(s)
+        w = np.linalg.inv(l)
+        zm, zo = f.mu @ w.T, mu_o @ w.T
+        quad = np.maximum((zm**2).sum(1)[None, :] + (zo**2).sum(1)[:, None] - 2.0 * zo @ zm.T, 0.0)
+        return f.log_w[None, :] - 0.5 * quad
+    out = np.empty((n, f.n))
+    cov_f = np.broadcast_to(f.cov, (f.n, d, d)) if f.shared else f.cov
+    cov_o = np.broadcast_to(cov_o, (n, d, d)) if cov_o.ndim == 2 else cov_o
+    rows = max(1, 200_000 // max(f.n, 1))
+    for s0 in range(0, n, rows):
+        sl = slice(s0, s0 + rows)
+        s = cov_f[None] + cov_o[sl, None]
+        l = np.linalg.cholesky(s)
+        diff = f.mu[None] - mu_o[sl, None]
+        z = np.linalg.solve(l, diff[..., None])[..., 0]
+        out[sl] = f.log_w[None] - 0.5 * (z**2).sum(-1) - np.sum(np.log(np.diagonal(l, axis1=-2, axis2=-1)), -1)
+    return out
+
+
+def _gibbs_sequential(infos, labels, sweeps, rng) -> np.ndarray:
+    for _ in range(sweeps):
+        for j in range(len(infos)):
+            labels[:, j] = _categorical(_sequential_conditional(infos, labels, j), rng)
+    return labels
+
+
+def _gibbs_parallel(infos, labels, sweeps, rng) -> np.ndarray:
+    for _ in range(sweeps):
+        mean, cov = _label_product(infos, labels)
+        x = _draw(mean, cov, rng)
+        for j, f in enumerate(infos):
+            labels[:, j] = _categorical(f.loglik_at(x), rng)
+    return labels
+
+
+# ---- multiscale (KD-tree) ---------------------------------------------------------------
+class _Level:
+    """One level of a KD-tree over a mixture: nodes summarised by moment-matched Gaussians."""
+
+    def __init__(self, log_w, mu, cov, parent, first_leaf, leaf_count):
+        self.log_w, self.mu, self.cov = log_w, mu, cov
+        self.parent = parent          # (n_nodes,) parent node index at the previous level
+        self.first_leaf = first_leaf  # (n_nodes,) start of the node's range in tree order
+        self.leaf_count = leaf_count  # (n_nodes,) number of components under the node
+        self.info = _Info(GaussianMixture(mu, cov, log_weights=log_w))
+
+
+class MixtureTree:
+    """Balanced KD-tree over the components of a ``GaussianMixture``.
+
+    Components are reordered so every node covers a contiguous range; each level splits
+    every range of size > 1 at its weighted median along the widest coordinate of the
+    component means. ``levels[0]`` is the root, ``levels[-1]`` the original components
+    (in tree order, ``order`` maps back to the mixture's indices).
+    """
+
+    def __init__(self, mixture: GaussianMixture):
+        n = mixture.n_components
+        mu = mixture.means
+        order = np.arange(n)
+        ranges = [(0, n)]
+        bounds_per_level = [list(ranges)]
+        while any(b - a > 1 for a, b in ranges):
+            new = []
+            for a, b in ranges:
+                if b - a <= 1:
+                    new.append((a, b))
+                    continue
+                idx = order[a:b]
+                spread = mu[idx].max(0) - mu[idx].min(0)
+                axis = int(np.argmax(spread))
+                srt = idx[np.argsort(mu[idx, axis], kind="stable")]
+                order[a:b] = srt
+                mid = a + (b - a) // 2
+                new.extend([(a, mid), (mid, b)])
+            ranges = new
+            bounds_per_level.append(list(ranges))
+        self.order = order
+        w = mixture.weights[order]
+        m = mu[order]
+        cov = mixture.covariances[order]
+        self.levels: list[_Level] = []
+        prev = None
+        for bounds in bounds_per_level:
+            starts = np.array([a for a, _ in bounds])
+            stops = np.array([b for _, b in bounds])
+            W = np.add.reduceat(w, starts)
+            mean = np.add.reduceat(w[:, None] * m, starts, axis=0) / W[:, None]
+            second = np.add.reduceat(w[:, None, None] * (cov + m[:, :, None] * m[:, None, :]), starts, axis=0)
+            c = second / W[:, None, None] - mean[:, :, None] * mean[:, None, :]
+            c = 0.5 * (c + np.swapaxes(c, -1, -2))
+            if prev is None:
+                parent = np.zeros(len(bounds), dtype=int)
+            else:
+                parent = np.searchsorted(prev[1], starts, side="right") - 1
+            with np.errstate(divide="ignore"):
+                lw = np.log(W)
+            self.levels.append(_Level(lw, mean, c, parent, starts, stops - starts))
+            prev = (None, starts)
+        # the leaf level keeps the mixture's own (possibly shared) covariance
+        leaf = self.levels[-1]
+        leaf.info = _Info(GaussianMixture(m, mixture.shared_covariance if mixture.shared else cov,
+                                          log_weights=np.log(np.maximum(w, 1e-300))))
+
+
+def _descend(tree: MixtureTree, level: int, labels: np.ndarray, x: np.ndarray, rng) -> np.ndarray:
+    """Move each chain's node at ``level - 1`` to one of its children at ``level``, given x."""
+    lev = tree.levels[level]
+    # children of node p are the nodes whose parent is p: contiguous because ranges are ordered
+    first_child = np.searchsorted(lev.parent, labels, side="left")
+    n_child = np.searchsorted(lev.parent, labels, side="right") - first_child
+    cand = np.stack([first_child, np.minimum(first_child + 1, len(lev.parent) - 1)], axis=1)
+    ll = np.empty(cand.shape)
+    for c in range(2):
+        idx = cand[:, c]
+        diff = x - lev.mu[idx]
+        chol = np.linalg.cholesky(lev.cov[idx])
+        z = np.linalg.solve(chol, diff[..., None])[..., 0]
+        ll[:, c] = lev.log_w[idx] - 0.5 * (z**2).sum(1) - np.sum(np.log(np.diagonal(chol, axis1=-2, axis2=-1)), -1)
+    ll[n_child < 2, 1] = -np.inf
+    pick = _categorical(ll, rng)
+    return cand[np.arange(len(cand)), pick]
+
+
+def _multiscale(mixtures, infos, n, rng, sweeps, full_level_nodes) -> np.ndarray:
+    trees = [MixtureTree(m) for m in mixtures]
+    depth = max(len(t.levels) for t in trees)
+    k = len(mixtures)
+    labels = np.zeros((n, k), dtype=int)
+    for level in range(1, depth):
+        lv_infos = []
+        for j, t in enumerate(trees):
+            lv = t.levels[min(level - 1, len(t.levels) - 1)]
+            lv_infos.append(lv.info)
+        mean, cov = _label_product(lv_infos, labels)
+        x = _draw(mean, cov, rng)
+        for j, t in enumerate(trees):
+            if level < len(t.levels):
+                labels[:, j] = _descend(t, level, labels[:, j], x, rng)
+        lv_infos = [t.levels[min(level, len(t.levels) - 1)].info for t in trees]
+        if all(len(t.levels[min(level, len(t.levels) - 1)].log_w) <= full_level_nodes for t in trees):
+            labels = _gibbs_parallel(lv_infos, labels, 1, rng)
+    leaf_infos = [t.levels[-1].info for t in trees]
+    labels = _gibbs_sequential(leaf_infos, labels, sweeps, rng)
+    # map tree order back to the mixtures' component indices
+    return np.stack([t.order[labels[:, j]] for j, t in enumerate(trees)], axis=1)
+
+
+# ---- importance -------------------------------------------------------------------------
+def _importance(mixtures, n, rng, oversample) -> ProductResult:
+    k = len(mixtures)
+    n_prop = oversample * n
+    counts = np.bincount(rng.integers(0, k, size=n_prop), minlength=k)
+    x = np.concatenate([m.sample(int(c), rng) for m, c in zip(mixtures, counts) if c > 0])
+    logp = np.stack([m.logpdf(x) for m in mixtures])  # (k, n_prop)
+    log_q = logsumexp(logp, axis=0) - np.log(k)
+    log_w = logp.sum(0) - log_q
+    w = np.exp(log_w - logsumexp(log_w))
+    kde = GaussianMixture.kde(x, weights=w)
+    idx = systematic_indices(w, n, rng)
+    comp = GaussianMixture(kde.means[idx], kde.shared_covariance)
+    return ProductResult(_draw(comp.means, kde.shared_covariance, rng), comp, None, "importance")
+
+
+# ---- entry point ------------------------------------------------------------------------
+def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: str = DEFAULT_PRODUCT_METHOD, *,
+            sweeps: int | None = None, oversample: int = 4, full_level_nodes: int = 64,
+            exact_limit: int = 2_000_000_000, max_components: int = 2_000_000) -> ProductResult:
+    """Draw ``n_samples`` from the (normalized) product of ``mixtures``.
+
+    Parameters
+    ----------
+    mixtures : sequence of k GaussianMixture, all of dimension d.
+    n_samples : number of draws n.
+    rng : numpy Generator or int seed.
+    method : one of ``PRODUCT_METHODS`` (see the module docstring). ``"auto"``:
+        ``"exact"`` for one or two inputs, or three shared-covariance inputs with at most
+        ``exact_limit`` label tuples (the O(M^3) matrix-product sampler); else
+        ``"multiscale"``.
+    sweeps : Gibbs sweeps (default 5 for the Gibbs samplers, 2 leaf sweeps for
+        multiscale).
+    oversample : proposals per output draw for ``"importance"``.
+    full_level_nodes : multiscale runs Gibbs over all nodes of a level while it has at
+        most this many nodes, and only descends to children below that.
+    max_components : enumeration limit of ``"exact"`` in the general case.
+
+    Returns
+    -------
+    ProductResult with ``samples: (n, d)``, ``mixture`` (n components), ``labels: (n, k)``.
+    """
+    mixtures = _check_mixtures(mixtures)
+    n = _check_count(n_samples, "n_samples")
+    rng = _as_generator(rng)
+    if method not in PRODUCT_METHODS:
+        raise ValueError(f"method must be one of {PRODUCT_METHODS}, got {method!r}")
+    k = len(mixtures)
+    if method == "auto":
+        sizes = [m.n_components for m in mixtures]
+        if k <= 2 and np.prod(sizes, dtype=np.float64) <= max(max_components, 4_000_000):
+            method = "exact"
+        elif k == 3 and all(m.shared for m in mixtures) and np.prod(sizes, dtype=np.float64) <= exact_limit:
+            method = "exact"
+        else:
+            method = "multiscale"
+        if method == "exact" and k <= 2:
+            max_components = max(max_components, 4_000_000)
+    if method == "importance":
+        return _importance(mixtures, n, rng, _check_count(oversample, "oversample"))
+    infos = [_Info(m) for m in mixtures]
+    if method == "exact":
+        try:
+            labels = _exact_labels(mixtures, infos, n, rng, max_components)
+        except FloatingPointError:
+            labels = _gibbs_sequential(infos, _init_labels(infos, n, rng), 10, rng)
+    elif method == "gibbs-sequential":
+        labels = _gibbs_sequential(infos, _init_labels(infos, n, rng), _check_count(sweeps or 5, "sweeps"), rng)
+    elif method == "gibbs-parallel":
+        labels = _gibbs_parallel(infos, _init_labels(infos, n, rng), _check_count(sweeps or 5, "sweeps"), rng)
+    else:
+        labels = _multiscale(mixtures, infos, n, rng, _check_count(sweeps or 2, "sweeps"), int(full_level_nodes))
+    return _result(infos, labels, rng, method)
