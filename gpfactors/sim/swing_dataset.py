@@ -1,0 +1,133 @@
+"""Simulated swing datasets: butterfly corner paths run in the cloth world, in parallel.
+
+Trajectory ``k`` of a dataset with seed ``s`` draws its variation from
+``numpy.random.SeedSequence(s, spawn_key=(k,))``, so it depends on ``(s, k)``, the
+angle, the amplitude and the cloth parameters only: never on how many trajectories are
+made, nor on how many worker processes make them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import numpy as np
+
+from .cloth import ClothParams, simulate_corner_path
+from .dataset import ClothTrajectory
+from .trajectories import PRESETS, CornerPath, butterfly_path
+
+__all__ = ["swing_path", "simulate_swing", "make_swing_dataset", "default_workers"]
+
+
+def swing_path(angle: float, amplitude: str, seed: int, index: int, params: ClothParams,
+               n_steps: int) -> CornerPath:
+    """The corner path of trajectory ``index`` (covers ``n_steps`` control steps and one more)."""
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index),)))
+    return butterfly_path(angle, amplitude, rng, cloth_size=params.size,
+                          duration=(n_steps + 1) / params.control_hz)
+
+
+def simulate_swing(angle: float, amplitude: str = "small", seed: int = 0, index: int = 0,
+                   params: ClothParams | None = None, n_steps: int | None = None) -> ClothTrajectory:
+    """Simulate one swing trajectory.
+
+    Args:
+        angle: butterfly inclination, degrees (the presets use 30, 60, 90, 120).
+        amplitude: ``"small"`` or ``"large"`` (see ``trajectories.PRESETS``).
+        seed, index: the dataset seed and this trajectory's number (its random variation).
+        params: cloth parameters (default ``ClothParams()``: 8x8 nodes, 0.3 m, 0.1 kg).
+        n_steps: ``T`` control steps at ``params.control_hz`` (default: the preset's, 62 or 102).
+
+    Returns:
+        ``ClothTrajectory`` with ``states: (T, 3 * n_nodes)``, ``controls: (T, 6)``;
+        ``meta`` holds the settings and the largest edge stretch seen.
+
+    Raises:
+        ClothBlowUpError: the simulation went unstable (the message names every parameter).
+    """
+    params = ClothParams() if params is None else params
+    if amplitude not in PRESETS:
+        raise ValueError(f"amplitude: expected one of {sorted(PRESETS)}, got {amplitude!r}")
+    n_steps = PRESETS[amplitude].n_steps if n_steps is None else int(n_steps)
+    if n_steps < 1:
+        raise ValueError(f"n_steps: expected >= 1, got {n_steps}")
+    path = swing_path(angle, amplitude, seed, index, params, n_steps)
+    context = f"swing angle={angle!r}, amplitude={amplitude!r}, seed={seed!r}, index={index!r}, n_steps={n_steps}"
+    out = simulate_corner_path(params, path.offset, n_steps, context=context)
+    meta = {"angle": float(angle), "amplitude": amplitude, "seed": int(seed), "n_steps": n_steps,
+            "max_stretch": out["max_stretch"], "params": params}
+    return ClothTrajectory(index=int(index), states=out["states"], controls=out["controls"],
+                           source=f"gpfactors.sim {context}", meta=meta)
+
+
+def default_workers() -> int:
+    """The number of worker processes used by default: the usable cores."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_one(job):
+    angle, amplitude, seed, index, params, n_steps = job
+    return simulate_swing(angle, amplitude, seed, index, params, n_steps)
+
+
+def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: int = 20, seed: int = 0, *,
+                       n_steps: int | None = None, params: ClothParams | None = None,
+                       workers: int | None = None, progress: bool = True,
+                       first_index: int = 0) -> list[ClothTrajectory]:
+    """Simulate trajectories ``first_index .. first_index + n_trajectories - 1`` of one setting.
+
+    Runs them in ``workers`` processes (default: the number of cores; 1 runs them in
+    this process), with a tqdm progress bar when ``progress``. The result, sorted by
+    index, is the same for any number of workers. Returns ``ClothTrajectory`` objects
+    with ``states: (T, 3 * n_nodes)`` and ``controls: (T, 6)``.
+    """
+    params = ClothParams() if params is None else params
+    if not (isinstance(n_trajectories, (int, np.integer)) and n_trajectories >= 1):
+        raise ValueError(f"n_trajectories: expected an int >= 1, got {n_trajectories!r}")
+    if amplitude not in PRESETS:
+        raise ValueError(f"amplitude: expected one of {sorted(PRESETS)}, got {amplitude!r}")
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers: expected >= 1, got {workers}")
+    jobs = [(float(angle), amplitude, int(seed), first_index + k, params, n_steps) for k in range(n_trajectories)]
+    workers = min(workers, len(jobs))
+    bar = _progress(len(jobs), f"cloth {amplitude} {angle:g} deg", progress)
+    results = []
+    try:
+        if workers == 1:
+            for job in jobs:
+                results.append(_run_one(job))
+                bar.update(1)
+        else:
+            # spawn: fresh interpreters, no pybullet state inherited from this process
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(workers) as pool:
+                for traj in pool.imap_unordered(_run_one, jobs):
+                    results.append(traj)
+                    bar.update(1)
+    finally:
+        bar.close()
+    return sorted(results, key=lambda t: t.index)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if enabled:
+        try:
+            from tqdm.auto import tqdm
+
+            return tqdm(total=total, desc=desc, unit="traj")
+        except ImportError:  # pragma: no cover - tqdm is a dependency
+            pass
+
+    class _Silent:
+        def update(self, n):
+            pass
+
+        def close(self):
+            pass
+
+    return _Silent()
+
