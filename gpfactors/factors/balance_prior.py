@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor
+from gpfactors.factors.base import BatchedFactor, repeat_block
 from gpfactors.factors.validation import as_key, as_positive
 
 
@@ -50,4 +50,4 @@ class BalancePrior(BatchedFactor):
         r = batch[self.key][:, self.indices] * self._inv
         if not jacobians:
             return r, None
-        return r, [np.broadcast_to(self._J, (r.shape[0], *self._J.shape))]
+        return r, [repeat_block(self._J, r.shape[0])]

@@ -21,6 +21,7 @@ Conventions
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import gtsam
@@ -126,23 +127,28 @@ class BatchedFactor(gtsam.CustomFactor):
         return out
 
     def _gtsam_error(self, this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
-        # The per-callback hot path of graph.linearize / graph.error: read the values
-        # directly (S = 1), skip the generic batch validation, and check the result once.
+        # The per-callback hot path of graph.linearize / graph.error (S = 1): read the
+        # values directly, skip the generic batch validation, check the result once.
         batch = {}
         for key in self.key_list:
             try:
-                vec = values.atVector(key)
+                batch[key] = values.atVector(key)[None]
             except RuntimeError as err:
                 raise ValueError(
                     f"values has no vector entry for key {key_name(key)} of {type(self).__name__}: {err}"
                 ) from None
-            batch[key] = np.reshape(vec, (1, -1))
         r, jac = self.residual(batch, jacobians=H is not None)
-        if not np.isfinite(r).all():
+        r = r[0]
+        if not math.isfinite(r @ r):
             bad = [key_name(k) for k in self.key_list if not np.isfinite(batch[k]).all()]
             where = f"values of {bad}" if bad else "finite values"
             raise ValueError(f"{type(self).__name__} residual is not finite at {where}")
         if H is not None:
             for i, block in enumerate(jac):
                 H[i] = block[0]
-        return r[0]
+        return r
+
+
+def repeat_block(block: np.ndarray, count: int) -> np.ndarray:
+    """A read-only ``(count, *block.shape)`` view of ``block`` repeated (no copy)."""
+    return block[None] if count == 1 else np.broadcast_to(block, (count, *block.shape))

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_vector, check_prediction, check_predictor, distinct_keys
 
 
@@ -113,8 +113,7 @@ class GPDynamicsFactor(BatchedFactor):
         """The GP inputs ``Z: (S, q)`` of a (validated) batch."""
         parts = [batch[k] for k in self.inputs]
         if self.control.shape[0]:
-            S = parts[0].shape[0]
-            parts.append(np.broadcast_to(self.control, (S, self.control.shape[0])))
+            parts.append(repeat_block(self.control, parts[0].shape[0]))
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
     def residual(self, batch, jacobians=False):
@@ -134,12 +133,10 @@ class GPDynamicsFactor(BatchedFactor):
             return r, None
         # dr/dz = -(dmean + 0.5 r dvar / sd) / sd, shape (S, D, q)
         dz = -(dmean + (0.5 * r * inv_sd)[:, :, None] * dvar) * inv_sd[:, :, None]
-        diag = np.zeros((S, D, D))
-        idx = np.arange(D)
-        diag[:, idx, idx] = inv_sd
+        diag = diagonal_blocks(inv_sd)
         blocks = [diag]
         for sl in self._slices:
-            blocks.append(np.array(dz[:, :, sl]))
+            blocks.append(dz[:, :, sl])
         if self._base_index is not None:
             if self._base_index < len(blocks):
                 blocks[self._base_index] = blocks[self._base_index] - diag
@@ -160,3 +157,14 @@ class GPDynamicsFactor(BatchedFactor):
         if self.base is not None:
             draw = draw + batch[self.base]
         return draw
+
+
+def diagonal_blocks(d: np.ndarray) -> np.ndarray:
+    """``(S, D, D)`` diagonal matrices from their diagonals ``d: (S, D)``."""
+    S, D = d.shape
+    if S == 1:
+        return np.diag(d[0])[None]
+    out = np.zeros((S, D, D))
+    idx = np.arange(D)
+    out[:, idx, idx] = d
+    return out

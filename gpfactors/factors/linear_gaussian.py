@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_matrix, as_vector, covariance_factor
 
 
@@ -54,20 +54,23 @@ class LinearGaussianFactor(BatchedFactor):
             self.measured = as_vector("measured", measured, m)
         self.a_key, self.z_key, self.C = a_key, z_key, C
         self._WC = self.W @ C
+        self._neg_WC = -self._WC
+        self._WC_T = np.ascontiguousarray(self._WC.T)
+        self._W_T = np.ascontiguousarray(self.W.T)
         # the fixed part of W (z - C a - mu) is folded into one offset
         self._offset = self.W @ ((self.measured if z_key is None else 0.0) - self.mean)
 
     def residual(self, batch, jacobians=False):
         A = batch[self.a_key]
         S = A.shape[0]
-        r = self._offset - A @ self._WC.T
+        r = self._offset - A @ self._WC_T
         if self.z_key is not None:
-            r = r + batch[self.z_key] @ self.W.T
+            r += batch[self.z_key] @ self._W_T
         if not jacobians:
             return r, None
-        blocks = [np.broadcast_to(-self._WC, (S, *self._WC.shape))]
+        blocks = [repeat_block(self._neg_WC, S)]
         if self.z_key is not None:
-            blocks.append(np.broadcast_to(self.W, (S, *self.W.shape)))
+            blocks.append(repeat_block(self.W, S))
         return r, blocks
 
     def sample(self, target_key, batch, rng):

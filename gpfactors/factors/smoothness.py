@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_positive
 
 
@@ -38,14 +38,14 @@ class SmoothnessFactor(BatchedFactor):
         self.sample_targets = (prev, next)
         self._inv = 1.0 / self.sigma
         self._diag = np.diag(self._inv)
+        self._neg_diag = -self._diag
 
     def residual(self, batch, jacobians=False):
         r = (batch[self.next] - batch[self.prev]) * self._inv
         if not jacobians:
             return r, None
         S = r.shape[0]
-        J = np.broadcast_to(self._diag, (S, *self._diag.shape))
-        return r, [-J, J]
+        return r, [repeat_block(self._neg_diag, S), repeat_block(self._diag, S)]
 
     def sample(self, target_key, batch, rng):
         """Draw ``(S, d)`` of one side (``prev`` or ``next``) given the other."""

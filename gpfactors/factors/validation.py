@@ -86,7 +86,7 @@ def check_prediction(factor: str, mean: np.ndarray, var: np.ndarray, shape: tupl
     """Raise ValueError when a predictor returned the wrong shape or a non-positive variance."""
     if mean.shape != shape or var.shape != shape:
         raise ValueError(f"predictor of {factor} returned mean {mean.shape} and var {var.shape}, expected {shape}")
-    if not (var > 0).all():
+    if not var.min() > 0:  # also catches NaN
         raise ValueError(f"predictor of {factor} returned a non-positive or NaN variance")
 
 

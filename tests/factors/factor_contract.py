@@ -103,10 +103,10 @@ class FactorContract:
         logp = factor.log_potential(batch)
         assert logp.shape == (S,)
         looped = np.array([-graph.error(self.values_of(batch, s)) for s in range(S)])
-        np.testing.assert_allclose(logp, looped, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(logp, looped, rtol=1e-9, atol=1e-12)  # batched BLAS round-off
         # particles are independent: one particle alone gives the same value
         single = factor.log_potential({k: v[3:4] for k, v in batch.items()})
-        assert single[0] == pytest.approx(logp[3], rel=1e-12)
+        assert single[0] == pytest.approx(logp[3], rel=1e-9)
 
     def test_linearize_matches_equivalent_gtsam_factor(self):
         factor = self.make_factor()

@@ -96,3 +96,15 @@ def test_unknown_key_in_values_is_a_value_error():
     values.insert(X(2), np.zeros(D))
     with pytest.raises(ValueError, match="no vector entry for key x1"):
         f.error(values)
+
+
+class TestSecondOrderWithTrainedGP(FactorContract):
+    """The CGPDM case with a real trained GP predictor (gpfactors.models.gp)."""
+
+    scale = 0.6
+
+    def make_factor(self):
+        from trained_gp import trained_predictor
+
+        return GPDynamicsFactor.second_order(trained_predictor(2 * D + U_DIM, D), X(0), X(1), X(2),
+                                             control=np.array([0.3, -0.2]))

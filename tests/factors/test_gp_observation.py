@@ -58,3 +58,12 @@ def test_sample_observation_moments():
 def test_bad_input_names_the_argument(measured, observed, match):
     with pytest.raises(ValueError, match=match):
         GPObservationFactor(AnalyticPredictor(Q, D), X(0), measured, observed=observed)
+
+
+class TestPartiallyObservedTrainedGP(FactorContract):
+    """A real trained GP mapping (gpfactors.models.gp), two of four outputs observed."""
+
+    def make_factor(self):
+        from trained_gp import trained_predictor
+
+        return GPObservationFactor(trained_predictor(Q, D, seed=1), X(0), Y, observed=[0, 2])

@@ -1,0 +1,72 @@
+"""Batched log_potential throughput of GPDynamicsFactor (particle-evaluations per second).
+
+A 300-point exact GP over z = [x_{t-1}, x_t, u_t] (5-D latent state, 6-D control,
+q = 16, D = 5; RBF-ARD + linear kernel), mean and variance; 1000 particles per call.
+Also reports the GP predictor's own ``mean_var`` time and the ``residual`` with
+Jacobians, to show where the time goes.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
+
+from gpfactors.factors import GPDynamicsFactor  # noqa: E402
+from gpfactors.models.gp import GPRegression  # noqa: E402
+from gpfactors.models.kernels import LinearKernel, RBFKernel, SumKernel  # noqa: E402
+
+LATENT, CONTROL, N_TRAIN = 5, 6, 300
+TARGET = 2e5
+
+
+def trained_predictor(n_train: int, seed: int = 0):
+    """A GP on a smooth toy second-order system (hyperparameters fixed, not trained: the
+    prediction cost does not depend on their values)."""
+    rng = np.random.default_rng(seed)
+    q = 2 * LATENT + CONTROL
+    Z = rng.normal(size=(n_train, q))
+    M = rng.normal(scale=0.3, size=(q, LATENT))
+    Y = np.tanh(Z @ M) + 0.01 * rng.normal(size=(n_train, LATENT))
+    kernel = SumKernel(RBFKernel(q, lengthscale=np.full(q, 2.0)), LinearKernel(q, variances=0.1))
+    return GPRegression(Z, Y, kernel, noise_var=1e-2).predictor()
+
+
+def main() -> int:
+    args = parse_args("factor_throughput", __doc__.splitlines()[0],
+                      extra=lambda p: p.add_argument("--particles", type=int, default=1000))
+    repeats = 3 if args.quick else 15
+    n_train = 100 if args.quick else N_TRAIN
+    S = args.particles
+    predictor = trained_predictor(n_train)
+    factor = GPDynamicsFactor.second_order(predictor, 0, 1, 2, control=np.linspace(-0.5, 0.5, CONTROL))
+    rng = np.random.default_rng(1)
+    batch = {k: rng.normal(size=(S, LATENT)) for k in factor.key_list}
+    Z = factor.gp_inputs(factor.check_batch(batch))
+
+    t_logp = median_time(lambda: factor.log_potential(batch), repeats=repeats)
+    t_pred = median_time(lambda: predictor.mean_var(Z), repeats=repeats)
+    t_check = median_time(lambda: factor.check_batch(batch), repeats=repeats)
+    t_jac = median_time(lambda: factor.residual(batch, jacobians=True), repeats=max(3, repeats // 3))
+    rows = [
+        {"what": "log_potential (checked batch, mean+var)", "seconds_per_call": t_logp, "particles_per_s": S / t_logp},
+        {"what": "  of which predictor.mean_var", "seconds_per_call": t_pred, "particles_per_s": S / t_pred},
+        {"what": "  of which check_batch", "seconds_per_call": t_check, "particles_per_s": S / t_check},
+        {"what": "residual with Jacobians", "seconds_per_call": t_jac, "particles_per_s": S / t_jac},
+    ]
+    print(f"GPDynamicsFactor, {n_train}-point GP, q = {2 * LATENT + CONTROL}, D = {LATENT}, {S} particles/call")
+    print_table(rows)
+    rate = S / t_logp
+    print(f"log_potential: {rate:.3g} particle-evaluations/s (target >= {TARGET:.0e}: "
+          f"{'met' if rate >= TARGET else 'NOT met'})")
+    write_json(args.json, {"n_train": n_train, "particles": S, "rows": rows,
+                           "particle_evaluations_per_s": rate, "target": TARGET, "quick": args.quick})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
