@@ -247,7 +247,8 @@ class GPRegression(nn.Module):
         return all(bool(torch.isfinite(p).all()) for p in self.parameters())
 
     def fit(self, method: str = "lbfgs", max_iter: int = 200, lr: float | None = None,
-            tol: float = 1e-9, callback: Callable[[int, float], None] | None = None) -> FitResult:
+            tol: float = 1e-9, callback: Callable[[int, float], None] | None = None,
+            num_threads: int | None = None) -> FitResult:
         """Minimise :meth:`nll` over the trainable parameters (those with ``requires_grad``).
 
         Parameters
@@ -263,6 +264,10 @@ class GPRegression(nn.Module):
             Adam: stop when ``|loss_prev - loss| <= tol * max(1, |loss|)``.
         callback : callable(count, loss), optional
             Called after each objective evaluation (L-BFGS) or step (Adam).
+        num_threads : int, optional
+            torch intra-op threads while fitting (restored afterwards). Default: 1 when
+            N <= 1000 (small GPs are several times faster single-threaded, more so on a
+            loaded machine), else torch's current setting.
 
         Returns
         -------
@@ -285,6 +290,18 @@ class GPRegression(nn.Module):
             lr = 1.0 if method == "lbfgs" else 0.05
         if not (math.isfinite(lr) and lr > 0):
             raise ValueError(f"lr: expected a positive number, got {lr}")
+        if num_threads is None:
+            num_threads = 1 if self.X.shape[0] <= 1000 else torch.get_num_threads()
+        if int(num_threads) != num_threads or num_threads < 1:
+            raise ValueError(f"num_threads: expected a positive integer, got {num_threads}")
+        saved_threads = torch.get_num_threads()
+        torch.set_num_threads(int(num_threads))
+        try:
+            return self._fit(method, int(max_iter), float(lr), float(tol), callback)
+        finally:
+            torch.set_num_threads(saved_threads)
+
+    def _fit(self, method, max_iter, lr, tol, callback) -> FitResult:
         params = [p for p in self.parameters() if p.requires_grad]
         with torch.no_grad():
             loss0 = float(self.nll())

@@ -177,7 +177,7 @@ class RBFKernel(Kernel):
         return var * torch.exp(-0.5 * sq.clamp_min(0.0))
 
     def numpy_kernel(self) -> "NumpyRBF":
-        return NumpyRBF(self.lengthscale.detach().cpu().numpy(), float(self.variance))
+        return NumpyRBF(self.lengthscale.detach().cpu().numpy(), float(self.variance.detach()))
 
     def to_spec(self) -> dict:
         return {"type": "RBFKernel", "input_dim": self.input_dim,
