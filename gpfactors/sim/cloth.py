@@ -331,7 +331,10 @@ def simulate_corner_path(params: ClothParams, offset_fn, n_steps: int, context: 
     """
     if not (isinstance(n_steps, (int, np.integer)) and n_steps >= 1):
         raise ValueError(f"n_steps: expected an int >= 1, got {n_steps!r}")
-    start = settled_positions(params)
+    try:
+        start = settled_positions(params)
+    except ClothBlowUpError as err:
+        raise ClothBlowUpError(f"{err}; while preparing {context}" if context else str(err)) from None
     S = params.substeps
     times = np.arange(n_steps * S + 1, dtype=np.float64) * params.dt  # substep times, last = T / hz
     times[::S] = np.arange(n_steps + 1, dtype=np.float64) / params.control_hz  # control instants exactly

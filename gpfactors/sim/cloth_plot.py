@@ -1,0 +1,138 @@
+"""Pictures of cloth trajectories: 3D snapshots, corner paths, and animations (GIF or MP4).
+
+Works on any ``(T, 3 * n_nodes)`` state array in the documented node order (square
+grid, row-major, row 0 the free edge), real or simulated. Matplotlib only; a GIF needs
+Pillow (a matplotlib dependency), an MP4 needs ``ffmpeg`` on the PATH.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_cloth", "plot_snapshots", "plot_corner_paths", "animate_trajectory"]
+
+
+def _grid(states: np.ndarray) -> tuple[np.ndarray, int]:
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim == 1:
+        states = states[None]
+    if states.ndim != 2 or states.shape[1] % 3:
+        raise ValueError(f"states: expected (T, 3 * n_nodes), got shape {states.shape}")
+    n_nodes = states.shape[1] // 3
+    n_side = math.isqrt(n_nodes)
+    if n_side * n_side != n_nodes:
+        raise ValueError(f"states: {n_nodes} nodes do not form a square grid")
+    return states.reshape(states.shape[0], n_side, n_side, 3), n_side
+
+
+def _states_of(traj) -> np.ndarray:
+    return getattr(traj, "states", traj)
+
+
+def plot_cloth(ax, state: np.ndarray, color="tab:blue", alpha: float = 0.9, corners: bool = True):
+    """Draw one cloth state ``(3 * n_nodes,)`` as a wireframe on a 3D axes; returns the artists."""
+    grid, _ = _grid(state)
+    g = grid[0]
+    artists = [ax.plot_wireframe(g[..., 0], g[..., 1], g[..., 2], color=color, alpha=alpha, linewidth=0.8)]
+    if corners:
+        top = g[-1, [0, -1]]
+        artists.append(ax.scatter(top[:, 0], top[:, 1], top[:, 2], color="k", s=12))
+    return artists
+
+
+def _limits(ax, grids: np.ndarray) -> None:
+    pts = grids.reshape(-1, 3)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    mid, half = (lo + hi) / 2.0, max((hi - lo).max() / 2.0, 1e-3)
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+
+
+def plot_snapshots(traj, steps=None, ax=None, title: str | None = None):
+    """Overlay cloth states of one trajectory (``ClothTrajectory`` or ``(T, 3n)`` array) at ``steps``.
+
+    Default steps: six evenly spaced ones. Returns the matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+
+    grids, _ = _grid(_states_of(traj))
+    T = grids.shape[0]
+    steps = np.linspace(0, T - 1, min(6, T)).round().astype(int) if steps is None else np.asarray(steps)
+    if ax is None:
+        fig = plt.figure(figsize=(6, 5))
+        ax = fig.add_subplot(projection="3d")
+    colors = plt.cm.viridis(np.linspace(0, 1, len(steps)))
+    for t, c in zip(steps, colors):
+        plot_cloth(ax, grids[t].ravel(), color=c, alpha=0.8)
+    _limits(ax, grids[steps])
+    ax.set_title(title or f"steps {', '.join(map(str, steps))}")
+    return ax.figure
+
+
+def plot_corner_paths(trajectories, corner: int | None = None, ax=None, label: str | None = None, **style):
+    """Plot the y-z path of a grasped corner (default: the last node, corner B) of each trajectory."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5, 4))
+    for i, traj in enumerate(trajectories):
+        grids, n = _grid(_states_of(traj))
+        node = grids.reshape(grids.shape[0], n * n, 3)[:, n * n - 1 if corner is None else corner]
+        ax.plot(node[:, 1], node[:, 2], label=label if i == 0 else None, **{"lw": 0.8, **style})
+        ax.plot(node[0, 1], node[0, 2], "k.")
+    ax.set_xlabel("y [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    return ax.figure
+
+
+def animate_trajectory(traj, path, fps: float = 30.0, stride: int = 1, dpi: int = 60) -> Path:
+    """Write an animation of one trajectory to ``path`` (``.gif`` via Pillow, ``.mp4`` via ffmpeg).
+
+    Args:
+        traj: ``ClothTrajectory`` or a ``(T, 3 * n_nodes)`` state array.
+        path: output file; the suffix picks the format.
+        fps: frames per second of the file; ``stride`` keeps every ``stride``-th step.
+    Returns the path written. Raises ``ValueError`` for an unknown suffix or a missing
+    writer (ffmpeg absent for ``.mp4``).
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        writer = animation.PillowWriter(fps=fps)
+    elif suffix == ".mp4":
+        if shutil.which("ffmpeg") is None:
+            raise ValueError(f"path {str(path)!r}: writing .mp4 needs ffmpeg on the PATH; use a .gif instead")
+        writer = animation.FFMpegWriter(fps=fps)
+    else:
+        raise ValueError(f"path {str(path)!r}: expected a .gif or .mp4 file name")
+    grids, _ = _grid(_states_of(traj))
+    frames = grids[:: max(1, int(stride))]
+    fig = plt.figure(figsize=(4.5, 4))
+    ax = fig.add_subplot(projection="3d")
+    _limits(ax, grids)  # fixed axes: only the cloth is redrawn per frame
+    ax.locator_params(nbins=4)
+    drawn = []
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with writer.saving(fig, str(path), dpi):
+            for i, frame in enumerate(frames):  # one draw per frame (FuncAnimation.save draws twice)
+                while drawn:
+                    drawn.pop().remove()
+                drawn.extend(plot_cloth(ax, frame.ravel()))
+                ax.set_title(f"step {i * max(1, int(stride))}")
+                writer.grab_frame()
+    finally:
+        plt.close(fig)
+    return path
