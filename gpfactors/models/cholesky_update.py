@@ -27,10 +27,11 @@ loop over the columns). A downdate keeps ``K - x x^T`` positive definite iff
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dtrtrs
 
 __all__ = [
     "DowndateError",
+    "solve_lower",
     "cholesky_rank_one_update",
     "cholesky_rank_one_downdate",
     "cholesky_append",
@@ -59,11 +60,28 @@ def _check_vector(x: np.ndarray, n: int, name: str = "x") -> np.ndarray:
     return x
 
 
+def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``L^{-1} B`` for lower-triangular ``L: (N, N)`` and ``B: (N,)`` or ``(N, k)``.
+
+    Calls LAPACK ``dtrtrs`` directly (a C-ordered ``L`` is passed as its transpose, so no
+    copy is made); raises :class:`DowndateError` on a zero pivot.
+    """
+    if L.flags.c_contiguous:
+        x, info = dtrtrs(L.T, B, lower=0, trans=1)
+    else:
+        x, info = dtrtrs(L, B, lower=1)
+    if info > 0:
+        raise DowndateError(f"triangular factor is singular (zero pivot at {info - 1})")
+    if info < 0:
+        raise ValueError(f"dtrtrs rejected argument {-info}")
+    return x
+
+
 def _product_form(L: np.ndarray, x: np.ndarray, sign: float) -> np.ndarray:
     n = L.shape[0]
     if n == 0:
         return L.copy()
-    p = solve_triangular(L, x, lower=True, check_finite=False)
+    p = solve_lower(L, x)
     c = np.concatenate(([0.0], np.cumsum(p * p)))  # c_j = sum_{i<j} p_i^2, j = 0..n
     denom = 1.0 + sign * c  # (n+1,)
     if sign < 0 and not denom[-1] > 0.0:
@@ -71,14 +89,16 @@ def _product_form(L: np.ndarray, x: np.ndarray, sign: float) -> np.ndarray:
             f"rank-one downdate loses positive definiteness: ||L^-1 x||^2 = {c[-1]:.6g} >= 1"
         )
     d = np.sqrt(denom[1:] / denom[:-1])  # (n,)
-    t = sign / denom[:-1]
-    beta = t * p / d
-    # S[:, j] = sum_{i>j} L[:, i] p_i  (exclusive reverse cumulative sum over columns)
-    Lp = L * p
-    S = np.cumsum(Lp[:, ::-1], axis=1)[:, ::-1]
-    S = np.concatenate((S[:, 1:], np.zeros((n, 1))), axis=1)
-    out = L * d + S * beta
-    return np.tril(out)
+    beta = (sign / denom[:-1]) * p / d
+    # S[:, j] = sum_{i>j} L[:, i] p_i (exclusive reverse cumulative sum over columns);
+    # it is exactly zero above the diagonal because L is lower triangular
+    out = np.empty_like(L)
+    out[:, -1] = 0.0
+    if n > 1:
+        np.cumsum((L[:, :0:-1] * p[:0:-1]), axis=1, out=out[:, -2::-1])
+    out *= beta
+    out += L * d
+    return out
 
 
 def cholesky_rank_one_update(L: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -122,13 +142,18 @@ def cholesky_append_parts(
         raise ValueError(f"k_new must be a square (b, b) matrix, got {k_new.shape}")
     k_cross = np.asarray(k_cross, dtype=np.float64).reshape(n, b)
     if n:
-        B = solve_triangular(L, k_cross, lower=True, check_finite=False).T
+        B = solve_lower(L, k_cross).T
         schur = k_new - B @ B.T
     else:
         B = np.zeros((b, 0))
         schur = k_new.copy()
     try:
-        C = np.linalg.cholesky(schur)
+        if b == 1:
+            if not schur[0, 0] > 0.0:
+                raise np.linalg.LinAlgError
+            C = np.sqrt(schur)
+        else:
+            C = np.linalg.cholesky(schur)
     except np.linalg.LinAlgError:
         smallest = float(np.linalg.eigvalsh(0.5 * (schur + schur.T)).min())
         raise DowndateError(
@@ -166,8 +191,10 @@ def cholesky_delete(L: np.ndarray, index: int) -> np.ndarray:
     if not (0 <= int(index) < n):
         raise ValueError(f"index must be in [0, {n}), got {index}")
     i = int(index)
-    keep = np.r_[0:i, i + 1:n]
-    out = L[np.ix_(keep, keep)]
+    out = np.empty((n - 1, n - 1))
+    out[:i, :i] = L[:i, :i]
+    out[:i, i:] = 0.0
+    out[i:, :i] = L[i + 1:, :i]
     if i < n - 1:
         out[i:, i:] = _product_form(L[i + 1:, i + 1:], L[i + 1:, i], +1.0)
     return out
