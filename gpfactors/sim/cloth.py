@@ -270,6 +270,15 @@ class ClothWorld:
         """Advance one physics substep (``params.dt`` seconds)."""
         self._p.stepSimulation(physicsClientId=self._cid)
 
+    def advance(self, corner_targets: np.ndarray) -> None:
+        """Run ``len(corner_targets)`` substeps; before substep ``i`` the handles go to ``corner_targets[i]: (2, 3)``."""
+        p, cid, (ha, hb) = self._p, self._cid, self.handles
+        reset, step, q = p.resetBasePositionAndOrientation, p.stepSimulation, (0.0, 0.0, 0.0, 1.0)
+        for a, b in np.asarray(corner_targets, dtype=np.float64).tolist():
+            reset(ha, a, q, physicsClientId=cid)
+            reset(hb, b, q, physicsClientId=cid)
+            step(physicsClientId=cid)
+
     def close(self) -> None:
         if getattr(self, "_cid", None) is not None:
             try:
@@ -291,9 +300,7 @@ def _settled(params: ClothParams) -> np.ndarray:
         monitor = StretchMonitor(world.rest_positions, grid_edges(params.n_side), params.max_stretch, monitor_ctx)
         n = int(round(params.settle_time * params.control_hz))
         for t in range(n):
-            for _ in range(params.substeps):
-                world.place_corners(world.corner_start)
-                world.step()
+            world.advance(np.repeat(world.corner_start[None], params.substeps, axis=0))
             monitor.check(world.positions(), f"settling step {t + 1}/{n}")
         pos = world.positions()
     pos.setflags(write=False)
@@ -353,9 +360,7 @@ def simulate_corner_path(params: ClothParams, offset_fn, n_steps: int, context: 
             states[t] = pos.ravel()
             if t == n_steps - 1:
                 break
-            for j in range(t * S + 1, (t + 1) * S + 1):
-                world.place_corners(corners[j])
-                world.step()
+            world.advance(corners[t * S + 1:(t + 1) * S + 1])
     at_control = corners[::S]  # (T + 1, 2, 3)
     controls = (at_control[1:] - at_control[:-1]).reshape(n_steps, 6)
     return {"states": states, "controls": controls, "corners": at_control[:-1], "max_stretch": monitor.worst}
