@@ -17,6 +17,17 @@ Conventions
 - A factor that is a conditional density of some of its keys lists them in
   ``sample_targets`` and implements ``sample(target_key, batch, rng)``, drawing the
   target given the other keys (``batch`` then need not contain the target).
+
+Stacking (optional fast path for whole graphs)
+----------------------------------------------
+Many factors of a graph often share one residual function and differ only in their
+keys and a few per-factor vectors (a measurement, a control). Such a class implements
+``_residual_rows(batch, rows, jacobians)`` — the residual with the per-factor vectors
+passed in as ``rows[name]: (S or 1, p)`` — and lets ``residual`` call it with its own
+rows (``_stack_rows()``, broadcast over particles). ``_stack_signature()`` returns a
+hashable that is equal for factors whose remaining parameters are equal. Then
+``gpfactors.inference.optimize`` evaluates all factors of one signature in ONE call,
+stacking the factors as the particle axis (see :func:`stack_factors`).
 """
 
 from __future__ import annotations
@@ -79,6 +90,15 @@ class BatchedFactor(gtsam.CustomFactor):
     def sample(self, target_key: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
         """Draw ``target_key`` given the factor's other keys: ``(S, dim_target)``."""
         raise NotImplementedError(f"{type(self).__name__} is not a conditional density of {key_name(target_key)}")
+
+    # ---- optional: stacking (see the module docstring) ----------------------------
+    def _stack_signature(self):
+        """Hashable, equal for factors that ``_residual_rows`` may evaluate together; None: never."""
+        return None
+
+    def _stack_rows(self) -> dict[str, np.ndarray]:
+        """This factor's own per-factor vectors for ``_residual_rows``: name -> ``(p,)``."""
+        return {}
 
     # ---- provided ---------------------------------------------------------------
     def log_potential(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
@@ -152,3 +172,57 @@ class BatchedFactor(gtsam.CustomFactor):
 def repeat_block(block: np.ndarray, count: int) -> np.ndarray:
     """A read-only ``(count, *block.shape)`` view of ``block`` repeated (no copy)."""
     return block[None] if count == 1 else np.broadcast_to(block, (count, *block.shape))
+
+
+def stack_signature(factor) -> tuple | None:
+    """The stacking signature of ``factor`` (any gtsam factor), or None if it cannot stack.
+
+    A subclass that overrides ``residual`` below the class defining ``_residual_rows``
+    is never stacked (its own residual must be used).
+    """
+    if not isinstance(factor, BatchedFactor):
+        return None
+    owner_residual = owner_rows = None
+    for klass in type(factor).__mro__:
+        if owner_residual is None and "residual" in vars(klass):
+            owner_residual = klass
+        if owner_rows is None and "_residual_rows" in vars(klass):
+            owner_rows = klass
+    if owner_rows is None or owner_rows is not owner_residual:
+        return None
+    sig = factor._stack_signature()
+    return None if sig is None else (type(factor), tuple(factor.key_dims[k] for k in factor.key_list), sig)
+
+
+class StackedFactors:
+    """Factors of one stacking signature evaluated together (F factors as the particle axis).
+
+    ``keys: (F, n_keys)`` int array, ``rows[name]: (F, p)``; :meth:`residual` takes
+    ``slots``, one ``(F, dim_i)`` array per key slot, and returns ``r: (F, m)`` and,
+    with ``jacobians``, one ``(F, m, dim_i)`` array per slot.
+    """
+
+    def __init__(self, factors: Sequence[BatchedFactor]):
+        self.factors = list(factors)
+        self.representative = rep = self.factors[0]
+        self.keys = np.array([f.key_list for f in self.factors], dtype=np.int64)
+        self.dims = [rep.key_dims[k] for k in rep.key_list]
+        own = [f._stack_rows() for f in self.factors]
+        self.rows = {name: np.stack([o[name] for o in own]) for name in own[0]}
+
+    def residual(self, slots: Sequence[np.ndarray], jacobians: bool = False):
+        batch = dict(zip(self.representative.key_list, slots))
+        return self.representative._residual_rows(batch, self.rows, jacobians)
+
+
+def stack_factors(factors) -> tuple[list[StackedFactors], list]:
+    """Split ``factors`` into stacks of equal signature and the list of the rest."""
+    groups: dict = {}
+    rest = []
+    for f in factors:
+        sig = stack_signature(f)
+        if sig is None:
+            rest.append(f)
+        else:
+            groups.setdefault(sig, []).append(f)
+    return [StackedFactors(g) for g in groups.values()], rest

@@ -99,6 +99,7 @@ class GPDynamicsFactor(BatchedFactor):
         stops = np.cumsum(input_dims)
         self._slices = [slice(int(s - d), int(s)) for s, d in zip(stops, input_dims)]
         self._base_index = None if base is None else keys.index(base)
+        self._rows = {"control": control[None]}
 
     @classmethod
     def second_order(cls, predictor, x_prev: int, x_curr: int, x_next: int, control=None) -> "GPDynamicsFactor":
@@ -109,15 +110,27 @@ class GPDynamicsFactor(BatchedFactor):
         return cls(predictor, x_next, [x_prev, x_curr], control=control, base=x_curr)
 
     # ---- math ---------------------------------------------------------------------
-    def gp_inputs(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
-        """The GP inputs ``Z: (S, q)`` of a (validated) batch."""
+    def gp_inputs(self, batch: Mapping[int, np.ndarray], control: np.ndarray | None = None) -> np.ndarray:
+        """The GP inputs ``Z: (S, q)`` of a (validated) batch (``control: (S or 1, u)``,
+        default this factor's)."""
         parts = [batch[k] for k in self.inputs]
         if self.control.shape[0]:
-            parts.append(repeat_block(self.control, parts[0].shape[0]))
+            S = parts[0].shape[0]
+            control = self.control[None] if control is None else control
+            parts.append(control if control.shape[0] == S else repeat_block(control[0], S))
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
+    def _stack_signature(self):
+        return (id(self.predictor), self.input_dims, self.control.shape[0], self._base_index)
+
+    def _stack_rows(self):
+        return {"control": self.control}
+
     def residual(self, batch, jacobians=False):
-        Z = self.gp_inputs(batch)
+        return self._residual_rows(batch, self._rows, jacobians)
+
+    def _residual_rows(self, batch, rows, jacobians):
+        Z = self.gp_inputs(batch, rows["control"])
         S, D = Z.shape[0], self.residual_dim
         if jacobians:
             mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)

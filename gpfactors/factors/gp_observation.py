@@ -61,8 +61,18 @@ class GPObservationFactor(BatchedFactor):
         self.observed = index
         self._y_obs = y[index]
         self._all = index.size == D
+        self._rows = {"y": self._y_obs[None]}
+
+    def _stack_signature(self):
+        return (id(self.predictor), self.observed.tobytes())
+
+    def _stack_rows(self):
+        return {"y": self._y_obs}
 
     def residual(self, batch, jacobians=False):
+        return self._residual_rows(batch, self._rows, jacobians)
+
+    def _residual_rows(self, batch, rows, jacobians):
         X = batch[self.key]
         S, D = X.shape[0], self.predictor.output_dim
         if jacobians:
@@ -73,7 +83,7 @@ class GPObservationFactor(BatchedFactor):
         if not self._all:
             mean, var = mean[:, self.observed], var[:, self.observed]
         inv_sd = 1.0 / np.sqrt(var)
-        r = (self._y_obs - mean) * inv_sd
+        r = (rows["y"] - mean) * inv_sd
         if not jacobians:
             return r, None
         if not self._all:

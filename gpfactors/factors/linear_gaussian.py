@@ -59,11 +59,21 @@ class LinearGaussianFactor(BatchedFactor):
         self._W_T = np.ascontiguousarray(self.W.T)
         # the fixed part of W (z - C a - mu) is folded into one offset
         self._offset = self.W @ ((self.measured if z_key is None else 0.0) - self.mean)
+        self._rows = {"offset": self._offset[None]}
+
+    def _stack_signature(self):
+        return (self.C.tobytes(), self.W.tobytes(), self.z_key is None)
+
+    def _stack_rows(self):
+        return {"offset": self._offset}
 
     def residual(self, batch, jacobians=False):
+        return self._residual_rows(batch, self._rows, jacobians)
+
+    def _residual_rows(self, batch, rows, jacobians):
         A = batch[self.a_key]
         S = A.shape[0]
-        r = self._offset - A @ self._WC_T
+        r = rows["offset"] - A @ self._WC_T
         if self.z_key is not None:
             r += batch[self.z_key] @ self._W_T
         if not jacobians:

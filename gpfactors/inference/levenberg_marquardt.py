@@ -6,6 +6,11 @@ costs O(N^2) for a graph of N Python factors. Driving the same steps from Python
 Python-owned ``Values`` to ``graph.linearize`` / ``graph.error``, which reach the
 callbacks without a copy: the cost per iteration stays linear in the graph size.
 
+gpfactors factors that share one residual function (equal stacking signature, see
+``gpfactors.factors.base``) are further evaluated *together*, one vectorised call per
+stack instead of one Python callback per factor; every other factor goes through
+``graph.linearize`` / ``graph.error`` as usual.
+
 The algorithm follows ``gtsam.LevenbergMarquardtOptimizer`` with its default
 parameters: damping ``lambda * I`` added as one prior ``JacobianFactor`` per variable,
 a fixed ``lambda_factor``, the model-fidelity test, and GTSAM's stopping rules.
@@ -19,7 +24,10 @@ from typing import NamedTuple
 import gtsam
 import numpy as np
 
-from gpfactors.factors.base import key_name
+from gpfactors.factors.base import StackedFactors, key_name, stack_factors
+
+#: gtsam.JacobianFactor's Python constructors take at most this many keys
+_MAX_STACKED_KEYS = 3
 
 
 class OptimizeInfo(NamedTuple):
@@ -51,6 +59,108 @@ def _check_inputs(graph, initial) -> dict[int, int]:
         more = f" (and {len(missing) - 10} more)" if len(missing) > 10 else ""
         raise ValueError(f"initial has no value for key(s) {names}{more} used by graph")
     return dict(initial.dims())
+
+
+class GraphEvaluator:
+    """``error`` and ``linearize`` of a graph, with stackable gpfactors factors evaluated in stacks.
+
+    Equal to ``graph.error(values)`` and ``graph.linearize(values)`` (up to round-off and
+    the order of the linear factors). Stacks need vector-valued keys; factors with more
+    than three keys or stacks of a single factor go through gtsam unchanged.
+    """
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, stack: bool = True):
+        factors = [graph.at(i) for i in range(graph.size())]
+        factors = [f for f in factors if f is not None]
+        if stack:
+            stacks, rest = stack_factors(f for f in factors if len(f.keys()) <= _MAX_STACKED_KEYS)
+            rest += [f for f in factors if len(f.keys()) > _MAX_STACKED_KEYS]
+            singles = [s for s in stacks if len(s.factors) < 2]
+            self.stacks: list[StackedFactors] = [s for s in stacks if len(s.factors) >= 2]
+            rest += [f for s in singles for f in s.factors]
+        else:
+            self.stacks, rest = [], factors
+        if self.stacks:
+            self.rest = gtsam.NonlinearFactorGraph()
+            for f in rest:
+                self.rest.add(f)
+        else:
+            self.rest = graph
+        # the stacked factors' keys, grouped by dimension: key -> row of a (n_d, d) array
+        by_dim: dict[int, list[int]] = {}
+        for st in self.stacks:
+            for slot, d in enumerate(st.dims):
+                by_dim.setdefault(d, []).extend(st.keys[:, slot].tolist())
+        self._keys_by_dim = {d: list(dict.fromkeys(keys)) for d, keys in by_dim.items()}
+        row = {d: {k: i for i, k in enumerate(keys)} for d, keys in self._keys_by_dim.items()}
+        self._slot_rows = [
+            [np.array([row[d][k] for k in st.keys[:, slot]], dtype=np.intp) for slot, d in enumerate(st.dims)]
+            for st in self.stacks
+        ]
+        self._unit = {}
+        for st in self.stacks:
+            m = st.representative.residual_dim
+            self._unit.setdefault(m, gtsam.noiseModel.Unit.Create(m))
+
+    @property
+    def stacked_factor_count(self) -> int:
+        """How many factors are evaluated in stacks."""
+        return sum(len(st.factors) for st in self.stacks)
+
+    def _slots(self, values: gtsam.Values):
+        arrays = {}
+        for d, keys in self._keys_by_dim.items():
+            out = np.empty((len(keys), d))
+            for i, k in enumerate(keys):
+                try:
+                    out[i] = values.atVector(k)
+                except RuntimeError as err:
+                    raise ValueError(f"values has no vector entry for key {key_name(k)}: {err}") from None
+            arrays[d] = out
+        for st, rows in zip(self.stacks, self._slot_rows):
+            yield st, [arrays[d][r] for d, r in zip(st.dims, rows)]
+
+    @staticmethod
+    def _check(st: StackedFactors, r: np.ndarray) -> None:
+        if not np.isfinite(r).all():
+            bad = int(np.flatnonzero(~np.isfinite(r).all(axis=1))[0])
+            f = st.factors[bad]
+            names = [key_name(k) for k in f.key_list]
+            raise ValueError(f"{type(f).__name__} on keys {names} has a non-finite residual")
+
+    def error(self, values: gtsam.Values) -> float:
+        """``graph.error(values)``."""
+        total = float(self.rest.error(values))
+        for st, slots in self._slots(values):
+            r, _ = st.residual(slots)
+            self._check(st, r)
+            total += 0.5 * float(np.einsum("fm,fm->", r, r))
+        return total
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        """``graph.linearize(values)``: whitened JacobianFactors, stacked ones built from Python."""
+        linear = self.rest.linearize(values)
+        if not self.stacks:
+            return linear
+        for st, slots in self._slots(values):
+            r, jac = st.residual(slots, jacobians=True)
+            self._check(st, r)
+            b = -r
+            model = self._unit[r.shape[1]]
+            keys = st.keys.tolist()
+            if len(jac) == 1:
+                (J0,) = jac
+                for i, k in enumerate(keys):
+                    linear.push_back(gtsam.JacobianFactor(k[0], J0[i], b[i], model))
+            elif len(jac) == 2:
+                J0, J1 = jac
+                for i, k in enumerate(keys):
+                    linear.push_back(gtsam.JacobianFactor(k[0], J0[i], k[1], J1[i], b[i], model))
+            else:
+                J0, J1, J2 = jac
+                for i, k in enumerate(keys):
+                    linear.push_back(gtsam.JacobianFactor(k[0], J0[i], k[1], J1[i], k[2], J2[i], b[i], model))
+        return linear
 
 
 class _Damping:
@@ -89,6 +199,7 @@ def optimize(
     lambda_lower_bound: float = 0.0,
     min_model_fidelity: float = 1e-3,
     ordering: gtsam.Ordering | None = None,
+    stack_factors: bool = True,
     return_info: bool = False,
 ):
     """MAP estimate of ``graph`` by Levenberg-Marquardt, starting from ``initial``.
@@ -117,6 +228,9 @@ def optimize(
         gives up at ``lambda_upper_bound``.
     ordering : gtsam.Ordering, optional
         Elimination ordering (default COLAMD of ``graph``).
+    stack_factors : bool
+        Evaluate gpfactors factors of equal signature together (one vectorised call per
+        stack, see :class:`GraphEvaluator`); False: one gtsam callback per factor.
     return_info : bool
         Also return an :class:`OptimizeInfo` with the diagnostics.
 
@@ -133,7 +247,8 @@ def optimize(
             f"{lambda_initial}, {lambda_factor}, {lambda_upper_bound}"
         )
     values = gtsam.Values(initial)
-    error = float(graph.error(values))
+    evaluator = GraphEvaluator(graph, stack=stack_factors)
+    error = evaluator.error(values)
     errors, lambdas, seconds = [error], [float(lambda_initial)], []
     solves, iterations, converged, reason = 0, 0, False, "max_iterations"
 
@@ -162,7 +277,7 @@ def optimize(
 
     while iterations < max_iterations:
         start = time.perf_counter()
-        linear = graph.linearize(values)
+        linear = evaluator.linearize(values)
         iterations += 1
         new_values, new_error, accepted, stop = None, error, False, False
         while True:
@@ -181,7 +296,7 @@ def optimize(
                 linear_change = old_linear - linear.error(delta)
                 if linear_change >= 0:
                     trial = values.retract(delta)
-                    trial_error = float(graph.error(trial))
+                    trial_error = evaluator.error(trial)
                     change = error - trial_error
                     if linear_change > np.finfo(float).eps * old_linear:
                         fidelity = change / linear_change

@@ -14,6 +14,8 @@ import gtsam
 import numpy as np
 import pytest
 
+from gpfactors.factors.base import StackedFactors, stack_signature
+
 JACOBIAN_RTOL = 1e-6
 STEP = 1e-5
 
@@ -166,3 +168,16 @@ class FactorContract:
             np.testing.assert_allclose(np.cov(r.T).reshape(r.shape[1], r.shape[1]), np.eye(r.shape[1]), atol=0.05)
             again = factor.sample(target, given, np.random.default_rng(3))
             np.testing.assert_array_equal(draws, again)
+
+
+    def test_stacked_residuals_equal_each_factors_own(self):
+        """Factors stacked as the particle axis (optimize's fast path) give their own residuals."""
+        factor = self.make_factor()
+        assert stack_signature(factor) is not None
+        F = 6
+        batch = self.make_batch(factor, F, seed=13)
+        r, jac = StackedFactors([factor] * F).residual([batch[k] for k in factor.key_list], jacobians=True)
+        r_own, jac_own = factor.residual(batch, jacobians=True)
+        np.testing.assert_allclose(r, r_own, rtol=1e-12, atol=1e-12)
+        for J, J_own in zip(jac, jac_own):
+            np.testing.assert_allclose(J, J_own, rtol=1e-12, atol=1e-12)

@@ -130,3 +130,45 @@ def test_bad_arguments():
         optimize(graph, {X(0): np.zeros(2)})
     with pytest.raises(ValueError, match="lambda_factor > 1"):
         optimize(graph, initial, lambda_factor=1.0)
+
+
+def test_stacked_evaluation_equals_gtsam_graph_evaluation():
+    from gpfactors.inference.levenberg_marquardt import GraphEvaluator
+
+    graph, initial = mixed_graph()
+    evaluator = GraphEvaluator(graph)
+    # GP dynamics (distinct controls), measurements (distinct values), smoothness, a_t maps
+    assert evaluator.stacked_factor_count == (T - 2) + T + (T - 1) + T
+    assert evaluator.error(initial) == pytest.approx(graph.error(initial), rel=1e-12)
+    ours, theirs = evaluator.linearize(initial), graph.linearize(initial)
+    assert ours.size() == theirs.size()
+    H_ours, H_theirs = ours.augmentedHessian(), theirs.augmentedHessian()
+    np.testing.assert_allclose(H_ours, H_theirs, rtol=1e-10, atol=1e-10 * np.abs(H_theirs).max())
+
+
+def test_stacked_and_per_factor_optimize_agree():
+    graph, initial = mixed_graph()
+    stacked, info_s = optimize(graph, initial, return_info=True)
+    single, info_1 = optimize(graph, initial, stack_factors=False, return_info=True)
+    assert info_s.iterations == info_1.iterations
+    assert max_difference(graph, stacked, single) < 1e-9
+
+
+def test_subclass_overriding_residual_is_not_stacked():
+    from gpfactors.factors.base import stack_signature
+
+    class Shifted(SmoothnessFactor):
+        def residual(self, batch, jacobians=False):
+            r, jac = super().residual(batch, jacobians)
+            return r - 1.0, jac
+
+    plain, shifted = SmoothnessFactor(A(0), A(1), 0.5, dim=1), Shifted(A(0), A(1), 0.5, dim=1)
+    assert stack_signature(plain) is not None and stack_signature(shifted) is None
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for t in range(4):
+        graph.add(Shifted(A(t), A(t + 1), 0.5, dim=1))
+        initial.insert(A(t), np.zeros(1))
+    initial.insert(A(4), np.zeros(1))
+    graph.add(BalancePrior(A(0), 1, [0], 0.1))
+    result = optimize(graph, initial)
+    np.testing.assert_allclose(result.atVector(A(4)) - result.atVector(A(0)), [4 * 0.5], atol=1e-6)
