@@ -116,7 +116,7 @@ def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: i
 def _progress(total: int, desc: str, enabled: bool):
     if enabled:
         try:
-            from tqdm.auto import tqdm
+            from tqdm import tqdm
 
             return tqdm(total=total, desc=desc, unit="traj")
         except ImportError:  # pragma: no cover - tqdm is a dependency
