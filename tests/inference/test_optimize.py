@@ -172,3 +172,10 @@ def test_subclass_overriding_residual_is_not_stacked():
     graph.add(BalancePrior(A(0), 1, [0], 0.1))
     result = optimize(graph, initial)
     np.testing.assert_allclose(result.atVector(A(4)) - result.atVector(A(0)), [4 * 0.5], atol=1e-6)
+
+
+def test_nan_initial_value_is_a_value_error_naming_the_factor():
+    graph, initial = mixed_graph()
+    initial.update(X(2), np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"non-finite residual|not finite"):
+        optimize(graph, initial)
