@@ -114,7 +114,7 @@ class CGPDMObjective(nn.Module):
     """
 
     def __init__(self, Y: np.ndarray, V: np.ndarray, X0: np.ndarray, prev, curr, nxt,
-                 linear_term: bool = True, noise_floor: float = 1e-6):
+                 linear_term: bool = True, noise_floor: float = 1e-6, lengthscale_init: str = "isotropic"):
         super().__init__()
         N, d = X0.shape
         self.noise_floor = float(noise_floor)
@@ -126,8 +126,11 @@ class CGPDMObjective(nn.Module):
         q = 2 * d + V.shape[1]
         # initial hyperparameters from the data's spread (the optimiser refines them)
         x_std = np.maximum(X0.std(0), 1e-3)
+        if lengthscale_init == "isotropic":  # one lengthscale: the spread of the leading latent coordinate
+            x_std = np.full(d, float(X0.std(0).max()))
         self.map_kernel = RBFKernel(d, lengthscale=x_std)
-        z_std = np.concatenate([x_std, x_std, np.maximum(V.std(0), 1e-3) if V.shape[1] else np.zeros(0)])
+        v_std = np.maximum(V.std(0), 1e-3) if V.shape[1] else np.zeros(0)
+        z_std = np.concatenate([x_std, x_std, v_std])
         rbf = RBFKernel(q, lengthscale=z_std)
         self.linear_term = bool(linear_term)
         self.dyn_kernel = rbf + LinearKernel(q, variances=0.1 / z_std ** 2, bias_variance=0.1) if linear_term else rbf

@@ -1,0 +1,99 @@
+"""``gpfactors train``: train a cloth dynamics model on trajectories in the real data's layout.
+
+    gpfactors train --model cgpdm --data DIR [--trajectories SPEC] [--latent-dim 5] [--seed 0] --out MODEL
+
+``MODELS`` maps each ``--model`` name to a trainer ``(args, trajectories) -> model``
+(the model must have ``save(path)``; :func:`gpfactors.models.model_io.load_model` reads
+it back). Other models add their entry (and, if needed, options in
+``add_model_arguments``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = "train a cloth dynamics model (CGPDM) on trajectories in the real data layout"
+
+
+def train_cgpdm(args: argparse.Namespace, trajectories):
+    """Fit a :class:`gpfactors.models.cgpdm.CGPDM` with the command's options."""
+    import torch
+
+    from gpfactors.models.cgpdm import CGPDM
+
+    torch.manual_seed(args.seed)  # CGPDM training is deterministic; the seed is recorded for models that sample
+    model = CGPDM(latent_dim=args.latent_dim, frame=args.frame, neighbours=args.neighbours)
+    report = model.fit(trajectories, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps, lr=args.lr,
+                       progress=not args.no_progress)
+    summary = {
+        "model_type": model.model_type,
+        "trajectories": [int(k) for k in model.trajectory_indices],
+        "n_points": int(sum(model.lengths)),
+        "latent_dim": model.latent_dim,
+        "pca_variance_ratio": [float(v) for v in report.pca_variance_ratio],
+        "frame": report.frame,
+        "controls": report.controls,
+        "initial_loss": float(report.losses[0]),
+        "final_loss": report.final_loss,
+        "stop_reason": report.stop_reason,
+        "train_seconds": report.seconds,
+    }
+    return model, summary
+
+
+#: --model name -> trainer(args, trajectories) -> (model, summary dict)
+MODELS = {"cgpdm": train_cgpdm}
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the models in ``MODELS`` (shared where they make sense)."""
+    parser.add_argument("--frame", choices=["auto", "grasp", "world"], default="auto",
+                        help="frame observations are modelled in (default: grasp where a grasped node is detected)")
+    parser.add_argument("--neighbours", type=int, default=3,
+                        help="k of the latent mapping rule for new observations (default: %(default)s)")
+    parser.add_argument("--adam-steps", type=int, default=300, help="Adam steps (default: %(default)s)")
+    parser.add_argument("--lbfgs-steps", type=int, default=100, help="L-BFGS iterations after Adam (default: %(default)s)")
+    parser.add_argument("--lr", type=float, default=0.01, help="Adam learning rate (default: %(default)s)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", choices=sorted(MODELS), default="cgpdm", help="model to train (default: %(default)s)")
+    parser.add_argument("--data", type=Path, required=True, help="folder of state_samples_*/input_samples_* CSV files")
+    parser.add_argument("--trajectories", default=None, metavar="SPEC",
+                        help="training trajectories by file index, e.g. '0-9,12' (default: all)")
+    parser.add_argument("--latent-dim", type=int, default=5, help="latent dimension d (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    parser.add_argument("--out", type=Path, required=True, metavar="MODEL", help="where to save the trained model (.npz)")
+    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the training summary as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_model_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gpfactors.sim.dataset import load_cloth_dataset
+
+    try:
+        trajectories = load_cloth_dataset(args.data, args.trajectories)
+        model, summary = MODELS[args.model](args, trajectories)
+    except ValueError as exc:
+        print(f"gpfactors train: error: {exc}", file=sys.stderr)
+        return 2
+    path = model.save(args.out)
+    summary["out"] = str(path)
+    ratio = summary.get("pca_variance_ratio")
+    print(f"trained {summary['model_type']} on {len(summary['trajectories'])} trajectories "
+          f"({summary['n_points']} points) in {summary['train_seconds']:.1f} s: loss {summary['initial_loss']:.6g} -> "
+          f"{summary['final_loss']:.6g} ({summary['stop_reason']})")
+    if ratio:
+        d = summary["latent_dim"]
+        print(f"PCA variance ratio of {d} components: {ratio[min(d, len(ratio)) - 1]:.5f}; frame: {summary['frame']}")
+    if summary.get("controls"):
+        print(summary["controls"])
+    print(f"saved {path}")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    return 0 if not str(summary["stop_reason"]).startswith("numerical") else 1
