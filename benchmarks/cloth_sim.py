@@ -9,8 +9,9 @@ Figures:
   on the machine.
 - ``trajectories_per_minute`` for 1 worker and for each ``--workers`` count, through
   ``make_swing_dataset`` (process start-up and each worker's settling included), and the
-  speed-up over 1 worker measured in the same run; ``cpu_s`` (this process and its
-  workers) and ``cores_used = cpu_s / wall_s`` show how much of the machine the run got:
+  speed-up over 1 worker measured in the same run; ``sim_cpu_s`` (CPU seconds spent in
+  the simulations, summed over workers) and ``cores_used = sim_cpu_s / wall_s`` show how
+  much of the machine the run got:
   on a machine that other jobs keep busy the speed-up is capped by the share of cores
   left, not by the code.
 - ``loadavg``: the machine's 1-minute load average before and after, since other jobs
@@ -20,7 +21,6 @@ Figures:
 from __future__ import annotations
 
 import os
-import resource
 import statistics
 import sys
 import time
@@ -70,16 +70,12 @@ def settle_cost() -> float:
 
 
 def throughput(workers: int, n: int) -> dict:
-    before_self, before_children = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    make_swing_dataset(60, "small", n, seed=0, workers=workers, progress=False)
+    trajs = make_swing_dataset(60, "small", n, seed=0, workers=workers, progress=False)
     wall = time.perf_counter() - t0
-    after_children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (time.process_time() - before_self
-           + (after_children.ru_utime + after_children.ru_stime)
-           - (before_children.ru_utime + before_children.ru_stime))
+    cpu = sum(t.meta["cpu_s"] for t in trajs)  # CPU seconds spent simulating, in whichever process
     return {"workers": workers, "trajectories": n, "wall_s": wall, "trajectories_per_minute": 60.0 * n / wall,
-            "cpu_s": cpu, "cores_used": cpu / wall}
+            "sim_cpu_s": cpu, "cores_used": cpu / wall}
 
 
 def main() -> int:
@@ -101,7 +97,7 @@ def main() -> int:
     base = rows[0]["trajectories_per_minute"]
     for r in rows:
         r["speedup_vs_1"] = r["trajectories_per_minute"] / base
-    print_table(rows, ["workers", "trajectories", "wall_s", "cpu_s", "cores_used", "trajectories_per_minute",
+    print_table(rows, ["workers", "trajectories", "wall_s", "sim_cpu_s", "cores_used", "trajectories_per_minute",
                        "speedup_vs_1"])
     load_after = os.getloadavg()[0]
     print(f"1-minute load average: {load_before:.2f} before, {load_after:.2f} after ({os.cpu_count()} cores)")

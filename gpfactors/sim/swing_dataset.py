@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import time
 import numpy as np
 
 from .cloth import ClothParams, simulate_corner_path
@@ -40,7 +41,8 @@ def simulate_swing(angle: float, amplitude: str = "small", seed: int = 0, index:
 
     Returns:
         ``ClothTrajectory`` with ``states: (T, 3 * n_nodes)``, ``controls: (T, 6)``;
-        ``meta`` holds the settings and the largest edge stretch seen.
+        ``meta`` holds the settings, the largest edge stretch seen (``max_stretch``) and
+        the CPU seconds the simulation took (``cpu_s``, including a first settling).
 
     Raises:
         ClothBlowUpError: the simulation went unstable (the message names every parameter).
@@ -53,9 +55,10 @@ def simulate_swing(angle: float, amplitude: str = "small", seed: int = 0, index:
         raise ValueError(f"n_steps: expected >= 1, got {n_steps}")
     path = swing_path(angle, amplitude, seed, index, params, n_steps)
     context = f"swing angle={angle!r}, amplitude={amplitude!r}, seed={seed!r}, index={index!r}, n_steps={n_steps}"
+    cpu0 = time.process_time()
     out = simulate_corner_path(params, path.offset, n_steps, context=context)
     meta = {"angle": float(angle), "amplitude": amplitude, "seed": int(seed), "n_steps": n_steps,
-            "max_stretch": out["max_stretch"], "params": params}
+            "max_stretch": out["max_stretch"], "params": params, "cpu_s": time.process_time() - cpu0}
     return ClothTrajectory(index=int(index), states=out["states"], controls=out["controls"],
                            source=f"gpfactors.sim {context}", meta=meta)
 
@@ -102,15 +105,27 @@ def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: i
                 results.append(_run_one(job))
                 bar.update(1)
         else:
-            # spawn: fresh interpreters, no pybullet state inherited from this process
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(workers) as pool:
+            with _pool_context().Pool(workers) as pool:
                 for traj in pool.imap_unordered(_run_one, jobs):
                     results.append(traj)
                     bar.update(1)
     finally:
         bar.close()
     return sorted(results, key=lambda t: t.index)
+
+
+def _pool_context():
+    """Worker processes that inherit no pybullet (or other) state from this process.
+
+    ``forkserver`` where the platform has it: one server imports numpy, pybullet and this
+    module once and forks each worker from itself, which saves every worker the imports
+    that ``spawn`` repeats; elsewhere ``spawn``.
+    """
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__, "pybullet"])
+        return ctx
+    return multiprocessing.get_context("spawn")
 
 
 def _progress(total: int, desc: str, enabled: bool):
