@@ -6,6 +6,8 @@ Chains of N of our factors over states x_0..x_N (2-D):
   pendulum) plus N + 1 LinearGaussianFactor position measurements (nonlinear MAP);
 - ``linear``: N SmoothnessFactors plus N + 1 LinearGaussianFactor measurements.
 Both optimizers start from the same initial values and must reach the same error.
+``ours_callbacks`` is optimize with ``stack_factors=False`` (one gtsam callback per
+factor, driven from Python): it isolates the Values-copy effect from the stacking.
 """
 
 from __future__ import annotations
@@ -93,6 +95,9 @@ def measure(kind, n, predictor, repeats, gtsam_whole_max):
         "kind": kind, "n": n, "ours_s_per_iter": statistics.median(per_iter),
         "ours_whole_s": statistics.median(wholes), "ours_iters": info.iterations,
     }
+    # ours without stacking (one gtsam callback per factor, still Python-driven): 2 iterations
+    _, info_cb = optimize(graph, initial, max_iterations=2, stack_factors=False, return_info=True)
+    row["ours_callbacks_s_per_iter"] = statistics.median(info_cb.iteration_seconds)
     # gtsam: one iteration (maxIterations = 1; the constructor's initial error excluded)
     _, opt1, _, t_iter = gtsam_lm(graph, initial, max_iterations=1)
     row["gtsam_s_per_iter"] = t_iter
@@ -124,20 +129,23 @@ def main() -> int:
             print_table(rows[-1:]) if len(rows) == 1 else print(
                 "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rows[-1].items()))
     print()
-    print_table(rows, ["kind", "n", "ours_s_per_iter", "gtsam_s_per_iter", "iter_speedup", "ours_whole_s",
+    print_table(rows, ["kind", "n", "ours_s_per_iter", "ours_callbacks_s_per_iter", "gtsam_s_per_iter", "iter_speedup", "ours_whole_s",
                        "gtsam_whole_s", "whole_speedup", "ours_iters", "gtsam_iters", "error_rel_diff"])
     summary = {}
     for kind in args.kinds.split(","):
         by_n = {r["n"]: r for r in rows if r["kind"] == kind}
         lo, hi = sizes[-3], sizes[-1]
         ratio = by_n[hi]["ours_s_per_iter"] / by_n[lo]["ours_s_per_iter"]
+        cb_ratio = by_n[hi]["ours_callbacks_s_per_iter"] / by_n[lo]["ours_callbacks_s_per_iter"]
         gt_ratio = by_n[hi]["gtsam_s_per_iter"] / by_n[lo]["gtsam_s_per_iter"]
         mid = sizes[-2]
         summary[kind] = {
-            f"ours_ratio_{hi}_over_{lo}": ratio, f"gtsam_ratio_{hi}_over_{lo}": gt_ratio,
+            f"ours_ratio_{hi}_over_{lo}": ratio, f"ours_callbacks_ratio_{hi}_over_{lo}": cb_ratio,
+            f"gtsam_ratio_{hi}_over_{lo}": gt_ratio,
             f"whole_speedup_at_{mid}": by_n[mid].get("whole_speedup"),
         }
-        print(f"{kind}: ours s/iter ratio {hi}/{lo} = {ratio:.2f} (target < 6; gtsam {gt_ratio:.2f}); "
+        print(f"{kind}: ours s/iter ratio {hi}/{lo} = {ratio:.2f} (target < 6; unstacked {cb_ratio:.2f}; "
+              f"gtsam {gt_ratio:.2f}); "
               f"whole-optimisation speed-up at {mid}: {by_n[mid].get('whole_speedup', float('nan')):.1f}x "
               f"(target >= 20x)")
     write_json(args.json, {"sizes": sizes, "rows": rows, "summary": summary, "quick": args.quick})
