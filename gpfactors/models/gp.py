@@ -417,32 +417,41 @@ class GPRegression(nn.Module):
         return gp
 
 
+def _trmm_lower(L_f: np.ndarray, BT: np.ndarray, trans: bool) -> np.ndarray:
+    """In place ``BT <- op(L) @ BT`` for lower-triangular Fortran-ordered ``L_f (N,N)`` and a
+    Fortran-ordered ``BT (N,S)`` (the transpose view of a C-ordered (S,N) array)."""
+    return sla.blas.dtrmm(1.0, L_f, BT, side=0, lower=1, trans_a=int(trans), overwrite_b=1)
+
+
 class ExactGPPredictor:
     """Fast numpy predictor of a trained multi-output GP; implements
     :class:`gpfactors.factors.protocols.GPPredictor`.
 
     Build with :meth:`GPRegression.predictor` or :meth:`from_data`. Precomputes
-    ``alpha = K^{-1} (Y - m)`` and ``K^{-1}`` once.
+    ``alpha = K^{-1} (Y - m)`` and ``L^{-1}`` (``K = L L^T``) once; the variance's quadratic
+    form is ``||L^{-1} k_*||^2``, one triangular matrix product (BLAS ``trmm``) for all
+    particles.
 
     Attributes
     ----------
     input_dim, output_dim : int
         q and D.
-    X : (N, q), alpha : (N, D), K_inv : (N, N)
+    X : (N, q), alpha : (N, D), L_inv : (N, N) lower triangular; ``K_inv`` (N, N) on demand.
     noise_var : float, output_scales : (D,), mean_offset : (D,)
     jitter : float
         Absolute jitter the Cholesky of ``K`` needed (0.0 normally).
 
     Methods (``Z: (S, q)``): :meth:`mean`, :meth:`mean_var`, :meth:`mean_jacobian`,
     :meth:`mean_var_jacobian`, and :meth:`mean_one` for one point ``z: (q,)``.
+    Inputs are checked (shape, finiteness) except in :meth:`mean_one`.
     """
 
-    def __init__(self, kernel: NumpyKernel, X: np.ndarray, alpha: np.ndarray, K_inv: np.ndarray,
+    def __init__(self, kernel: NumpyKernel, X: np.ndarray, alpha: np.ndarray, L_inv: np.ndarray,
                  noise_var: float, output_scales: np.ndarray, mean: np.ndarray, jitter: float = 0.0):
         self.kernel = kernel
         self.X = np.ascontiguousarray(X, dtype=np.float64)
         self.alpha = np.ascontiguousarray(alpha, dtype=np.float64)
-        self.K_inv = np.ascontiguousarray(K_inv, dtype=np.float64)
+        self.L_inv = np.asfortranarray(L_inv, dtype=np.float64)
         self.noise_var = float(noise_var)
         self.output_scales = np.asarray(output_scales, dtype=np.float64).copy()
         self.inv_w2 = 1.0 / self.output_scales ** 2
@@ -450,8 +459,28 @@ class ExactGPPredictor:
         self.jitter = float(jitter)
         self.input_dim = int(self.X.shape[1])
         self.output_dim = int(self.alpha.shape[1])
+        N = self.X.shape[0]
+        if self.alpha.shape[0] != N or self.L_inv.shape != (N, N):
+            raise ValueError(f"alpha, L_inv: expected ({N}, D) and ({N}, {N}), "
+                             f"got {self.alpha.shape} and {self.L_inv.shape}")
         self._prepared = kernel.prepare(self.X, self.alpha)
-        self._mean_one = self._prepared.mean_one
+        self.mean_one = self._build_mean_one()
+
+    def __getstate__(self) -> dict:  # picklable: drop the derived closures, rebuild on load
+        state = self.__dict__.copy()
+        state.pop("_prepared", None)
+        state.pop("mean_one", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._prepared = self.kernel.prepare(self.X, self.alpha)
+        self.mean_one = self._build_mean_one()
+
+    @property
+    def K_inv(self) -> np.ndarray:
+        """``K^{-1} = L^{-T} L^{-1}``, (N, N) (computed on each access)."""
+        return self.L_inv.T @ self.L_inv
 
     @classmethod
     def from_data(cls, kernel: NumpyKernel, X: np.ndarray, Y: np.ndarray, noise_var: float,
@@ -459,7 +488,7 @@ class ExactGPPredictor:
         """Predictor from a numpy kernel and training data.
 
         ``X: (N, q)``, ``Y: (N, D)`` (raw; ``mean: (D,)`` is subtracted, default 0),
-        ``noise_var > 0``, ``output_scales: (D,)`` positive.
+        ``noise_var > 0``, ``output_scales: (D,)`` positive; ``name`` appears in errors.
         """
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
@@ -478,9 +507,64 @@ class ExactGPPredictor:
         L, jitter = safe_cholesky(K, name=name)
         alpha = sla.cho_solve((L, True), Y - m, check_finite=False)
         L_inv = sla.solve_triangular(L, np.eye(N), lower=True, check_finite=False)
-        K_inv = L_inv.T @ L_inv
-        K_inv = 0.5 * (K_inv + K_inv.T)
-        return cls(kernel, X, alpha, K_inv, noise_var, w, m, jitter=jitter)
+        return cls(kernel, X, alpha, L_inv, noise_var, w, m, jitter=jitter)
+
+    # -- the lean single-point path ------------------------------------------------------
+    def _build_mean_one(self):
+        """A closure ``z (q,) -> mean (D,)`` with every constant folded in.
+
+        Fast path for one RBF part plus any linear parts: one GEMV ``zs @ [Xs^T | A']`` gives
+        the RBF exponents and the linear mean at once, then one ``exp`` and one GEMV with
+        ``alpha^T``. Other kernels: the prepared kernel's own ``mean_one``.
+        """
+        from gpfactors.models.kernels import _PreparedLinear, _PreparedRBF, _PreparedSum
+
+        prep = self._prepared
+        offset = self.mean_offset
+        parts = prep.parts if isinstance(prep, _PreparedSum) else [prep]
+        rbfs = [p for p in parts if isinstance(p, _PreparedRBF)]
+        lins = [p for p in parts if isinstance(p, _PreparedLinear)]
+        if len(rbfs) + len(lins) != len(parts) or len(rbfs) > 1:
+            def mean_one(z):
+                return prep.mean_one(z) + offset
+            return mean_one
+        A = sum((p.A for p in lins), np.zeros((self.input_dim, self.output_dim)))
+        a0 = sum((p.a0 for p in lins), np.zeros(self.output_dim)) + offset
+        if not rbfs:
+            def mean_one(z):
+                out = z @ A
+                out += a0
+                return out
+            return mean_one
+        r = rbfs[0]
+        N = self.X.shape[0]
+        shift, inv_ell, alphaT = r.shift, r.inv_ell, r.alphaT
+        # z @ A = zs @ (ell * A) + shift @ A  with  zs = (z - shift) / ell
+        G = np.ascontiguousarray(np.hstack([r.XsT, A / inv_ell[:, None]]))  # (q, N + D)
+        c = np.concatenate([r.c, a0 + shift @ A])  # (N + D,)
+        exp = np.exp
+
+        def mean_one(z):
+            zs = z - shift
+            zs *= inv_ell
+            u = zs @ G
+            u += c
+            e = u[:N]
+            e -= 0.5 * (zs @ zs)
+            exp(e, out=e)
+            out = alphaT @ e
+            out += u[N:]
+            return out
+
+        mean_one.__doc__ = ExactGPPredictor.mean_one.__doc__
+        return mean_one
+
+    def mean_one(self, z: np.ndarray) -> np.ndarray:  # replaced per instance in __init__
+        """Predictive mean at one point, ``z: (q,)`` float64 -> ``(D,)``.
+
+        The lean path for rollouts: NO input checks (pass a finite float64 (q,) array).
+        """
+        raise NotImplementedError  # pragma: no cover
 
     # -- input checks --------------------------------------------------------------------
     def _check_Z(self, Z) -> np.ndarray:
@@ -499,20 +583,11 @@ class ExactGPPredictor:
         out += self.mean_offset
         return out
 
-    def mean_one(self, z: np.ndarray) -> np.ndarray:
-        """Predictive mean at one point, ``z: (q,)`` float64 -> ``(D,)``.
-
-        The lean path for rollouts: NO input checks (pass a finite float64 (q,) array).
-        """
-        return self._mean_one(z) + self.mean_offset
-
-    def _latent_var(self, Z: np.ndarray, K: np.ndarray):
-        B = K @ self.K_inv  # (S, N)
-        quad = np.einsum("ij,ij->i", B, K)
-        lat = self._prepared.diag(Z) - quad
+    def _variance(self, lat: np.ndarray) -> np.ndarray:
         clamped = lat < 0.0
         np.maximum(lat, 0.0, out=lat)
-        return lat, B, clamped
+        lat += self.noise_var
+        return lat[:, None] * self.inv_w2, clamped
 
     def mean_var(self, Z) -> tuple[np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean: (S, D)``, ``var: (S, D)``.
@@ -521,12 +596,14 @@ class ExactGPPredictor:
         latent part ``k(z,z) - k_*^T K^{-1} k_*`` is clamped at 0 against round-off).
         """
         Z = self._check_Z(Z)
-        K, _ = self._prepared.cross(Z)
+        K, _ = self._prepared.cross(Z, keep_cache=False)
         mean = K @ self.alpha
         mean += self.mean_offset
-        lat, _, _ = self._latent_var(Z, K)
-        lat += self.noise_var
-        return mean, lat[:, None] * self.inv_w2
+        VT = _trmm_lower(self.L_inv, K.T, trans=False)  # overwrites K: V = K L^-T
+        V = VT.T
+        lat = self._prepared.diag(Z) - np.einsum("ij,ij->i", V, V)
+        var, _ = self._variance(lat)
+        return mean, var
 
     def mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean: (S, D)``, ``dmean: (S, D, q)`` (analytic)."""
@@ -539,17 +616,22 @@ class ExactGPPredictor:
     def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean, var: (S, D)``, ``dmean, dvar: (S, D, q)`` (analytic).
 
-        Where the latent variance was clamped at 0, ``dvar`` is 0.
+        ``dvar = (dk(z,z)/dz - 2 (K^{-1} k_*)^T dk_*/dz) / w_d^2``; 0 where the latent
+        variance was clamped at 0.
         """
         Z = self._check_Z(Z)
-        K, cache = self._prepared.cross(Z)
+        prep = self._prepared
+        K, cache = prep.cross(Z)
         mean = K @ self.alpha
         mean += self.mean_offset
-        dmean = self._prepared.mean_grad(Z, cache)
-        lat, B, clamped = self._latent_var(Z, K)
-        dlat = self._prepared.diag_grad(Z) - 2.0 * self._prepared.rowwise_grad(Z, cache, B)
+        dmean = prep.mean_grad(Z, cache)
+        W = K.copy() if prep.aliases_cache else K
+        VT = _trmm_lower(self.L_inv, W.T, trans=False)  # V = K L^-T (in W's memory)
+        V = VT.T
+        lat = prep.diag(Z) - np.einsum("ij,ij->i", V, V)
+        BT = _trmm_lower(self.L_inv, VT, trans=True)  # B = V L^-1 = K K^-1 (same memory)
+        dlat = prep.diag_grad(Z) - 2.0 * prep.rowwise_grad(Z, cache, BT.T)
+        var, clamped = self._variance(lat)
         dlat[clamped] = 0.0
-        lat += self.noise_var
-        var = lat[:, None] * self.inv_w2
         dvar = dlat[:, None, :] * self.inv_w2[None, :, None]
         return mean, var, dmean, dvar

@@ -345,13 +345,18 @@ class PreparedKernel:
 
     Methods (``Z: (S,q)``; ``z: (q,)``):
 
-    - ``cross(Z) -> (K (S,N), cache)``: ``K[s,n] = k(Z[s], X[n])``;
+    - ``cross(Z, keep_cache=True) -> (K (S,N), cache)``: ``K[s,n] = k(Z[s], X[n])`` and what
+      the gradients need; ``K`` may alias ``cache`` when ``aliases_cache`` is True (copy it
+      before overwriting). With ``keep_cache=False`` the cache is None and ``K`` is free;
     - ``diag(Z) -> (S,)``, ``diag_grad(Z) -> (S,q)``: ``k(z,z)`` and its gradient;
     - ``mean(Z) -> (S,D)``: ``k(Z, X) @ alpha`` (possibly cheaper than via ``cross``);
     - ``mean_one(z) -> (D,)``: the same for one point, minimal overhead;
     - ``mean_grad(Z, cache) -> (S,D,q)``: d/dZ of ``k(Z,X) @ alpha``;
     - ``rowwise_grad(Z, cache, B (S,N)) -> (S,q)``: ``sum_n B[s,n] dk(Z[s],X[n])/dZ[s]``.
     """
+
+    #: whether the ``K`` returned by ``cross(Z)`` is the cache itself
+    aliases_cache: bool = False
 
 
 class NumpyRBF(NumpyKernel):
@@ -386,6 +391,8 @@ class NumpyRBF(NumpyKernel):
 
 
 class _PreparedRBF(PreparedKernel):
+    aliases_cache = True
+
     def __init__(self, k: NumpyRBF, X: np.ndarray, alpha: np.ndarray):
         self.k = k
         self.X = X
@@ -401,6 +408,7 @@ class _PreparedRBF(PreparedKernel):
         self.c = math.log(k.variance) - 0.5 * (Xs * Xs).sum(1)
         # for the mean Jacobian: sum_n k_sn alpha_nd X_nj = K @ AX, AX (N, D*q)
         self.AX = (alpha[:, :, None] * X[:, None, :]).reshape(N, D * q)
+        self.alphaT = np.ascontiguousarray(alpha.T)  # (D, N): row-major GEMV for mean_one
         self.D = D
         self.q = q
 
@@ -411,10 +419,10 @@ class _PreparedRBF(PreparedKernel):
         E -= 0.5 * np.einsum("ij,ij->i", Zs, Zs)[:, None]
         return E
 
-    def cross(self, Z: np.ndarray):
+    def cross(self, Z: np.ndarray, keep_cache: bool = True):
         E = self._exponent(Z)
         np.exp(E, out=E)
-        return E, E
+        return E, (E if keep_cache else None)
 
     def diag(self, Z: np.ndarray) -> np.ndarray:
         return np.full(Z.shape[0], self.k.variance)
@@ -431,7 +439,7 @@ class _PreparedRBF(PreparedKernel):
         e = zs @ self.XsT
         e += self.c - 0.5 * (zs @ zs)
         np.exp(e, out=e)
-        return e @ self.alpha
+        return self.alphaT @ e
 
     def mean_grad(self, Z: np.ndarray, K: np.ndarray) -> np.ndarray:
         # dk(z, x_n)/dz_j = -k (z_j - x_nj) / ell_j^2
@@ -482,7 +490,7 @@ class _PreparedLinear(PreparedKernel):
         self.A = self.XwT @ alpha
         self.a0 = self.b * alpha.sum(0)
 
-    def cross(self, Z: np.ndarray):
+    def cross(self, Z: np.ndarray, keep_cache: bool = True):
         K = Z @ self.XwT
         K += self.b
         return K, None
@@ -535,13 +543,21 @@ class _PreparedSum(PreparedKernel):
     def __init__(self, parts):
         self.parts = parts
 
-    def cross(self, Z: np.ndarray):
+    def cross(self, Z: np.ndarray, keep_cache: bool = True):
+        if not keep_cache:
+            K, _ = self.parts[0].cross(Z, keep_cache=False)
+            for p in self.parts[1:]:
+                K += p.cross(Z, keep_cache=False)[0]
+            return K, None
         caches = []
         K = None
         for p in self.parts:
             Kp, c = p.cross(Z)
             caches.append(c)
-            K = Kp.copy() if K is None else K.__iadd__(Kp)
+            if K is None:
+                K = Kp.copy() if p.aliases_cache else Kp
+            else:
+                K += Kp
         return K, caches
 
     def diag(self, Z):

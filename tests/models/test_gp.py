@@ -44,7 +44,7 @@ def _dense_prediction(gp, Z):
         Yc = gp.Y.numpy() - m
     mean = m + Ks @ np.linalg.solve(K, Yc)
     latent = kzz - np.einsum("ij,ji->i", Ks, np.linalg.solve(K, Ks.T))
-    var = (latent + float(gp.noise_var))[:, None] / w[None, :] ** 2
+    var = (latent + float(gp.noise_var.detach()))[:, None] / w[None, :] ** 2
     return mean, var
 
 

@@ -60,7 +60,7 @@ def test_rbf_is_paper_squared_form_with_lambda():
     x1, x2 = _inputs(1, 1)
     lam2 = 1.0 / (2 * ell**2)
     expected = np.exp(-np.sum(lam2 * (x1[0] - x2[0]) ** 2))
-    assert float(k(torch.as_tensor(x1), torch.as_tensor(x2))) == pytest.approx(expected, rel=1e-13)
+    assert float(k(torch.as_tensor(x1), torch.as_tensor(x2)).detach()) == pytest.approx(expected, rel=1e-13)
     assert not k.raw_variance.requires_grad  # amplitude fixed at 1 by default (paper)
     assert float(k.variance) == pytest.approx(1.0, rel=1e-14)
 
