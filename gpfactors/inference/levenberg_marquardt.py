@@ -208,9 +208,9 @@ def optimize(
     ``gtsam.CustomFactor``) and any value types; the result can be passed to
     ``gtsam.Marginals(graph, result)``. Defaults equal those of
     ``gtsam.LevenbergMarquardtParams()``; the fill-reducing ``ordering`` is computed
-    once by COLAMD unless given. Each iteration costs one ``graph.linearize``, one
-    sparse multifrontal solve (Cholesky) and one ``graph.error`` per damped trial,
-    all linear in the graph size for chain-like graphs.
+    once by COLAMD unless given. Each iteration costs one linearization, one sparse
+    multifrontal solve (Cholesky) and one error evaluation per damped trial, all
+    linear in the graph size for chain-like graphs.
 
     Parameters
     ----------
