@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
 
 from gpfactors.sim.cloth import ClothParams, settled_positions  # noqa: E402
+from gpfactors.sim.dataset import find_cloth_data, load_cloth_dataset, write_cloth_dataset  # noqa: E402
 from gpfactors.sim.swing_dataset import default_workers, make_swing_dataset, simulate_swing  # noqa: E402
 
 
@@ -69,6 +70,23 @@ def settle_cost() -> float:
     return median_time(run, repeats=3, warmup=0)
 
 
+def loading(repeats: int) -> list[dict]:
+    """Reading datasets: a real folder (51 x 102 x 192) where present, and a simulated one written here."""
+    import tempfile
+
+    rows = []
+    real = find_cloth_data("8x8_rng_swing_60_deg")
+    if real is not None:
+        t = median_time(lambda: load_cloth_dataset(real), repeats=repeats)
+        rows.append({"case": "load real 8x8_rng_swing_60_deg (51 x 102 x 192)", "seconds": t})
+    trajs = make_swing_dataset(60, "large", 8, seed=0, workers=1, progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows.append({"case": "write 8 simulated large trajectories (CSV, exact)",
+                     "seconds": median_time(lambda: write_cloth_dataset(tmp, trajs), repeats=repeats)})
+        rows.append({"case": "load them back", "seconds": median_time(lambda: load_cloth_dataset(tmp), repeats=repeats)})
+    return rows
+
+
 def throughput(workers: int, n: int) -> dict:
     t0 = time.perf_counter()
     trajs = make_swing_dataset(60, "small", n, seed=0, workers=workers, progress=False)
@@ -99,9 +117,11 @@ def main() -> int:
         r["speedup_vs_1"] = r["trajectories_per_minute"] / base
     print_table(rows, ["workers", "trajectories", "wall_s", "sim_cpu_s", "cores_used", "trajectories_per_minute",
                        "speedup_vs_1"])
+    io = loading(repeats)
+    print_table(io, ["case", "seconds"])
     load_after = os.getloadavg()[0]
     print(f"1-minute load average: {load_before:.2f} before, {load_after:.2f} after ({os.cpu_count()} cores)")
-    write_json(args.json, {"single": single, "settle_wall_s": settle, "parallel": rows,
+    write_json(args.json, {"single": single, "settle_wall_s": settle, "parallel": rows, "io": io,
                            "loadavg_before": load_before, "loadavg_after": load_after, "quick": args.quick,
                            "targets": {"realtime_factor": 30.0, "speedup_2_workers": 1.7}})
     return 0

@@ -143,3 +143,13 @@ def test_corner_path_is_validated():
         simulate_corner_path(ClothParams(), lambda t: np.zeros((len(t), 3)), 0)
     with pytest.raises(ValueError, match="stiffness"):
         ClothParams(stiffness=-1.0)
+
+
+def test_rest_mesh_matches_the_real_data_node_order(cloth_data_dir):
+    """Frame 0 of the real small swings is a flat 0.3 m cloth: same x, z grid, same node order as ours."""
+    from gpfactors.sim.dataset import load_cloth_dataset
+
+    real = load_cloth_dataset(cloth_data_dir / "8x8_small_swing_30_deg", [0])[0].positions()[0]
+    ours = grid_rest_positions(ClothParams(size=0.3))
+    np.testing.assert_allclose(real[:, [0, 2]], ours[:, [0, 2]], atol=1e-5)  # the files hold 5 digits
+    assert np.abs(real[:, 1] - ours[:, 1]).max() < 0.01  # real frame 0 bulges by < 1 cm in y
