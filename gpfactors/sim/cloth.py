@@ -13,6 +13,9 @@ Frame and node order (they match the real dataset in ``../shared/data/cloth``):
 - The grasped corners are A = node ``n_side * (n_side - 1)`` (x < 0; 56 for 8x8) and
   B = node ``n_side**2 - 1`` (x > 0; 63 for 8x8).
 
+PyBullet clients: each world uses a DIRECT client of its own, taken from a small
+per-process pool of idle clients (connecting is slow) and reset before use.
+
 How the corners are held: each corner node is anchored (``createSoftBodyAnchor``) to a
 massless kinematic body that is placed (``resetBasePositionAndOrientation``) at the
 commanded corner position before every physics substep. PyBullet's deformable solver
@@ -157,6 +160,45 @@ def _grid_faces(n_side: int) -> np.ndarray:
     return np.concatenate([np.stack([a, b, e], 1), np.stack([a, e, d], 1)])
 
 
+_MESH_DIR: tempfile.TemporaryDirectory | None = None
+_IDLE_CLIENTS: list[int] = []
+_MAX_IDLE_CLIENTS = 2
+
+
+def _mesh_file(n_side: int, size: float) -> str:
+    """The flat grid mesh (.obj, centred on the origin), written once per process into a temp dir."""
+    global _MESH_DIR
+    if _MESH_DIR is None:
+        _MESH_DIR = tempfile.TemporaryDirectory(prefix="gpfactors_cloth_")  # removed at interpreter exit
+    path = os.path.join(_MESH_DIR.name, f"cloth_{n_side}x{n_side}_{float(size)!r}.obj")
+    if not os.path.exists(path):
+        u = np.linspace(-size / 2.0, size / 2.0, n_side)
+        local = [(x, 0.0, z) for z in u.tolist() for x in u.tolist()]  # the documented node order
+        tmp = path + ".part"
+        with open(tmp, "w") as fh:
+            fh.write("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in local))
+            fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in _grid_faces(n_side).tolist()))
+        os.replace(tmp, path)
+    return path
+
+
+def _acquire_client(p) -> int:
+    # Connecting costs more than a short trajectory's setup, so DIRECT clients are reused;
+    # every world starts with resetSimulation, so a reused client holds nothing over.
+    while _IDLE_CLIENTS:
+        cid = _IDLE_CLIENTS.pop()
+        if p.isConnected(physicsClientId=cid):
+            return cid
+    return p.connect(p.DIRECT)
+
+
+def _release_client(p, cid: int) -> None:
+    if len(_IDLE_CLIENTS) < _MAX_IDLE_CLIENTS and p.isConnected(physicsClientId=cid):
+        _IDLE_CLIENTS.append(cid)  # the next world resets it
+    else:
+        p.disconnect(physicsClientId=cid)
+
+
 class StretchMonitor:
     """Health check of the mesh: every edge's stretch ratio and finiteness.
 
@@ -208,7 +250,7 @@ class ClothWorld:
 
         self._p = p
         self.params = params
-        self._cid = p.connect(p.DIRECT)
+        self._cid = _acquire_client(p)
         try:
             self._build(initial_positions)
         except Exception:
@@ -221,18 +263,12 @@ class ClothWorld:
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=cid)
         p.setGravity(0.0, 0.0, -prm.gravity, physicsClientId=cid)
         p.setTimeStep(prm.dt, physicsClientId=cid)
-        local = grid_rest_positions(prm) - np.asarray(prm.centre)
-        with tempfile.TemporaryDirectory(prefix="gpfactors_cloth_") as tmp:
-            path = os.path.join(tmp, f"cloth_{prm.n_side}x{prm.n_side}.obj")
-            with open(path, "w") as fh:
-                fh.write("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in local.tolist()))
-                fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in _grid_faces(prm.n_side).tolist()))
-            self.body = p.loadSoftBody(
-                path, basePosition=list(prm.centre), scale=1.0, mass=prm.mass,
-                useNeoHookean=0, useBendingSprings=int(prm.bending), useMassSpring=1,
-                springElasticStiffness=prm.stiffness, springDampingStiffness=prm.damping,
-                springDampingAllDirections=1, useSelfCollision=0, frictionCoeff=0.5, useFaceContact=0,
-                physicsClientId=cid)
+        self.body = p.loadSoftBody(
+            _mesh_file(prm.n_side, prm.size), basePosition=list(prm.centre), scale=1.0, mass=prm.mass,
+            useNeoHookean=0, useBendingSprings=int(prm.bending), useMassSpring=1,
+            springElasticStiffness=prm.stiffness, springDampingStiffness=prm.damping,
+            springDampingAllDirections=1, useSelfCollision=0, frictionCoeff=0.5, useFaceContact=0,
+            physicsClientId=cid)
         if self.body < 0:
             raise RuntimeError(f"pybullet could not load the cloth mesh ({prm.describe()})")
         loaded = self.positions()
@@ -280,11 +316,10 @@ class ClothWorld:
             step(physicsClientId=cid)
 
     def close(self) -> None:
+        """Release the world; its PyBullet client goes back to a small per-process pool."""
         if getattr(self, "_cid", None) is not None:
-            try:
-                self._p.disconnect(physicsClientId=self._cid)
-            finally:
-                self._cid = None
+            cid, self._cid = self._cid, None
+            _release_client(self._p, cid)
 
     def __enter__(self):
         return self

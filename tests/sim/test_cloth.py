@@ -87,6 +87,7 @@ def test_same_seed_identical_across_processes(tmp_path):
         np.savez({str(out)!r}, states=t.states, controls=t.controls)
     """)
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    simulate_swing(30, "small", seed=0, index=0, n_steps=SHORT)  # here the PyBullet client is a reused one
     here = simulate_swing(120, "large", seed=11, index=4, n_steps=SHORT)
     with np.load(out) as child:
         assert np.array_equal(child["states"], here.states)
