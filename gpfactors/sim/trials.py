@@ -173,19 +173,27 @@ def standing_targets(T: int) -> np.ndarray:
     return np.tile(STANDING_POSE, (T, 1))
 
 
+def _worker_init():
+    # a forked child inherits the parent's world objects but not a usable connection
+    _WORLDS.clear()
+
+
 def _worker_trial(args):
     targets, seed, noise, stop_on_fall, solver_iterations = args
     return run_trial(targets, seed=seed, noise=noise, stop_on_fall=stop_on_fall, solver_iterations=solver_iterations)
 
 
 def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, stop_on_fall: bool = False,
-               solver_iterations: int = 50, mp_context: str = "spawn") -> list[TrialResult]:
+               solver_iterations: int = 50, mp_context: str | None = None) -> list[TrialResult]:
     """Run many trials, in parallel worker processes; results in the order of ``targets_list``.
 
     targets_list: sequence of (T_i, 21) joint-target arrays (rad).
     seeds: one noise seed per trial (default 0, 1, 2, ...).
     workers: number of worker processes (default: min(#trials, #CPUs)); 0 or 1 runs them
         in this process. The results do not depend on it (see the module docstring).
+    mp_context: multiprocessing start method (default "fork" where available: it needs no
+        ``if __name__ == "__main__"`` guard in scripts; "spawn" elsewhere). Workers build
+        their own world; a world of the parent process is never used by a child.
     Other arguments as in ``run_trial``. Returns a list of ``TrialResult``.
     """
     targets_list = [check_joint_targets(t, f"targets_list[{i}]") for i, t in enumerate(targets_list)]
@@ -202,6 +210,8 @@ def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, 
         return [_worker_trial(j) for j in jobs]
     import multiprocessing
 
+    if mp_context is None:
+        mp_context = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(mp_context)
-    with ctx.Pool(processes=workers) as pool:
+    with ctx.Pool(processes=workers, initializer=_worker_init) as pool:
         return pool.map(_worker_trial, jobs, chunksize=1)
