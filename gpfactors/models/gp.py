@@ -81,6 +81,24 @@ def _check_XY(X: torch.Tensor, Y: torch.Tensor, input_dim: int | None) -> tuple[
     return int(X.shape[0]), int(Y.shape[1])
 
 
+def _check_XY_numpy(X: np.ndarray, Y: np.ndarray, input_dim: int) -> None:
+    """The checks of :func:`_check_XY` without touching torch (keeps the predictor pure numpy)."""
+    if X.ndim != 2:
+        raise ValueError(f"X: expected shape (N, q), got {X.shape}")
+    if Y.ndim != 2:
+        raise ValueError(f"Y: expected shape (N, D) (use Y.reshape(-1, 1) for one output), got {Y.shape}")
+    if X.shape[0] != Y.shape[0]:
+        raise ValueError(f"Y: expected as many rows as X ({X.shape[0]}), got {Y.shape[0]}")
+    if X.shape[0] == 0 or Y.shape[1] == 0:
+        raise ValueError(f"X, Y: expected at least one row and column, got {X.shape} and {Y.shape}")
+    if X.shape[1] != input_dim:
+        raise ValueError(f"X: expected {input_dim} columns (the kernel's input_dim), got {X.shape[1]}")
+    if not np.isfinite(X).all():
+        raise ValueError("X: contains NaN or inf")
+    if not np.isfinite(Y).all():
+        raise ValueError("Y: contains NaN or inf")
+
+
 def multi_output_nll(
     kernel: Kernel,
     noise_var,
@@ -417,9 +435,15 @@ class GPRegression(nn.Module):
         return gp
 
 
+#: below this many particles a plain GEMM beats scipy's trmm wrapper (call overhead)
+_TRMM_MIN_ROWS = 16
+
+
 def _trmm_lower(L_f: np.ndarray, BT: np.ndarray, trans: bool) -> np.ndarray:
-    """In place ``BT <- op(L) @ BT`` for lower-triangular Fortran-ordered ``L_f (N,N)`` and a
-    Fortran-ordered ``BT (N,S)`` (the transpose view of a C-ordered (S,N) array)."""
+    """``op(L) @ BT`` for lower-triangular Fortran-ordered ``L_f (N,N)`` and ``BT (N,S)``
+    (the transpose view of a C-ordered (S,N) array), in place when ``S >= _TRMM_MIN_ROWS``."""
+    if BT.shape[1] < _TRMM_MIN_ROWS:
+        return (L_f.T if trans else L_f) @ BT
     return sla.blas.dtrmm(1.0, L_f, BT, side=0, lower=1, trans_a=int(trans), overwrite_b=1)
 
 
@@ -492,7 +516,7 @@ class ExactGPPredictor:
         """
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
-        _check_XY(torch.from_numpy(X), torch.from_numpy(Y), kernel.input_dim)
+        _check_XY_numpy(X, Y, kernel.input_dim)
         N, D = Y.shape
         w = np.asarray(output_scales, dtype=np.float64).reshape(-1)
         if w.shape != (D,) or not (np.isfinite(w).all() and (w > 0).all()):

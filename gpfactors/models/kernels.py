@@ -561,10 +561,16 @@ class _PreparedSum(PreparedKernel):
         return K, caches
 
     def diag(self, Z):
-        return sum(p.diag(Z) for p in self.parts)
+        out = self.parts[0].diag(Z)
+        for p in self.parts[1:]:
+            out = out + p.diag(Z)
+        return out
 
     def diag_grad(self, Z):
-        return sum(p.diag_grad(Z) for p in self.parts)
+        out = self.parts[0].diag_grad(Z)
+        for p in self.parts[1:]:
+            out = out + p.diag_grad(Z)
+        return out
 
     def mean(self, Z):
         out = self.parts[0].mean(Z)

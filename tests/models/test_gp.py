@@ -226,6 +226,20 @@ def test_mean_and_variance_jacobians_match_central_differences():
     np.testing.assert_allclose(dm2, dmean, rtol=1e-12, atol=1e-15)
 
 
+def test_batched_equals_looped():
+    """S = 40 particles (BLAS trmm path) equal 40 single-particle calls (GEMM path)."""
+    gp, _, _ = _model()
+    pred = gp.predictor()
+    Z = np.random.default_rng(7).uniform(-2, 2, size=(40, 3))
+    batched = pred.mean_var_jacobian(Z)
+    looped = [pred.mean_var_jacobian(Z[s:s + 1]) for s in range(len(Z))]
+    for i, full in enumerate(batched):
+        np.testing.assert_allclose(full, np.concatenate([out[i] for out in looped]), rtol=1e-10, atol=1e-13)
+    mean, var = pred.mean_var(Z)
+    np.testing.assert_allclose(mean, batched[0], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(var, batched[1], rtol=1e-12, atol=1e-14)
+
+
 def test_predictor_from_data_matches_model_predictor():
     gp, X, Y = _model()
     pred = gp.predictor()

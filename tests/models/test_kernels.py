@@ -124,7 +124,7 @@ def test_positive_properties_and_raw_storage():
     lin = LinearKernel(Q, variances=[1.0, 2.0, 3.0], bias_variance=4.0)
     np.testing.assert_allclose(lin.psi.detach().numpy(), [1.0, 2.0, 3.0, 4.0], rtol=1e-12)
     np.testing.assert_allclose(lin.variances.detach().numpy(), [1.0, 2.0, 3.0], rtol=1e-12)
-    assert float(lin.bias_variance) == pytest.approx(4.0)
+    assert float(lin.bias_variance.detach()) == pytest.approx(4.0)
     for p in list(k.parameters()) + list(lin.parameters()):
         assert p.dtype == torch.float64
 
