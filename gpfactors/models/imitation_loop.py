@@ -1,0 +1,541 @@
+r"""The learning loop of dynamic imitation (imitation paper Sec. VI).
+
+1. Latent action space ``C`` from the demonstrations (PCA, ``ActionSpace``); the human
+   motion ``m_t`` is the mean of the (time-normalised) repetitions.
+2. Bootstrap trials: action sequences drawn from the beliefs given the human motion
+   only, ``B(a_t) = P(a_t | m_1..m_T)`` (the human-only part of the DBN is linear-Gaussian,
+   so they are drawn jointly from its exact posterior), mapped to joint targets
+   ``C a_t + mean`` and executed open-loop in the humanoid world (in parallel).
+3. After every trial the tuples ``(s_t, a_t) -> s_{t+1}`` join the data set, with
+   ``k_t = C^T (theta_t - mean)`` (single-slice maximum likelihood from the measured
+   joint angles) and ``d_t`` from the sensors; the GP forward model and the backward GPs
+   are refitted, their hyperparameters re-optimised every ``reoptimize_every`` trials
+   (else kept), on a random subset once the data exceed ``max_points``.
+4. Constrained trials: NBP in the full DBN with the balance evidence b_t = 1 added,
+   execute ``argmax_a B(a_t)`` (each belief's mode), add the data, repeat.
+
+Time: one DBN slice spans ``stride`` control steps (1/30 s each); the joint targets are
+interpolated linearly between the slices' postures. Per-trial log (``TrialRecord``):
+balance duration (control steps before a fall), the summed balance log-likelihood
+``sum_t log P(b_t = 1 | d_t)`` over the T control steps of the motion (Eq. 3 with its
+normaliser; after a fall the fallen state's ``d`` is held for the remaining steps), the
+RMS joint error of the measured joint angles to the demonstration (over the steps
+before the fall) and that of the commanded targets (over the whole motion).
+
+Same seed, same trial log: every random draw comes from generators seeded by
+``seed`` and the trial index; the humanoid trials depend only on (targets, seed).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+from gpfactors.models.action_space import ActionSpace
+from gpfactors.models.gp import GPRegression
+from gpfactors.models.imitation import (
+    DYNAMICS_DIM,
+    ConcatPredictor,
+    ImitationNoise,
+    build_imitation_graph,
+    kinematic_posterior,
+    sample_kinematic_posterior,
+)
+from gpfactors.models.kernels import LinearKernel, RBFKernel, SumKernel
+
+__all__ = [
+    "ImitationConfig",
+    "ImitationResult",
+    "ImitationState",
+    "TransitionData",
+    "TrialRecord",
+    "ForwardModels",
+    "balance_loglik",
+    "human_motion",
+    "imitation_init",
+    "imitation_step",
+    "run_imitation",
+]
+
+PHASES = ("bootstrap", "constrained")
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """Settings of the loop (defaults: the paper's 4-D space and 20 bootstrap trials).
+
+    n_components : d of the latent action space.
+    bootstrap_trials, constrained_trials : trials of each phase.
+    stride : control steps per DBN slice.
+    particles, nbp_iterations : NBP particles per message and iterations.
+    inference : "nbp" (the paper) or "map" (``gpfactors.inference.optimize`` on the same graph).
+    max_points : GP training subset size once the data exceed it (random subset that
+        always keeps the latest trial).
+    reoptimize_every : trials between hyperparameter optimisations.
+    gp_iterations : L-BFGS iterations per hyperparameter optimisation.
+    exploration_scale : std multiplier of the bootstrap draws.
+    sensor_noise : scale of the humanoid's sensor noise.
+    workers : processes for the parallel bootstrap trials (None: all CPUs).
+    noise : ImitationNoise (the DBN's parametric variances).
+    """
+
+    n_components: int = 4
+    bootstrap_trials: int = 20
+    constrained_trials: int = 20
+    stride: int = 2
+    particles: int = 200
+    nbp_iterations: int = 2
+    inference: str = "nbp"
+    max_points: int = 300
+    reoptimize_every: int = 5
+    gp_iterations: int = 60
+    exploration_scale: float = 1.0
+    sensor_noise: float = 1.0
+    workers: int | None = None
+    noise: ImitationNoise = field(default_factory=ImitationNoise)
+
+    def validate(self) -> "ImitationConfig":
+        for name in ("n_components", "stride", "particles", "nbp_iterations", "max_points", "reoptimize_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        for name in ("bootstrap_trials", "constrained_trials", "gp_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 0:
+                raise ValueError(f"{name}: expected a non-negative integer, got {v!r}")
+        if self.bootstrap_trials < 1 and self.constrained_trials > 0:
+            raise ValueError("bootstrap_trials: the constrained trials need at least one bootstrap trial")
+        if self.inference not in ("nbp", "map"):
+            raise ValueError(f"inference: expected 'nbp' or 'map', got {self.inference!r}")
+        if not self.exploration_scale > 0:
+            raise ValueError(f"exploration_scale: expected > 0, got {self.exploration_scale}")
+        return self
+
+
+@dataclass
+class TrialRecord:
+    """One trial of the loop (``index`` counts from 1 over both phases)."""
+
+    index: int
+    phase: str
+    balance_duration: int
+    balance_loglik: float
+    rms_joint_error: float
+    rms_command_error: float
+    fell: bool
+    fall_cause: str | None
+    inference_seconds: float
+    data_points: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---- the human motion and the trial measurements ------------------------------------------
+def human_motion(demonstrations: Sequence[np.ndarray], length: int | None = None) -> np.ndarray:
+    """Mean of the repetitions, each resampled linearly to ``length`` frames (default: the
+    first one's). demonstrations: sequence of ``(T_i, D)``; returns ``(length, D)``."""
+    demos = [np.asarray(q, dtype=np.float64) for q in demonstrations]
+    if not demos:
+        raise ValueError("demonstrations: expected at least one (T, D) array")
+    T = demos[0].shape[0] if length is None else int(length)
+    if T < 2:
+        raise ValueError(f"length: expected at least 2 frames, got {T}")
+    out = []
+    for q in demos:
+        src = np.linspace(0.0, 1.0, q.shape[0])
+        dst = np.linspace(0.0, 1.0, T)
+        out.append(np.stack([np.interp(dst, src, q[:, j]) for j in range(q.shape[1])], axis=1))
+    return np.mean(out, axis=0)
+
+
+def balance_loglik(d: np.ndarray, sigmas, length: int) -> float:
+    """``sum_{t=1..length} log N(d_t; 0, diag(sigmas^2))`` of the rows ``d: (R, 6)`` (row 0
+    the start state, excluded); missing rows after a fall repeat the last row."""
+    d = np.asarray(d, dtype=np.float64)
+    sig = np.asarray(sigmas, dtype=np.float64)
+    rows = d[1:length + 1]
+    if rows.shape[0] < length:
+        rows = np.concatenate([rows, np.repeat(d[-1:], length - rows.shape[0], axis=0)])
+    z = rows / sig
+    return float(np.sum(-0.5 * z * z - np.log(sig) - 0.5 * math.log(2 * math.pi)))
+
+
+def slice_targets(space: ActionSpace, actions: np.ndarray, start_pose: np.ndarray, stride: int) -> np.ndarray:
+    """Joint targets ``(T stride, D)`` of slice actions ``(T, d)``: linear interpolation from
+    the previous slice's posture (the start pose before slice 0) to ``C a_t + mean``."""
+    posts = space.decode(actions)
+    prev = np.vstack([start_pose[None], posts[:-1]])
+    frac = (np.arange(1, stride + 1) / stride)[None, :, None]
+    return (prev[:, None] + frac * (posts - prev)[:, None]).reshape(-1, posts.shape[1])
+
+
+# ---- data ------------------------------------------------------------------------------------
+@dataclass
+class TransitionData:
+    """Tuples ``(s_t, a_t, s_{t+1})``: ``S: (N, n)``, ``A: (N, d)``, ``S_next: (N, n)``, and
+    the trial each came from (``trial: (N,)``)."""
+
+    S: np.ndarray
+    A: np.ndarray
+    S_next: np.ndarray
+    trial: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int, d: int) -> "TransitionData":
+        return cls(np.zeros((0, n)), np.zeros((0, d)), np.zeros((0, n)), np.zeros(0, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return int(self.S.shape[0])
+
+    def add(self, S, A, S_next, trial: int) -> "TransitionData":
+        return TransitionData(np.vstack([self.S, S]), np.vstack([self.A, A]), np.vstack([self.S_next, S_next]),
+                              np.concatenate([self.trial, np.full(len(S), trial, dtype=np.int64)]))
+
+    def subset(self, idx) -> "TransitionData":
+        return TransitionData(self.S[idx], self.A[idx], self.S_next[idx], self.trial[idx])
+
+
+def trial_states(space: ActionSpace, q: np.ndarray, d: np.ndarray, stride: int) -> np.ndarray:
+    """States ``s_t = [C^T (theta_t - mean); d_t]`` at the slice boundaries: ``(R', n)``."""
+    rows = np.arange(0, q.shape[0], stride)
+    return np.concatenate([space.encode(q[rows]), d[rows]], axis=1)
+
+
+def trial_transitions(space, result, actions: np.ndarray, stride: int):
+    """``(S, A, S_next)`` of one trial: the transitions whose end lies at or before the first
+    fallen row (the transition into a fall is kept: it shows what falling looks like)."""
+    states = trial_states(space, result.q, result.d, stride)
+    T = actions.shape[0]
+    last_row = result.q.shape[0] - 1 if result.fall_step is None else result.fall_step + 1
+    n_tr = min(T, states.shape[0] - 1, last_row // stride)
+    return states[:n_tr], actions[:n_tr], states[1:n_tr + 1]
+
+
+# ---- GP models -------------------------------------------------------------------------------
+def _kernel(q: int, X: np.ndarray) -> SumKernel:
+    ell = np.maximum(2.0 * X.std(0), 0.05)
+    return SumKernel(RBFKernel(q, lengthscale=ell, variance=1.0, train_variance=True),
+                     LinearKernel(q, variances=0.01, bias_variance=0.01))
+
+
+def _fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int, name: str) -> GPRegression:
+    if previous is None:
+        gp = GPRegression(X, Y, _kernel(X.shape[1], X), noise_var=0.05, name=name)
+    else:
+        state = previous.to_state()
+        state["X"], state["Y"] = X, Y
+        gp = GPRegression.from_state(state)
+    if optimise and iterations > 0:
+        gp.fit(max_iter=iterations, num_threads=1)
+    return gp
+
+
+@dataclass
+class ForwardModels:
+    """The fitted GPs: forward ``P(s_{t+1} | s_t, a_t)`` (k part as a change of k_t, d part
+    absolute), backward ``P(s_t | s_{t+1}, a_t)`` (k part as a change of k_{t+1}) and
+    action ``P(a_t | s_t, s_{t+1})`` (as a change of k_{t+1})."""
+
+    gps: dict[str, GPRegression]
+    forward: ConcatPredictor
+    backward_state: ConcatPredictor
+    backward_action: ConcatPredictor
+
+    @classmethod
+    def fit(cls, data: TransitionData, d: int, previous: "ForwardModels | None", optimise: bool,
+            iterations: int) -> "ForwardModels":
+        n = d + DYNAMICS_DIM
+        Zf = np.hstack([data.S, data.A])
+        Zb = np.hstack([data.S_next, data.A])
+        Za = np.hstack([data.S, data.S_next])
+        targets = {
+            "forward_k": (Zf, data.S_next[:, :d] - data.S[:, :d]),
+            "forward_d": (Zf, data.S_next[:, d:]),
+            "backward_k": (Zb, data.S[:, :d] - data.S_next[:, :d]),
+            "backward_d": (Zb, data.S[:, d:]),
+            "action": (Za, data.A - data.S_next[:, :d]),
+        }
+        prev = previous.gps if previous is not None else {}
+        gps = {name: _fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name)
+               for name, (X, Y) in targets.items()}
+        P = {name: gp.predictor() for name, gp in gps.items()}
+        skip_k = list(range(d)) + [-1] * DYNAMICS_DIM
+        forward = ConcatPredictor([P["forward_k"], P["forward_d"]], skip=skip_k)
+        backward_state = ConcatPredictor([P["backward_k"], P["backward_d"]], skip=skip_k)
+        backward_action = ConcatPredictor([P["action"]], skip=[n + i for i in range(d)])
+        return cls(gps, forward, backward_state, backward_action)
+
+    def rollout(self, s0: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Mean rollout ``(T+1, n)`` of the forward model from ``s0: (n,)`` under ``actions: (T, d)``."""
+        out = [np.asarray(s0, dtype=np.float64)]
+        for a in actions:
+            m, _ = self.forward.mean_var(np.concatenate([out[-1], a])[None])
+            out.append(m[0])
+        return np.stack(out)
+
+
+# ---- the loop: state, init, step -------------------------------------------------------------
+@dataclass
+class ImitationState:
+    """Everything the loop carries from trial to trial."""
+
+    config: ImitationConfig
+    seed: int
+    space: ActionSpace
+    motion: np.ndarray          # (T_c, D) human motion at control rate
+    slice_motion: np.ndarray    # (T, D) human posture at the end of each slice
+    start_pose: np.ndarray      # (D,) the standing pose every trial starts from
+    prior_mean: np.ndarray      # (T, d) kinematic posterior mean
+    prior_chol: np.ndarray      # (T d, T d) Cholesky factor of its precision
+    data: TransitionData
+    models: ForwardModels | None = None
+    start_state: np.ndarray | None = None   # (n,) s_0 measured in the first trial
+    start_joints: np.ndarray | None = None
+    trials: list[TrialRecord] = field(default_factory=list)
+    targets: list[np.ndarray] = field(default_factory=list)   # executed joint targets per trial
+    actions: list[np.ndarray] = field(default_factory=list)   # slice actions per trial
+    fits: int = 0
+
+    @property
+    def motion_length(self) -> int:
+        return int(self.motion.shape[0])
+
+    @property
+    def n_slices(self) -> int:
+        return int(self.slice_motion.shape[0])
+
+
+def imitation_init(demonstrations: Sequence[np.ndarray], config: ImitationConfig = ImitationConfig(),
+                   seed: int = 0, start_pose: np.ndarray | None = None) -> ImitationState:
+    """The loop's initial state: action space, human motion, kinematic posterior.
+
+    demonstrations: sequence of ``(T_i, 21)`` joint-angle arrays (rad), the repetitions of
+    one motion. The motion is truncated to a whole number of slices.
+    """
+    from gpfactors.sim.humanoid import STANDING_POSE
+
+    config = config.validate()
+    space = ActionSpace.fit(demonstrations, config.n_components)
+    m = human_motion(demonstrations)
+    T = m.shape[0] // config.stride
+    if T < 2:
+        raise ValueError(f"demonstrations: need at least {2 * config.stride} frames for stride {config.stride}")
+    m = m[:T * config.stride]
+    slice_m = m[config.stride - 1::config.stride]
+    mean, L = kinematic_posterior(space, slice_m, config.noise)
+    pose = np.asarray(STANDING_POSE if start_pose is None else start_pose, dtype=np.float64)
+    return ImitationState(config=config, seed=int(seed), space=space, motion=m, slice_motion=slice_m,
+                          start_pose=pose, prior_mean=mean, prior_chol=L,
+                          data=TransitionData.empty(config.n_components + DYNAMICS_DIM, config.n_components))
+
+
+def _trial_seed(state: ImitationState, index: int) -> int:
+    return int(np.random.SeedSequence([state.seed, 7, index]).generate_state(1)[0])
+
+
+def _rms(a, b) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
+
+
+def _record(state: ImitationState, index: int, phase: str, result, actions, targets, seconds) -> TrialRecord:
+    cfg = state.config
+    T = state.motion_length
+    s, a, s1 = trial_transitions(state.space, result, actions, cfg.stride)
+    state.data = state.data.add(s, a, s1, index)
+    if state.start_state is None:
+        state.start_state = trial_states(state.space, result.q[:1], result.d[:1], 1)[0]
+        state.start_joints = result.q[0].copy()
+    n_ok = min(result.balance_duration, T)
+    rec = TrialRecord(
+        index=index, phase=phase, balance_duration=int(result.balance_duration),
+        balance_loglik=balance_loglik(result.d, cfg.noise.balance, T),
+        rms_joint_error=_rms(result.q[1:n_ok + 1], state.motion[:n_ok]),
+        rms_command_error=_rms(targets, state.motion), fell=bool(result.fell), fall_cause=result.fall_cause,
+        inference_seconds=float(seconds), data_points=len(state.data))
+    state.trials.append(rec)
+    state.targets.append(np.asarray(targets))
+    state.actions.append(np.asarray(actions))
+    return rec
+
+
+def _refit(state: ImitationState) -> None:
+    cfg = state.config
+    data = state.data
+    if len(data) > cfg.max_points:
+        rng = np.random.default_rng(np.random.SeedSequence([state.seed, 11, len(state.trials)]))
+        latest = np.nonzero(data.trial == data.trial.max())[0]
+        rest = np.setdiff1d(np.arange(len(data)), latest)
+        k = max(0, cfg.max_points - latest.size)
+        pick = rng.choice(rest, size=min(k, rest.size), replace=False)
+        data = data.subset(np.sort(np.concatenate([pick, latest[:cfg.max_points]])))
+    optimise = state.models is None or state.fits % cfg.reoptimize_every == 0
+    saved = torch.get_num_threads()
+    try:
+        state.models = ForwardModels.fit(data, cfg.n_components, state.models, optimise, cfg.gp_iterations)
+    finally:
+        torch.set_num_threads(saved)
+    state.fits += 1
+
+
+def execute(state: ImitationState, action_sequences: Sequence[np.ndarray], indices: Sequence[int]):
+    """Run the slice actions ``(T, d)`` of each sequence open-loop; returns (targets, results)."""
+    from gpfactors.sim.trials import run_trials
+
+    cfg = state.config
+    targets = [slice_targets(state.space, a, state.start_pose, cfg.stride) for a in action_sequences]
+    seeds = [_trial_seed(state, i) for i in indices]
+    workers = cfg.workers
+    if workers is None:
+        import os
+        workers = min(len(targets), os.cpu_count() or 1)
+    results = run_trials(targets, seeds=seeds, workers=workers, noise=cfg.sensor_noise, stop_on_fall=True)
+    return targets, results
+
+
+def infer_actions(state: ImitationState, rng: np.random.Generator):
+    """Constrained inference: NBP (or MAP) in the full DBN with the balance evidence.
+
+    Returns ``(actions (T, d), seconds, dbn)``: the beliefs' modes ``argmax B(a_t)``.
+    """
+    from gpfactors.inference import optimize
+
+    cfg = state.config
+    models = state.models
+    prev = state.actions[-1] if state.trials and state.trials[-1].phase == "constrained" else state.prior_mean
+    init_states = models.rollout(state.start_state, prev)
+    dbn = build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=models.forward,
+                                backward_state=models.backward_state, backward_action=models.backward_action,
+                                start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
+                                balance=True, initial_actions=prev, initial_states=init_states)
+    t0 = time.perf_counter()
+    if cfg.inference == "map":
+        values = optimize(dbn.graph, dbn.initial, max_iterations=50)
+        actions = np.stack([values.atVector(k) for k in dbn.actions])
+    else:
+        from gpfactors.inference.belief_propagation import nbp
+
+        beliefs = nbp(dbn.graph, dbn.initial, n_particles=cfg.particles, iterations=cfg.nbp_iterations,
+                      seed=int(rng.integers(2**31)), ordering=dbn.ordering)
+        actions = np.stack([beliefs[k].mode() for k in dbn.actions])
+    return actions, time.perf_counter() - t0, dbn
+
+
+def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None] | None = None):
+    """One step of the loop: all bootstrap trials at once (first call), else one constrained
+    trial. Returns ``(state, records)`` (the new ``TrialRecord`` s); state is updated in place."""
+    cfg = state.config
+    done = len(state.trials)
+    if done == 0 and cfg.bootstrap_trials > 0:
+        rng = np.random.default_rng(np.random.SeedSequence([state.seed, 3]))
+        draws = sample_kinematic_posterior(state.prior_mean, state.prior_chol, cfg.bootstrap_trials, rng,
+                                           scale=cfg.exploration_scale)
+        idx = list(range(1, cfg.bootstrap_trials + 1))
+        targets, results = execute(state, list(draws), idx)
+        recs = []
+        for i, a, tg, r in zip(idx, draws, targets, results):
+            recs.append(_record(state, i, "bootstrap", r, a, tg, 0.0))
+            if progress is not None:
+                progress(recs[-1])
+        _refit(state)
+        return state, recs
+    index = done + 1
+    rng = np.random.default_rng(np.random.SeedSequence([state.seed, 5, index]))
+    actions, seconds, _ = infer_actions(state, rng)
+    targets, results = execute(state, [actions], [index])
+    rec = _record(state, index, "constrained", results[0], actions, targets[0], seconds)
+    _refit(state)
+    if progress is not None:
+        progress(rec)
+    return state, [rec]
+
+
+# ---- driver ---------------------------------------------------------------------------------
+@dataclass
+class ImitationResult:
+    """The outcome of ``run_imitation``.
+
+    trials : list of TrialRecord; motion_length : T control steps;
+    kinematic_replay_duration : balance duration of the human motion replayed as targets;
+    kinematic_replay_loglik : its balance log-likelihood;
+    first_full_balance_trial : index of the first trial balanced for the whole motion (None);
+    final_targets : (T, 21) joint targets of the chosen final motion (the full-balance trial
+    with the smallest RMS joint error, else the longest-balanced trial); final_trial : its index;
+    variance_explained : of the action space; inference_seconds : per constrained trial.
+    """
+
+    trials: list[TrialRecord]
+    motion_length: int
+    kinematic_replay_duration: int
+    kinematic_replay_loglik: float
+    first_full_balance_trial: int | None
+    final_targets: np.ndarray
+    final_trial: int
+    variance_explained: float
+    n_components: int
+    stride: int
+    seed: int
+    human_motion: np.ndarray
+    wall_seconds: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (the trial log, no arrays)."""
+        inf = [t.inference_seconds for t in self.trials if t.phase == "constrained"]
+        return {
+            "trials": [t.to_dict() for t in self.trials],
+            "motion_length": self.motion_length,
+            "kinematic_replay_duration": self.kinematic_replay_duration,
+            "kinematic_replay_loglik": self.kinematic_replay_loglik,
+            "first_full_balance_trial": self.first_full_balance_trial,
+            "final_trial": self.final_trial,
+            "final_rms_joint_error": next(t.rms_joint_error for t in self.trials if t.index == self.final_trial),
+            "variance_explained": self.variance_explained,
+            "n_components": self.n_components,
+            "stride": self.stride,
+            "seed": self.seed,
+            "wall_seconds": self.wall_seconds,
+            "median_inference_seconds": float(np.median(inf)) if inf else None,
+        }
+
+
+def kinematic_replay(state: ImitationState):
+    """Execute the human motion itself as joint targets; returns the ``TrialResult``."""
+    from gpfactors.sim.trials import run_trial
+
+    return run_trial(state.motion, seed=_trial_seed(state, 0), noise=state.config.sensor_noise, stop_on_fall=True)
+
+
+def choose_final(state: ImitationState) -> int:
+    """Index (into ``state.trials``) of the final motion: the full-balance trial with the smallest
+    RMS joint error, else the longest balanced (highest balance log-likelihood on ties)."""
+    T = state.motion_length
+    full = [i for i, t in enumerate(state.trials) if t.balance_duration >= T]
+    if full:
+        return min(full, key=lambda i: state.trials[i].rms_joint_error)
+    return max(range(len(state.trials)), key=lambda i: (state.trials[i].balance_duration,
+                                                         state.trials[i].balance_loglik))
+
+
+def run_imitation(demonstrations: Sequence[np.ndarray], config: ImitationConfig = ImitationConfig(), seed: int = 0,
+                  progress: Callable[[TrialRecord], None] | None = None) -> ImitationResult:
+    """Run the whole loop (kinematic replay, bootstrap, constrained trials) and summarise it."""
+    t0 = time.perf_counter()
+    state = imitation_init(demonstrations, config, seed)
+    replay = kinematic_replay(state)
+    total = config.bootstrap_trials + config.constrained_trials
+    while len(state.trials) < total:
+        state, _ = imitation_step(state, progress)
+    T = state.motion_length
+    first = next((t.index for t in state.trials if t.balance_duration >= T), None)
+    k = choose_final(state)
+    return ImitationResult(
+        trials=state.trials, motion_length=T, kinematic_replay_duration=int(replay.balance_duration),
+        kinematic_replay_loglik=balance_loglik(replay.d, config.noise.balance, T),
+        first_full_balance_trial=first, final_targets=state.targets[k], final_trial=state.trials[k].index,
+        variance_explained=state.space.variance_explained, n_components=config.n_components,
+        stride=config.stride, seed=int(seed), human_motion=state.motion, wall_seconds=time.perf_counter() - t0)
