@@ -36,6 +36,27 @@ def trained_predictor(n_train: int, seed: int = 0):
     return GPRegression(Z, Y, kernel, noise_var=1e-2).predictor()
 
 
+def bare_mean_var(X: np.ndarray, lengthscale: float = 2.0, noise: float = 1e-2, D: int = LATENT):
+    """The BLAS floor for comparison: an RBF GP's mean and variance in a few bare numpy /
+    LAPACK calls (cross kernel by one GEMM, mean by one GEMM, variance by one TRSM).
+    Returns ``fn(Z) -> (mean (S, D), var (S,))``."""
+    import scipy.linalg as sla
+
+    Xs = X / lengthscale
+    sq = 0.5 * (Xs * Xs).sum(1)
+    K = np.exp(Xs @ Xs.T - sq[:, None] - sq[None, :]) + noise * np.eye(X.shape[0])
+    L = np.linalg.cholesky(K)
+    alpha = np.random.default_rng(0).normal(size=(X.shape[0], D))
+
+    def fn(Z):
+        Zs = Z / lengthscale
+        Ks = np.exp(Zs @ Xs.T - 0.5 * (Zs * Zs).sum(1)[:, None] - sq[None, :])
+        V = sla.solve_triangular(L, Ks.T, lower=True, check_finite=False)
+        return Ks @ alpha, 1.0 + noise - np.einsum("ij,ij->j", V, V)
+
+    return fn
+
+
 def main() -> int:
     args = parse_args("factor_throughput", __doc__.splitlines()[0],
                       extra=lambda p: p.add_argument("--particles", type=int, default=1000))
@@ -52,19 +73,25 @@ def main() -> int:
     t_pred = median_time(lambda: predictor.mean_var(Z), repeats=repeats)
     t_check = median_time(lambda: factor.check_batch(batch), repeats=repeats)
     t_jac = median_time(lambda: factor.residual(batch, jacobians=True), repeats=max(3, repeats // 3))
+    floor = bare_mean_var(predictor.X)
+    t_floor = median_time(lambda: floor(Z), repeats=repeats)
     rows = [
         {"what": "log_potential (checked batch, mean+var)", "seconds_per_call": t_logp, "particles_per_s": S / t_logp},
         {"what": "  of which predictor.mean_var", "seconds_per_call": t_pred, "particles_per_s": S / t_pred},
         {"what": "  of which check_batch", "seconds_per_call": t_check, "particles_per_s": S / t_check},
         {"what": "residual with Jacobians", "seconds_per_call": t_jac, "particles_per_s": S / t_jac},
+        {"what": "reference: bare numpy RBF mean+var (GEMM, TRSM)", "seconds_per_call": t_floor,
+         "particles_per_s": S / t_floor},
     ]
     print(f"GPDynamicsFactor, {n_train}-point GP, q = {2 * LATENT + CONTROL}, D = {LATENT}, {S} particles/call")
     print_table(rows)
     rate = S / t_logp
     print(f"log_potential: {rate:.3g} particle-evaluations/s (target >= {TARGET:.0e}: "
           f"{'met' if rate >= TARGET else 'NOT met'})")
+    print(f"log_potential / bare-numpy floor time ratio: {t_logp / t_floor:.2f} (same run)")
     write_json(args.json, {"n_train": n_train, "particles": S, "rows": rows,
-                           "particle_evaluations_per_s": rate, "target": TARGET, "quick": args.quick})
+                           "particle_evaluations_per_s": rate, "target": TARGET,
+                           "ratio_to_bare_numpy_floor": t_logp / t_floor, "quick": args.quick})
     return 0
 
 
