@@ -20,7 +20,7 @@ How the corners are held: each corner node is anchored (``createSoftBodyAnchor``
 massless kinematic body that is placed (``resetBasePositionAndOrientation``) at the
 commanded corner position before every physics substep. PyBullet's deformable solver
 then moves an anchored node with its body, so the read-back corner equals the commanded
-position to round-off (measured: <= 1e-16 m; tests check 1e-9).
+position (measured: bit-identical in every preset; tests check 1e-9 m).
 
 Numbers: PyBullet computes in float64; the mesh file it loads is read as float32, so the
 rest mesh's node positions are those of float32-rounded coordinates (the exact values
