@@ -57,6 +57,8 @@ class ClothTrajectory:
         states: ``(T, 3 * n_nodes)`` float64 node positions, node-major (x, y, z per node).
         controls: ``(T, 6)`` float64 per-step displacement of grasped corners A and B.
         source: where it came from (a file path or a description of the simulation).
+        meta: free-form details (the simulator puts its settings, the largest edge
+            stretch and the CPU time here); not written to CSV or .npz.
     """
 
     index: int

@@ -92,6 +92,10 @@ def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: i
         raise ValueError(f"n_trajectories: expected an int >= 1, got {n_trajectories!r}")
     if amplitude not in PRESETS:
         raise ValueError(f"amplitude: expected one of {sorted(PRESETS)}, got {amplitude!r}")
+    if not (0.0 < float(angle) < 180.0):
+        raise ValueError(f"angle: expected degrees in (0, 180), got {angle!r}")
+    if n_steps is not None and int(n_steps) < 1:
+        raise ValueError(f"n_steps: expected >= 1, got {n_steps!r}")
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers: expected >= 1, got {workers}")
