@@ -210,30 +210,36 @@ class StretchMonitor:
 
     def __init__(self, rest_positions: np.ndarray, edges: np.ndarray, max_stretch: float, context: str = ""):
         self.edges = np.asarray(edges)
+        self._i, self._j = self.edges[:, 0].copy(), self.edges[:, 1].copy()
         rest = np.asarray(rest_positions, dtype=np.float64)
-        self.rest_lengths = np.linalg.norm(rest[self.edges[:, 0]] - rest[self.edges[:, 1]], axis=1)
+        self.rest_lengths = np.linalg.norm(rest[self._i] - rest[self._j], axis=1)
+        self._inv_rest_sq = 1.0 / self.rest_lengths**2
         self.max_stretch = float(max_stretch)
         self.context = context
         self.worst = 0.0
 
     def check(self, positions: np.ndarray, where: str) -> float:
         """``positions: (n_nodes, 3)`` -> the largest edge stretch ratio (raises on blow-up)."""
+        diff = positions[self._i] - positions[self._j]
+        ratio_sq = np.einsum("ij,ij->i", diff, diff) * self._inv_rest_sq
+        worst_sq = ratio_sq.max()
+        if not worst_sq <= self.max_stretch**2:  # also true for NaN
+            self._raise(positions, np.sqrt(ratio_sq), where)
+        ratio = math.sqrt(worst_sq)
+        self.worst = max(self.worst, ratio)
+        return ratio
+
+    def _raise(self, positions: np.ndarray, ratios: np.ndarray, where: str):
         if not np.isfinite(positions).all():
             node = int(np.argmax(~np.isfinite(positions).all(axis=1)))
             raise ClothBlowUpError(f"cloth simulation blew up at {where}: non-finite position of node {node} "
                                    f"({self.context})")
-        diff = positions[self.edges[:, 0]] - positions[self.edges[:, 1]]
-        ratios = np.sqrt(np.einsum("ij,ij->i", diff, diff)) / self.rest_lengths
         k = int(np.argmax(ratios))
-        ratio = float(ratios[k])
-        self.worst = max(self.worst, ratio)
-        if ratio > self.max_stretch:
-            i, j = self.edges[k]
-            raise ClothBlowUpError(
-                f"cloth simulation blew up at {where}: edge {i}-{j} stretched {ratio:.2f}x its rest length "
-                f"(limit max_stretch={self.max_stretch}); lower the stiffness, raise the damping or the "
-                f"substeps, or slow the motion ({self.context})")
-        return ratio
+        i, j = self.edges[k]
+        raise ClothBlowUpError(
+            f"cloth simulation blew up at {where}: edge {i}-{j} stretched {ratios[k]:.2f}x its rest length "
+            f"(limit max_stretch={self.max_stretch}); lower the stiffness, raise the damping or the "
+            f"substeps, or slow the motion ({self.context})")
 
 
 class ClothWorld:
