@@ -2,4 +2,10 @@
 
 Import from the submodules (``gpfactors.sim.cloth``, ``gpfactors.sim.dataset``,
 ``gpfactors.sim.humanoid``); pybullet is only loaded by the worlds that need it.
+
+Cloth: ``dataset`` (the real data's CSV layout and .npz: ``load_cloth_dataset``,
+``write_cloth_dataset``, ``ClothTrajectory``), ``cloth`` (the PyBullet world,
+``ClothParams``, the stretch monitor), ``trajectories`` (butterfly corner paths),
+``swing_dataset`` (``simulate_swing``, ``make_swing_dataset`` in parallel workers),
+``cloth_plot`` (snapshots, corner paths, GIF/MP4 animations).
 """
