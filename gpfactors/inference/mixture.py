@@ -26,11 +26,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.special import logsumexp
 
 _LOG_2PI = np.log(2.0 * np.pi)
 
 BANDWIDTH_RULES = ("silverman", "scott", "loo")
+
+
+def logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """``log(sum(exp(a)))`` along ``axis`` (all of ``a`` for None), stable for -inf entries."""
+    a = np.asarray(a, dtype=np.float64)
+    m = np.max(a, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
+    return out.item() if axis is None else np.squeeze(out, axis=axis)
 
 
 def _as_generator(rng) -> np.random.Generator:
@@ -295,15 +304,33 @@ class GaussianMixture:
         n = _check_count(n, "n")
         return systematic_indices(self.weights, n, rng)
 
-    def sample(self, n: int, rng) -> np.ndarray:
+    def sample(self, n: int, rng, balanced: bool = False) -> np.ndarray:
         """``n`` draws from the mixture: ``(n, d)``.
 
         Components are chosen by systematic resampling (each component appears
         ``floor``/``ceil`` of ``n w_i`` times), then each draw adds its kernel's noise.
+        With ``balanced`` (and ``n > d + 1``) the draws are moved by one affine map so
+        their sample mean and covariance equal the mixture's ``mean()`` and
+        ``covariance()`` exactly -- a moment-matching variance reduction (the draws
+        are then not independent).
         """
         rng = _as_generator(rng)
         idx = self.sample_components(n, rng)
         eps = rng.standard_normal((len(idx), self.dim))
+        if balanced and len(idx) > self.dim + 1:
+            x = self._draws(idx, eps)
+            xm = x.mean(0)
+            xc = x - xm
+            emp = xc.T @ xc / len(idx)
+            try:
+                le = np.linalg.cholesky(emp)
+                lt = np.linalg.cholesky(self.covariance())
+            except np.linalg.LinAlgError:
+                return x
+            return self.mean() + np.linalg.solve(le, xc.T).T @ lt.T
+        return self._draws(idx, eps)
+
+    def _draws(self, idx: np.ndarray, eps: np.ndarray) -> np.ndarray:
         if self.shared:
             return self.means[idx] + eps @ self._chol.T
         return self.means[idx] + np.einsum("nij,nj->ni", self._chol[idx], eps)
@@ -319,6 +346,38 @@ class GaussianMixture:
         idx = np.asarray(index)
         cov = self._cov if self.shared else self._cov[idx]
         return GaussianMixture(self.means[idx], cov, log_weights=self.log_weights[idx])
+
+    def shared_kernel(self) -> "GaussianMixture":
+        """The same mixture with every covariance replaced by their weighted average.
+
+        Mean and covariance of the mixture are unchanged (the average kernel carries
+        the same within-component covariance), only the shape is smoothed.
+        """
+        if self.shared:
+            return self
+        avg = np.einsum("n,nij->ij", self.weights, self._cov)
+        return GaussianMixture(self.means, avg, log_weights=self.log_weights)
+
+    def reduce(self, n: int, rng) -> "GaussianMixture":
+        """``n`` equally weighted components with one shared kernel and the same moments.
+
+        Systematic resampling of the components of ``shared_kernel()``, then one affine
+        map of the selected means restoring this mixture's exact mean and covariance.
+        """
+        rng = _as_generator(rng)
+        sk = self.shared_kernel()
+        idx = sk.sample_components(n, rng)
+        mu = sk.means[idx]
+        target = self.covariance() - sk._cov
+        m_hat = mu.mean(0)
+        c_hat = np.cov(mu.T, bias=True).reshape(self.dim, self.dim)
+        try:
+            lt = np.linalg.cholesky(0.5 * (target + target.T))
+            le = np.linalg.cholesky(c_hat)
+            mu = self.mean() + np.linalg.solve(le, (mu - m_hat).T).T @ lt.T
+        except np.linalg.LinAlgError:
+            mu = mu - m_hat + self.mean()
+        return GaussianMixture(mu, sk._cov)
 
     def to_kde(self, n: int, rng, bandwidth="silverman") -> "GaussianMixture":
         """A shared-bandwidth KDE of ``n`` draws from this mixture (variance preserving)."""

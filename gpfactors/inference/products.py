@@ -45,9 +45,9 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from scipy.special import logsumexp
 
 from gpfactors.inference.mixture import (
+    logsumexp,
     GaussianMixture,
     _as_generator,
     _check_count,
@@ -268,6 +268,11 @@ def _exact_labels(mixtures, infos, n, rng, max_components) -> np.ndarray:
     sizes = [f.n for f in infos]
     if k == 1:
         return systematic_indices(np.exp(infos[0].log_w), n, rng)[:, None]
+    if k == 2 and all(f.shared for f in infos):
+        logz = _pair_log_norm(infos[0].mu, infos[0].cov, infos[1].mu, infos[1].cov)
+        lw = (infos[0].log_w[:, None] + infos[1].log_w[None, :] + logz).ravel()
+        flat = systematic_indices(np.exp(lw - logsumexp(lw)), n, rng)
+        return np.stack(np.unravel_index(flat, sizes), axis=1)
     if k == 3 and all(f.shared for f in infos):
         return _exact_three_shared(infos, n, rng)
     total = int(np.prod(sizes, dtype=np.float64))

@@ -1,0 +1,578 @@
+"""Nonparametric belief propagation (NBP) over any ``gtsam.NonlinearFactorGraph``.
+
+Sudderth, Ihler, Freeman & Willsky (2003/2010) on a factor graph, as the imitation
+paper uses it (Sec. V, Eqs. 10-14): messages and beliefs are weighted Gaussian mixtures
+(``GaussianMixture``) over single variables.
+
+- A variable's belief, and its message to a factor, is the product of its incoming
+  factor messages (all but the recipient's), drawn with ``products.product`` (exact for
+  two messages, multiscale/Gibbs sampling for more), times its evidence -- unary
+  factors and observed keys -- applied by ``messages.apply_evidence`` (Eq. 10, 11, 14).
+- A factor's message to a variable is a Monte-Carlo integral over its other variables
+  drawn from their messages (Eq. 12, 13): the factor ``sample`` s the target where it is
+  a conditional density of it (a GP forward model samples its predictive
+  distribution), otherwise the target comes from the factor's per-draw linearization
+  with importance weights (``messages.factor_message``).
+
+Schedules (``schedule=``):
+
+``"forward-backward"``
+    On a tree (a chain, an HMM) the two-pass schedule rooted at the last key of
+    ``ordering`` (default: the largest key of each connected part, so ``X(0..T)`` runs
+    forward in time, then backward): one iteration is exact BP. On a loopy graph
+    (a DBN), forward and backward sweeps over ``ordering``: a factor's message to a
+    variable is updated in the forward sweep when some other key of the factor comes
+    earlier, in the backward sweep when some comes later.
+``"synchronous"``
+    Every message recomputed from the previous iteration's messages (flooding).
+``"residual"``
+    Each iteration updates, in order of decreasing residual, the half of the messages
+    whose inputs changed most (a message's residual is the Hellinger distance between
+    its successive moment-matched Gaussians, passed on to the messages it feeds).
+``"auto"``
+    ``"forward-backward"``.
+
+``damping`` in [0, 1) mixes each new message with the old one (``(1 - damping) new +
+damping old``, re-estimated as a kernel density estimate of n draws).
+
+Entry points: ``nbp(graph, initial, ...)`` -> ``Beliefs``; or ``nbp_init`` / ``nbp_step``
+for a caller-driven loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import gtsam
+import numpy as np
+
+from gpfactors.factors.base import key_name
+from gpfactors.inference.messages import (
+    MESSAGE_MODES,
+    FactorView,
+    apply_evidence,
+    evidence_belief,
+    factor_message,
+)
+from gpfactors.inference.mixture import GaussianMixture, _as_generator, systematic_indices
+from gpfactors.inference.products import DEFAULT_PRODUCT_METHOD, PRODUCT_METHODS, product
+
+SCHEDULES = ("auto", "forward-backward", "synchronous", "residual")
+
+
+# ---- diagnostics and results ---------------------------------------------------------------
+class NBPDiagnostics(NamedTuple):
+    """What an NBP run did.
+
+    iterations : iterations run.
+    changes : per iteration, the largest Hellinger distance (in [0, 1]) between a
+        variable's moment-matched belief before and after it (inf for the first
+        iteration of a loopy schedule, which has no predecessor).
+    converged : True when the last change fell below ``tol`` (on a tree: after the one
+        exact forward-backward iteration).
+    schedule : the schedule used (``"auto"`` resolved).
+    tree : whether the graph (without unary factors) is a forest.
+    messages : factor-to-variable messages computed.
+    seconds : wall-clock time per iteration.
+    """
+
+    iterations: int
+    changes: tuple[float, ...]
+    converged: bool
+    schedule: str
+    tree: bool
+    messages: int
+    seconds: tuple[float, ...]
+
+
+class Beliefs(Mapping):
+    """Marginal beliefs per key (``beliefs[key]`` is a ``GaussianMixture``) and diagnostics.
+
+    Observed (evidence) keys have no belief. ``diagnostics`` is an ``NBPDiagnostics``;
+    ``iterations``, ``changes`` and ``converged`` are shortcuts to it.
+    """
+
+    def __init__(self, beliefs: Mapping[int, GaussianMixture], diagnostics: NBPDiagnostics,
+                 evidence: Mapping[int, np.ndarray]):
+        self._beliefs = dict(beliefs)
+        self.diagnostics = diagnostics
+        self.evidence = dict(evidence)
+
+    def __getitem__(self, key) -> GaussianMixture:
+        key = int(key)
+        if key not in self._beliefs:
+            what = "an observed (evidence) key" if key in self.evidence else "not a variable of the graph"
+            raise KeyError(f"no belief for key {key_name(key)}: {what}")
+        return self._beliefs[key]
+
+    def __iter__(self):
+        return iter(self._beliefs)
+
+    def __len__(self) -> int:
+        return len(self._beliefs)
+
+    @property
+    def iterations(self) -> int:
+        return self.diagnostics.iterations
+
+    @property
+    def changes(self) -> tuple[float, ...]:
+        return self.diagnostics.changes
+
+    @property
+    def converged(self) -> bool:
+        return self.diagnostics.converged
+
+    def modes(self, n_starts: int = 32) -> gtsam.Values:
+        """Max-belief estimate ``argmax_x B(x)`` of every key (mean shift), as ``gtsam.Values``."""
+        out = gtsam.Values()
+        for k, b in self._beliefs.items():
+            out.insert(k, b.mode(n_starts=n_starts))
+        return out
+
+    def means(self) -> gtsam.Values:
+        """Belief mean of every key, as ``gtsam.Values``."""
+        out = gtsam.Values()
+        for k, b in self._beliefs.items():
+            out.insert(k, b.mean())
+        return out
+
+    def __repr__(self) -> str:
+        d = self.diagnostics
+        return (f"Beliefs({len(self)} keys, iterations={d.iterations}, converged={d.converged}, "
+                f"schedule={d.schedule!r})")
+
+
+def gaussian_hellinger(a: GaussianMixture, b: GaussianMixture) -> float:
+    """Hellinger distance in [0, 1] between the moment-matched Gaussians of two mixtures."""
+    m1, m2 = a.mean(), b.mean()
+    s1, s2 = a.covariance(), b.covariance()
+    s = 0.5 * (s1 + s2)
+    try:
+        l1 = np.linalg.slogdet(s1)[1]
+        l2 = np.linalg.slogdet(s2)[1]
+        ls = np.linalg.slogdet(s)[1]
+        dm = m1 - m2
+        q = dm @ np.linalg.solve(s, dm)
+    except np.linalg.LinAlgError:
+        return 1.0
+    bc = np.exp(0.25 * l1 + 0.25 * l2 - 0.5 * ls - 0.125 * q)
+    return float(np.sqrt(max(0.0, 1.0 - bc)))
+
+
+# ---- state ------------------------------------------------------------------------------------
+class NBPState:
+    """The messages and beliefs of one NBP run (built by ``nbp_init``, advanced by ``nbp_step``)."""
+
+    def __init__(self, graph, initial, n_particles, evidence, ordering, schedule, damping, tol,
+                 product_method, message_mode, bandwidth, prior_scale, null_precision, max_newton,
+                 belief_particles):
+        self.n = n_particles
+        self.belief_particles = belief_particles
+        self.damping = damping
+        self.tol = tol
+        self.product_method = product_method
+        self.message_mode = message_mode
+        self.bandwidth = bandwidth
+        self.null_precision = null_precision
+        self.max_newton = max_newton
+        self.evidence = evidence
+        dims, point = _read_initial(graph, initial, evidence)
+        self.dims = dims
+        self.point = point
+        self.views: dict[int, FactorView] = {}
+        self.unary: dict[int, list[FactorView]] = {}
+        self.neighbours: dict[int, list[int]] = {}
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is None:
+                continue
+            view = FactorView(f, i, dims, evidence, {**point, **evidence})
+            if not np.all(np.isfinite(view.log_potential({k: point[k][None, :] for k in view.free}))):
+                raise ValueError(f"{view.name} has a non-finite error at the initial values and evidence")
+            if len(view.free) == 0:
+                continue
+            if len(view.free) == 1:
+                self.unary.setdefault(view.free[0], []).append(view)
+            else:
+                self.views[i] = view
+                for k in view.free:
+                    self.neighbours.setdefault(k, []).append(i)
+        self.variables: list[int] = sorted(set(self.unary) | set(self.neighbours))
+        if not self.variables:
+            raise ValueError("graph has no unobserved variable to infer")
+        for v in self.variables:
+            self.unary.setdefault(v, [])
+            self.neighbours.setdefault(v, [])
+        self.edges: list[tuple[int, int]] = [(i, v) for i, view in self.views.items() for v in view.free]
+        self.messages: dict[tuple[int, int], GaussianMixture | None] = {e: None for e in self.edges}
+        self.version = {v: 0 for v in self.variables}
+        self.beliefs: dict[int, GaussianMixture] = {}
+        self._outgoing_cache: dict = {}
+        self._evidence_cache: dict[int, GaussianMixture | None] = {}
+        self.prior_prec = {v: np.eye(dims[v]) / prior_scale**2 for v in self.variables}
+        self.tree = _is_forest(self.variables, self.views)
+        if ordering is None:
+            order = list(self.variables)
+        else:
+            order = [int(k) for k in ordering]
+            missing = [key_name(k) for k in self.variables if k not in set(order)]
+            unknown = [key_name(k) for k in order if k not in set(self.variables)]
+            if unknown:
+                raise ValueError(f"ordering names keys that are not unobserved variables of the graph: {unknown}")
+            if missing:
+                raise ValueError(f"ordering must list every unobserved variable, missing {missing}")
+        self.order = order
+        self.schedule = "forward-backward" if schedule == "auto" else schedule
+        self.residuals = {e: np.inf for e in self.edges}
+        self.iterations = 0
+        self.changes: list[float] = []
+        self.seconds: list[float] = []
+        self.message_count = 0
+        self.converged = False
+
+    # ---- building blocks ---------------------------------------------------------------
+    def evidence_only(self, v: int, rng) -> GaussianMixture | None:
+        if v not in self._evidence_cache:
+            views = self.unary[v]
+            self._evidence_cache[v] = None if not views else evidence_belief(
+                views, v, self.point[v], self.n, rng, ref_prec=self.prior_prec[v],
+                null_precision=self.null_precision, max_iter=self.max_newton)
+        return self._evidence_cache[v]
+
+    def product_at(self, v: int, exclude: int | None, rng) -> GaussianMixture | None:
+        """Product of v's incoming messages (except from ``exclude``) times its evidence."""
+        msgs = [self.messages[(g, v)] for g in self.neighbours[v] if g != exclude and self.messages[(g, v)] is not None]
+        if not msgs:
+            return self.evidence_only(v, rng)
+        if len(msgs) == 1:
+            mix = msgs[0]
+        else:
+            mix = product(msgs, self.n, rng, method=self.product_method).mixture
+        return apply_evidence(mix, self.unary[v], v, rng, max_iter=self.max_newton)
+
+    def outgoing(self, v: int, factor: int, rng) -> GaussianMixture | None:
+        key = (v, factor, self.version[v])
+        if key not in self._outgoing_cache:
+            self._outgoing_cache[key] = self.product_at(v, factor, rng)
+        return self._outgoing_cache[key]
+
+    def compute_message(self, factor: int, v: int, rng) -> GaussianMixture | None:
+        view = self.views[factor]
+        others = {}
+        for u in view.free:
+            if u == v:
+                continue
+            src = self.outgoing(u, factor, rng)
+            if src is None:
+                return None  # nothing known about u yet: the message carries no information
+            others[u] = src.sample(self.n, rng, balanced=True)
+        start_src = self.outgoing(v, factor, rng) or self.beliefs.get(v)
+        if start_src is not None:
+            start = start_src.sample(self.n, rng)
+            ref = _precision_of(start_src, self.prior_prec[v])
+        else:
+            start = np.broadcast_to(self.point[v], (self.n, self.dims[v])).copy()
+            ref = self.prior_prec[v]
+        msg = factor_message(view, v, others, start, rng, mode=self.message_mode, ref_prec=ref,
+                             null_precision=self.null_precision, bandwidth=self.bandwidth,
+                             max_iter=self.max_newton)
+        if not msg.shared:
+            msg = msg.shared_kernel()
+        old = self.messages[(factor, v)]
+        if self.damping > 0 and old is not None:
+            msg = GaussianMixture.combine([msg, old], [1.0 - self.damping, self.damping]).reduce(self.n, rng)
+        self.message_count += 1
+        return msg
+
+    def set_message(self, factor: int, v: int, msg) -> float:
+        old = self.messages[(factor, v)]
+        self.messages[(factor, v)] = msg
+        self.version[v] += 1
+        if msg is None:
+            return 0.0 if old is None else 1.0
+        return 1.0 if old is None else gaussian_hellinger(old, msg)
+
+    def update(self, factor: int, v: int, rng) -> float:
+        return self.set_message(factor, v, self.compute_message(factor, v, rng))
+
+    def refresh_beliefs(self, rng) -> float:
+        change = 0.0
+        new = {}
+        n, self.n = self.n, self.belief_particles
+        try:
+            for v in self.variables:
+                new[v] = self.product_at(v, None, rng)
+        finally:
+            self.n = n
+        for v in self.variables:
+            b = new[v]
+            if b is None:
+                raise ValueError(f"variable {key_name(v)} has no informative factor (no evidence reaches it)")
+            old = self.beliefs.get(v)
+            change = max(change, np.inf if old is None else gaussian_hellinger(old, b))
+        self.beliefs = new
+        self._outgoing_cache = {}
+        return change
+
+
+def _precision_of(mix: GaussianMixture, fallback: np.ndarray) -> np.ndarray:
+    cov = mix.covariance()
+    vals, vecs = np.linalg.eigh(cov)
+    if not np.all(np.isfinite(vals)) or vals.max() <= 0:
+        return fallback
+    vals = np.maximum(vals, 1e-12 * vals.max())
+    return (vecs / vals) @ vecs.T
+
+
+def _read_initial(graph, initial, evidence):
+    dims, point = {}, {}
+    keys_needed = []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        for k in f.keys():
+            k = int(k)
+            if k not in evidence and not initial.exists(k):
+                raise ValueError(
+                    f"factor {i} ({type(f).__name__}) involves key {key_name(k)}, which initial does not give: "
+                    "every unobserved key needs an initial vector value (its dimension and a starting point)")
+            keys_needed.append(k)
+    for k in dict.fromkeys(keys_needed):
+        if k in evidence:
+            dims[k] = evidence[k].shape[0]
+            if initial.exists(k):
+                try:
+                    d0 = initial.atVector(k).shape[0]
+                except RuntimeError:
+                    d0 = None
+                if d0 is not None and d0 != dims[k]:
+                    raise ValueError(f"evidence[{key_name(k)}] has dimension {dims[k]}, initial has {d0}")
+            continue
+        try:
+            vec = np.atleast_1d(np.asarray(initial.atVector(k), dtype=np.float64))
+        except RuntimeError:
+            raise ValueError(f"initial value of key {key_name(k)} must be a vector (NBP works on vector-valued keys)") from None
+        if not np.all(np.isfinite(vec)):
+            raise ValueError(f"initial value of key {key_name(k)} contains NaN or infinite values")
+        dims[k] = vec.shape[0]
+        point[k] = vec
+    return dims, point
+
+
+def _is_forest(variables, views) -> bool:
+    """True when the variable-factor incidence graph (unary factors left out) has no cycle."""
+    parent = {("v", v): ("v", v) for v in variables}
+    for i in views:
+        parent[("f", i)] = ("f", i)
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, view in views.items():
+        for v in view.free:
+            ra, rb = find(("f", i)), find(("v", v))
+            if ra == rb:
+                return False
+            parent[ra] = rb
+    return True
+
+
+def _tree_passes(state: NBPState) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """Upward (leaves to root) and downward message lists of the two-pass tree schedule."""
+    pos = {v: i for i, v in enumerate(state.order)}
+    seen_v, seen_f = set(), set()
+    up, down = [], []
+    for root in sorted(state.variables, key=lambda v: -pos[v]):
+        if root in seen_v:
+            continue
+        seen_v.add(root)
+        frontier = [root]
+        bfs = []  # (factor, parent variable, children)
+        while frontier:
+            nxt = []
+            for v in frontier:
+                for f in state.neighbours[v]:
+                    if f in seen_f:
+                        continue
+                    seen_f.add(f)
+                    children = [u for u in state.views[f].free if u != v]
+                    bfs.append((f, v, children))
+                    for u in children:
+                        seen_v.add(u)
+                        nxt.append(u)
+            frontier = nxt
+        for f, parent, _children in reversed(bfs):
+            up.append((f, parent))
+        for f, _parent, children in bfs:
+            for u in children:
+                down.append((f, u))
+    return up, down
+
+
+# ---- init / step / driver ---------------------------------------------------------------------
+def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, Sequence[float]] | None = None,
+             ordering: Sequence[int] | None = None, schedule: str = "auto", damping: float = 0.0,
+             tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "sample",
+             bandwidth="silverman", prior_scale: float = 1.0, null_precision: float = 1e-2,
+             max_newton: int = 8, belief_particles: int | None = None) -> NBPState:
+    """Validate the inputs and build the NBP state (see ``nbp`` for the arguments)."""
+    if not isinstance(graph, gtsam.NonlinearFactorGraph):
+        raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
+    if not isinstance(initial, gtsam.Values):
+        raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
+    if isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer)) or n_particles < 2:
+        raise ValueError(f"n_particles must be an integer >= 2, got {n_particles!r}")
+    if belief_particles is None:
+        belief_particles = 4 * int(n_particles)
+    if isinstance(belief_particles, bool) or not isinstance(belief_particles, (int, np.integer)) or belief_particles < 2:
+        raise ValueError(f"belief_particles must be an integer >= 2, got {belief_particles!r}")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if not (0.0 <= float(damping) < 1.0):
+        raise ValueError(f"damping must be in [0, 1), got {damping}")
+    if product_method not in PRODUCT_METHODS:
+        raise ValueError(f"product_method must be one of {PRODUCT_METHODS}, got {product_method!r}")
+    if message_mode not in MESSAGE_MODES:
+        raise ValueError(f"message_mode must be one of {MESSAGE_MODES}, got {message_mode!r}")
+    if not (np.isfinite(prior_scale) and prior_scale > 0):
+        raise ValueError(f"prior_scale must be positive, got {prior_scale}")
+    ev = {}
+    for k, val in (evidence or {}).items():
+        arr = np.atleast_1d(np.asarray(val, dtype=np.float64))
+        if arr.ndim != 1:
+            raise ValueError(f"evidence[{key_name(int(k))}] must be a vector, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"evidence[{key_name(int(k))}] contains NaN or infinite values")
+        ev[int(k)] = arr
+    return NBPState(graph, initial, int(n_particles), ev, ordering, schedule, float(damping), float(tol),
+                    product_method, message_mode, bandwidth, float(prior_scale), float(null_precision),
+                    int(max_newton), int(belief_particles))
+
+
+class StepInfo(NamedTuple):
+    """One NBP iteration: belief ``change`` (Hellinger), messages computed, seconds."""
+
+    change: float
+    messages: int
+    seconds: float
+
+
+def nbp_step(state: NBPState, rng) -> tuple[NBPState, StepInfo]:
+    """Run one iteration of ``state.schedule`` and refresh the beliefs (state is updated in place)."""
+    rng = _as_generator(rng)
+    t0 = time.perf_counter()
+    count0 = state.message_count
+    if state.schedule == "forward-backward" and state.tree:
+        up, down = _tree_passes(state)
+        for f, v in up + down:
+            state.update(f, v, rng)
+    elif state.schedule == "forward-backward":
+        pos = {v: i for i, v in enumerate(state.order)}
+        for sweep in ("forward", "backward"):
+            seq = state.order if sweep == "forward" else state.order[::-1]
+            for v in seq:
+                for f in state.neighbours[v]:
+                    others = [pos[u] for u in state.views[f].free if u != v]
+                    if (sweep == "forward" and min(others) < pos[v]) or (sweep == "backward" and max(others) > pos[v]):
+                        state.update(f, v, rng)
+    elif state.schedule == "synchronous":
+        new = [(f, v, state.compute_message(f, v, rng)) for f, v in state.edges]
+        for f, v, m in new:
+            state.set_message(f, v, m)
+    else:  # residual
+        ranked = sorted(state.edges, key=lambda e: -state.residuals[e])
+        for f, v in ranked[:max(1, (len(ranked) + 1) // 2)]:
+            change = state.update(f, v, rng)
+            state.residuals[(f, v)] = 0.0
+            for g in state.neighbours[v]:
+                if g == f:
+                    continue
+                for w in state.views[g].free:
+                    if w != v:
+                        state.residuals[(g, w)] = max(state.residuals[(g, w)], change)
+    change = state.refresh_beliefs(rng)
+    state.iterations += 1
+    state.changes.append(change)
+    dt = time.perf_counter() - t0
+    state.seconds.append(dt)
+    if state.schedule == "forward-backward" and state.tree:
+        state.converged = True
+    else:
+        state.converged = bool(change < state.tol)
+    return state, StepInfo(change, state.message_count - count0, dt)
+
+
+def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, schedule: str = "auto", *,
+        evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None,
+        damping: float = 0.0, tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD,
+        message_mode: str = "sample", bandwidth="silverman", prior_scale: float = 1.0,
+        null_precision: float = 1e-2, max_newton: int = 8, belief_particles: int | None = None) -> Beliefs:
+    """Nonparametric belief propagation: marginal beliefs of every unobserved key.
+
+    Parameters
+    ----------
+    graph : gtsam.NonlinearFactorGraph
+        Any factors over vector-valued keys; ``BatchedFactor`` s use their batched fast
+        path, other factors ``error`` / ``linearize`` (vectorized when found linear).
+    initial : gtsam.Values
+        A vector for every unobserved key: its dimension and a starting point (used
+        for linearization starts where nothing else is known).
+    n_particles : int >= 2
+        Particles n per message and components per belief.
+    iterations : int
+        Iteration limit (a tree converges in one forward-backward iteration).
+    seed : int or numpy Generator
+        The only source of randomness: a fixed seed gives identical beliefs.
+    schedule : one of ``SCHEDULES`` (module docstring).
+    evidence : mapping key -> (dim,) array, optional
+        Observed keys, clamped in every factor (they get no belief).
+    ordering : sequence of keys, optional
+        Order of the variables for the sweeps (default: sorted keys).
+    damping : float in [0, 1)
+        Message damping (loopy schedules).
+    tol : float
+        Convergence threshold on the per-iteration belief change (Hellinger distance
+        between moment-matched Gaussians, in [0, 1]).
+    product_method : one of ``products.PRODUCT_METHODS``.
+    message_mode : ``"sample"`` (a factor samples targets it is a conditional density of)
+        or ``"laplace"`` (always the linearization proposal).
+    bandwidth : kernel bandwidth rule for sampled messages (``"silverman"``,
+        ``"scott"``, ``"loo"`` or a float).
+    prior_scale : std of the weak reference prior used only for directions no factor
+        constrains (scaled by ``null_precision``).
+    max_newton : Gauss-Newton iterations per linearization.
+    belief_particles : components of each final belief (default ``4 * n_particles``:
+        beliefs are drawn once per iteration, so a finer belief is cheap and lowers
+        the Monte-Carlo error of its moments and mode).
+
+    Returns
+    -------
+    Beliefs mapping each unobserved key to a ``GaussianMixture`` (``mean``,
+    ``covariance``, ``sample``, ``logpdf``, ``mode``), with ``.diagnostics``.
+    """
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    rng = _as_generator(seed)
+    state = nbp_init(graph, initial, n_particles, evidence=evidence, ordering=ordering, schedule=schedule,
+                     damping=damping, tol=tol, product_method=product_method, message_mode=message_mode,
+                     bandwidth=bandwidth, prior_scale=prior_scale, null_precision=null_precision,
+                     max_newton=max_newton, belief_particles=belief_particles)
+    for _ in range(int(iterations)):
+        state, _info = nbp_step(state, rng)
+        if state.converged:
+            break
+    return state_beliefs(state)
+
+
+def state_beliefs(state: NBPState) -> Beliefs:
+    """The ``Beliefs`` (with diagnostics) of an NBP state."""
+    diag = NBPDiagnostics(state.iterations, tuple(state.changes), state.converged, state.schedule, state.tree,
+                          state.message_count, tuple(state.seconds))
+    return Beliefs(state.beliefs, diag, state.evidence)

@@ -1,0 +1,460 @@
+"""Messages of nonparametric belief propagation through arbitrary gtsam factors.
+
+Every factor of the graph is seen through a ``FactorView``: a batched residual
+``r: (S, m)`` (whitened, ``error = 0.5 ||r||^2``) with Jacobians for its free keys, and,
+where it is a conditional density of a key, ``sample``. Our ``BatchedFactor`` s give
+that directly; any other gtsam factor goes through ``linearize`` (one particle at a
+time), except that a factor found *linear* at setup (Jacobians constant, error equal
+to the squared whitened residual -- gtsam's ``PriorFactorVector``, ``BetweenFactorVector``
+with Gaussian noise) is evaluated vectorized from its cached ``A`` and ``b``.
+
+Factor-to-variable messages (``factor_message``), given S draws of the factor's other
+free keys from their variable-to-factor messages:
+
+(a) ``"sample"``: where the factor is a conditional density of the target, draw the
+    target from it and form a kernel density estimate (a GP forward model samples its
+    predictive distribution);
+(b) ``"laplace"``: otherwise, for each draw u_s, the factor's linearization in the
+    target (Gauss-Newton to the conditional mode ``x*_s``, Hessian ``H_s = J^T J``)
+    gives the proposal ``N(x*_s, H_s^-1)``; the message is the mixture of these
+    Gaussians, each weighted by its Laplace evidence ``exp(-error(x*_s)) |H_s|^-1/2``
+    times the importance ratio ``exp(-error(y_s)) / exp(-error_lin(y_s))`` at a draw
+    ``y_s`` from the proposal -- ``exp(-error) / proposal`` up to the proposal's
+    normalizer, Rao-Blackwellized over y. For linear-Gaussian factors this is exact.
+
+Unary factors and observed variables are evidence (``apply_evidence``): each component
+of a product of incoming messages is updated by the Laplace approximation of
+``component x evidence`` (exact Kalman update for linear evidence), with an
+importance-sampling correction for nonlinear evidence.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.inference.mixture import GaussianMixture, bandwidth_factor, logsumexp
+
+_LOG_2PI = np.log(2.0 * np.pi)
+MESSAGE_MODES = ("sample", "laplace")
+
+
+class FactorView:
+    """Batched access to one graph factor, observed (evidence) keys clamped.
+
+    Parameters
+    ----------
+    factor : gtsam.NonlinearFactor
+    index : int
+        Position of the factor in the graph (for messages).
+    dims : mapping key -> int
+        Dimension of every key of the factor.
+    evidence : mapping key -> (dim,) array
+        Observed keys and their values.
+    point : mapping key -> (dim,) array
+        A value for every key of the factor (the initial estimate), used for the
+        linearity probe and the generic path.
+    """
+
+    def __init__(self, factor, index: int, dims: Mapping[int, int], evidence: Mapping[int, np.ndarray],
+                 point: Mapping[int, np.ndarray]):
+        self.factor = factor
+        self.index = int(index)
+        self.keys: list[int] = [int(k) for k in factor.keys()]
+        self.dims = {k: int(dims[k]) for k in self.keys}
+        self.free: list[int] = [k for k in self.keys if k not in evidence]
+        self.evidence = {k: np.asarray(evidence[k], dtype=np.float64) for k in self.keys if k in evidence}
+        self.batched = isinstance(factor, BatchedFactor)
+        if self.batched:
+            self.sample_targets = tuple(k for k in factor.sample_targets if k in self.free)
+        else:
+            self.sample_targets = ()
+        names = ", ".join(key_name(k) for k in self.keys)
+        self.name = f"factor {index} ({type(factor).__name__} on {names})"
+        self._values = gtsam.Values()
+        for k in self.keys:
+            self._values.insert(k, np.asarray(point[k], dtype=np.float64))
+        self._linear_cache = None
+        self.linear = self._probe_linear(point)
+
+    # ---- evaluation -------------------------------------------------------------------
+    def _full_batch(self, batch: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+        s = next(iter(batch.values())).shape[0] if batch else 1
+        out = {k: batch[k] for k in self.free if k in batch}
+        for k, v in self.evidence.items():
+            out[k] = np.broadcast_to(v, (s, v.shape[0]))
+        return out
+
+    def residual(self, batch: Mapping[int, np.ndarray], jacobians: bool = False):
+        """Whitened residual ``r: (S, m)`` and, if asked, ``{free key: (S, m, dim)}``.
+
+        ``batch`` maps every free key to ``(S, dim)``.
+        """
+        full = self._full_batch(batch)
+        if self.batched:
+            r, jac = self.factor.residual(full, jacobians=jacobians)
+            if not jacobians:
+                return np.asarray(r), None
+            blocks = dict(zip(self.factor.key_list, jac))
+            return np.asarray(r), {k: np.asarray(blocks[k]) for k in self.free}
+        if self._linear_cache is not None:
+            blocks, offset = self._linear_cache
+            r = offset + sum(full[k] @ blocks[k].T for k in self.keys)
+            if not jacobians:
+                return r, None
+            s = r.shape[0]
+            return r, {k: np.broadcast_to(blocks[k], (s, *blocks[k].shape)) for k in self.free}
+        return self._generic(full, jacobians)
+
+    def _generic(self, full, jacobians):
+        s = next(iter(full.values())).shape[0]
+        rs, js = [], {k: [] for k in self.free}
+        vals = self._values
+        for i in range(s):
+            for k in self.free:
+                vals.update(k, full[k][i])
+            A, b = self.factor.linearize(vals).jacobian()
+            rs.append(-b)
+            if jacobians:
+                col = 0
+                for k in self.keys:
+                    d = self.dims[k]
+                    if k in js:
+                        js[k].append(A[:, col:col + d])
+                    col += d
+        r = np.array(rs)
+        if not jacobians:
+            return r, None
+        return r, {k: np.array(v) for k, v in js.items()}
+
+    def log_potential(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
+        """``-error`` per particle: ``(S,)``."""
+        if not self.batched and self._linear_cache is None:
+            full = self._full_batch(batch)
+            s = next(iter(full.values())).shape[0]
+            out = np.empty(s)
+            for i in range(s):
+                for k in self.free:
+                    self._values.update(k, full[k][i])
+                out[i] = -self.factor.error(self._values)
+            return out
+        r, _ = self.residual(batch)
+        return -0.5 * np.einsum("sm,sm->s", r, r)
+
+    def sample(self, target: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
+        """Draw the target given the other keys (factor must list it in sample_targets)."""
+        full = self._full_batch(batch)
+        full.pop(target, None)
+        return np.asarray(self.factor.sample(target, full, rng), dtype=np.float64)
+
+    # ---- setup --------------------------------------------------------------------------
+    def _probe_linear(self, point) -> bool:
+        """True when the factor is exactly linear-Gaussian in its free keys."""
+        if not self.free:
+            return True
+        probe = np.random.default_rng(7919)
+        x0 = {k: np.asarray(point[k], dtype=np.float64)[None, :] for k in self.free}
+        x1 = {k: v + probe.standard_normal(v.shape) * (1.0 + np.abs(v)) for k, v in x0.items()}
+        if self.batched:
+            r0, j0 = self.residual(x0, jacobians=True)
+            r1, j1 = self.residual(x1, jacobians=True)
+            if not (np.all(np.isfinite(r0)) and np.all(np.isfinite(r1))):
+                return False
+            same_j = all(np.allclose(j0[k], j1[k], rtol=1e-9, atol=1e-12) for k in self.free)
+            pred = r0 + sum(np.einsum("smd,sd->sm", j0[k], x1[k] - x0[k]) for k in self.free)
+            return bool(same_j and np.allclose(pred, r1, rtol=1e-9, atol=1e-9))
+        try:
+            r0, j0 = self._generic(self._full_batch(x0), True)
+            r1, j1 = self._generic(self._full_batch(x1), True)
+        except RuntimeError:
+            return False
+        same_j = all(np.allclose(j0[k], j1[k], rtol=1e-9, atol=1e-12) for k in self.free)
+        pred = r0 + sum(np.einsum("smd,sd->sm", j0[k], x1[k] - x0[k]) for k in self.free)
+        for k in self.free:
+            self._values.update(k, x1[k][0])
+        err1 = self.factor.error(self._values)
+        linear = bool(same_j and np.allclose(pred, r1, rtol=1e-9, atol=1e-9)
+                      and np.isclose(err1, 0.5 * float(r1[0] @ r1[0]), rtol=1e-9, atol=1e-12))
+        if linear:
+            # r(x) = sum_k A_k x_k + offset over all keys (evidence included)
+            full0 = self._full_batch(x0)
+            A, b = self._whitened_jacobian(full0)
+            blocks, col = {}, 0
+            for k in self.keys:
+                d = self.dims[k]
+                blocks[k] = A[:, col:col + d]
+                col += d
+            offset = -b - sum(blocks[k] @ full0[k][0] for k in self.keys)
+            self._linear_cache = (blocks, offset)
+        return linear
+
+    def _whitened_jacobian(self, full):
+        for k in self.free:
+            self._values.update(k, full[k][0])
+        A, b = self.factor.linearize(self._values).jacobian()
+        return A, b
+
+
+# ---- Gauss-Newton / Laplace in one variable ----------------------------------------------
+def _energy(views, target, x, others) -> np.ndarray:
+    e = np.zeros(x.shape[0])
+    for v in views:
+        batch = {k: others[k] for k in v.free if k != target}
+        batch[target] = x
+        e -= v.log_potential(batch)
+    return e
+
+
+def _gn_terms(views, target, x, others):
+    s, d = x.shape
+    H = np.zeros((s, d, d))
+    g = np.zeros((s, d))
+    e = np.zeros(s)
+    for v in views:
+        batch = {k: others[k] for k in v.free if k != target}
+        batch[target] = x
+        r, jac = v.residual(batch, jacobians=True)
+        J = jac[target]
+        H += np.einsum("smi,smj->sij", J, J)
+        g += np.einsum("smi,sm->si", J, r)
+        e += 0.5 * np.einsum("sm,sm->s", r, r)
+    return e, g, H
+
+
+def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
+            prior_mean: np.ndarray | None = None, prior_prec: np.ndarray | None = None,
+            ridge: np.ndarray | None = None, max_iter: int = 8, tol: float = 1e-9):
+    """Per-particle Gauss-Newton on ``E(x) = sum_views error(x, u_s) [+ prior]``.
+
+    ``start: (S, d)``; ``others`` maps the views' other free keys to ``(S, dim)``.
+    ``prior_mean: (S, d)`` with ``prior_prec: (d, d)`` or ``(S, d, d)`` adds
+    ``0.5 (x - m)^T P (x - m)``. ``ridge: (d, d)`` is a weak precision around ``start``
+    that keeps directions the factors leave free at their starting value.
+
+    Returns ``x*: (S, d)``, ``E(x*): (S,)`` (factor energy only), the Gauss-Newton
+    Hessian ``H: (S, d, d)`` of the whole objective at ``x*``, and the prior term at x*.
+    """
+    x = np.array(start, dtype=np.float64)
+    s, d = x.shape
+    linear = all(v.linear for v in views)
+    anchor = x.copy()
+
+    def objective(xx, e):
+        tot = e.copy()
+        if prior_prec is not None:
+            dx = xx - prior_mean
+            tot += 0.5 * (np.einsum("si,ij,sj->s", dx, prior_prec, dx) if prior_prec.ndim == 2
+                          else np.einsum("si,sij,sj->s", dx, prior_prec, dx))
+        if ridge is not None:
+            da = xx - anchor
+            tot += 0.5 * np.einsum("si,ij,sj->s", da, ridge, da)
+        return tot
+
+    def full_terms(xx):
+        e, g, H = _gn_terms(views, target, xx, others)
+        if prior_prec is not None:
+            dx = xx - prior_mean
+            if prior_prec.ndim == 2:
+                g = g + dx @ prior_prec
+                H = H + prior_prec
+            else:
+                g = g + np.einsum("sij,sj->si", prior_prec, dx)
+                H = H + prior_prec
+        if ridge is not None:
+            g = g + (xx - anchor) @ ridge
+            H = H + ridge
+        return e, g, H
+
+    e, g, H = full_terms(x)
+    for it in range(1 if linear else max_iter):
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        if linear:
+            x = x + step
+            break
+        f0 = objective(x, e)
+        t = np.ones(s)
+        x_new = x + step
+        e_new = _energy(views, target, x_new, others)
+        f1 = objective(x_new, e_new)
+        for _ in range(6):
+            bad = ~(f1 <= f0 + 1e-12 * np.abs(f0))
+            if not np.any(bad):
+                break
+            t[bad] *= 0.5
+            x_new = np.where(bad[:, None], x + t[:, None] * step, x_new)
+            e_bad = _energy(views, target, x_new[bad], {k: v[bad] for k, v in others.items()})
+            e_new[bad] = e_bad
+            f1 = objective(x_new, e_new)
+        still_bad = ~(f1 <= f0 + 1e-12 * np.abs(f0))
+        x = np.where(still_bad[:, None], x, x_new)
+        moved = np.max(np.abs(t[:, None] * step) * ~still_bad[:, None])
+        e, g, H = full_terms(x)
+        scale = 1.0 + np.max(np.abs(x))
+        if moved < tol * scale:
+            break
+    e, g, H = full_terms(x)
+    prior_term = objective(x, np.zeros(s))
+    return x, e, H, prior_term
+
+
+def _logdet(H: np.ndarray) -> np.ndarray:
+    sign, ld = np.linalg.slogdet(H)
+    if np.any(sign <= 0):
+        raise FloatingPointError("Hessian not positive definite")
+    return ld
+
+
+def _as_mixture(x, cov, log_w) -> GaussianMixture:
+    """Mixture of ``N(x_s, cov_s)``; one shared covariance where all agree."""
+    if cov.shape[0] > 1 and np.allclose(cov, cov[0], rtol=1e-10, atol=1e-14):
+        return GaussianMixture(x, cov[0], log_weights=log_w)
+    if cov.shape[0] == 1:
+        return GaussianMixture(x, cov[0], log_weights=log_w)
+    return GaussianMixture(x, cov, log_weights=log_w)
+
+
+def _gaussian_logpdf(x, mean, cov) -> np.ndarray:
+    """``log N(x_s; mean_s, cov_s)`` with ``cov: (d, d)`` or ``(S, d, d)``: ``(S,)``."""
+    d = x.shape[1]
+    L = np.linalg.cholesky(cov)
+    diff = x - mean
+    if cov.ndim == 2:
+        z = np.linalg.solve(L, diff.T).T
+        hl = np.sum(np.log(np.diag(L)))
+    else:
+        z = np.linalg.solve(L, diff[..., None])[..., 0]
+        hl = np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), -1)
+    return -0.5 * (z**2).sum(1) - hl - 0.5 * d * _LOG_2PI
+
+
+def _draw(mean, cov, rng) -> np.ndarray:
+    eps = rng.standard_normal(mean.shape)
+    L = np.linalg.cholesky(cov)
+    return mean + (eps @ L.T if cov.ndim == 2 else np.einsum("sij,sj->si", L, eps))
+
+
+def _ridge_where_needed(H: np.ndarray, ref_prec: np.ndarray, null_precision: float) -> np.ndarray:
+    """``H + null_precision * ref_prec`` for particles whose H leaves a direction (almost) free."""
+    Lr = np.linalg.cholesky(ref_prec)
+    Li = np.linalg.inv(Lr)
+    rel = np.einsum("ij,sjk,lk->sil", Li, H, Li)
+    lam = np.linalg.eigvalsh(rel)[:, 0]
+    weak = lam < null_precision
+    if np.any(weak):
+        H = H.copy()
+        H[weak] = H[weak] + null_precision * ref_prec
+    return H
+
+
+# ---- factor-to-variable messages --------------------------------------------------------
+def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
+                   rng: np.random.Generator, *, mode: str = "sample", ref_prec: np.ndarray,
+                   null_precision: float = 1e-2, bandwidth="silverman", max_iter: int = 8) -> GaussianMixture:
+    """Monte-Carlo message from ``view`` to ``target`` given draws of its other free keys.
+
+    ``others`` maps each other free key to ``(S, dim)`` draws from its variable-to-
+    factor message; ``start: (S, d)`` are starting points for the target (draws from
+    its current belief). ``ref_prec: (d, d)`` is the target's reference precision
+    (its current belief's), scaling the weak ridge ``null_precision * ref_prec`` that
+    makes directions the factor leaves free proper. Returns a mixture of S components.
+    """
+    s = start.shape[0]
+    if mode == "sample" and target in view.sample_targets:
+        draws = view.sample(target, others, rng)
+        if not np.all(np.isfinite(draws)):
+            raise FloatingPointError(f"{view.name} produced non-finite samples of {key_name(target)}")
+        return GaussianMixture.kde(draws, bandwidth=bandwidth)
+    ridge = 1e-9 * ref_prec
+    x, e, H, _ = laplace([view], target, others, start, ridge=ridge, max_iter=max_iter)
+    H = _ridge_where_needed(H, ref_prec, null_precision)
+    cov = np.linalg.inv(H)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    log_w = -e - 0.5 * _logdet(H)
+    if not view.linear:
+        y = _draw(x, cov, rng)
+        e_y = _energy([view], target, y, others)
+        dy = y - x
+        e_lin = e + 0.5 * np.einsum("si,sij,sj->s", dy, H, dy)
+        log_w = log_w + np.clip(e_lin - e_y, -50.0, 50.0)
+    if not np.any(np.isfinite(log_w)):
+        raise FloatingPointError(f"{view.name}: all message weights to {key_name(target)} are zero")
+    log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
+    return _as_mixture(x, cov, log_w)
+
+
+# ---- evidence (unary factors) -------------------------------------------------------------
+def apply_evidence(mixture: GaussianMixture, views: Sequence[FactorView], target: int, rng: np.random.Generator,
+                   *, divide: tuple[np.ndarray, np.ndarray] | None = None, defensive: float = 0.2,
+                   max_iter: int = 8) -> GaussianMixture:
+    """``mixture(x) * prod_views exp(-error(x))`` as a mixture with the same number of components.
+
+    Each component ``N(mu_j, S_j)`` is updated by the Laplace approximation of
+    ``N(x; mu_j, S_j) exp(-E(x))`` (exact for linear evidence: a Kalman update), its
+    weight multiplied by the evidence ``int N(x; mu_j, S_j) exp(-E(x)) dx``. With
+    nonlinear evidence, each component draws ``y_j`` from the defensive proposal
+    ``(1 - defensive) N(x*_j, H_j^-1) + defensive N(mu_j, S_j)`` and is weighted by the
+    exact importance ratio, the kernel ``N(y_j, h^2 H_j^-1)`` keeping local shape.
+    ``divide = (mean (d,), cov (d, d))`` divides the result by that Gaussian (used when
+    the mixture was only a proposal).
+    """
+    if not views:
+        return mixture
+    mu = mixture.means
+    n, d = mu.shape
+    cov0 = mixture.covariances
+    prec0 = np.linalg.inv(mixture.shared_covariance) if mixture.shared else np.linalg.inv(cov0)
+    x, e, H, prior_term = laplace(views, target, {}, mu, prior_mean=mu, prior_prec=prec0, max_iter=max_iter)
+    # log int N(x; mu, S) exp(-E) dx  ~  -E(x*) + log N(x*; mu, S) + d/2 log 2pi - 1/2 log|H|
+    logdet_s = 2.0 * (np.sum(np.log(np.diag(np.linalg.cholesky(mixture.shared_covariance)))) if mixture.shared
+                      else np.sum(np.log(np.diagonal(np.linalg.cholesky(cov0), axis1=-2, axis2=-1)), -1))
+    log_z = -e - prior_term - 0.5 * logdet_s - 0.5 * _logdet(H)
+    cov = np.linalg.inv(H)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    linear = all(v.linear for v in views)
+    if linear and divide is None:
+        return _as_mixture(x, cov, mixture.log_weights + log_z)
+    # importance-corrected kernels for nonlinear evidence
+    from_kernel = rng.random(n) < defensive
+    y = np.where(from_kernel[:, None], _draw(mu, cov0, rng), _draw(x, cov, rng))
+    log_q = np.logaddexp(np.log1p(-defensive) + _gaussian_logpdf(y, x, cov),
+                         np.log(defensive) + _gaussian_logpdf(y, mu, cov0 if not mixture.shared else mixture.shared_covariance))
+    log_t = _gaussian_logpdf(y, mu, mixture.shared_covariance if mixture.shared else cov0) - _energy(views, target, y, {})
+    log_w = mixture.log_weights + log_t - log_q
+    if divide is not None:
+        log_w = log_w - _gaussian_logpdf(y, np.broadcast_to(divide[0], y.shape), divide[1])
+    if not np.any(np.isfinite(log_w)):
+        raise FloatingPointError(f"evidence on {key_name(target)}: all importance weights are zero")
+    log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
+    w = np.exp(log_w - logsumexp(log_w))
+    h = bandwidth_factor(y, w, "silverman")
+    return _as_mixture(y, (h * h) * cov, log_w)
+
+
+def evidence_belief(views: Sequence[FactorView], target: int, start: np.ndarray, n: int, rng: np.random.Generator,
+                    *, ref_prec: np.ndarray, null_precision: float = 1e-2, broaden: float = 3.0,
+                    max_iter: int = 8) -> GaussianMixture:
+    """The density ``prod_views exp(-error(x))`` of a variable that only has evidence.
+
+    Linear evidence alone gives one exact Gaussian (Laplace at ``start: (d,)``).
+    Nonlinear evidence is applied by importance sampling on ``n`` kernels spread over
+    the Gaussian of the linear evidence, or, if there is none, over the Laplace
+    approximation of all evidence broadened ``broaden`` times (then divided out).
+    """
+    lin = [v for v in views if v.linear]
+    nonlin = [v for v in views if not v.linear]
+    base = lin if lin else views
+    x, e, H, _ = laplace(base, target, {}, start[None, :], ridge=1e-9 * ref_prec, max_iter=max_iter)
+    H = _ridge_where_needed(H, ref_prec, null_precision)
+    cov = np.linalg.inv(H[0])
+    cov = 0.5 * (cov + cov.T)
+    if not nonlin:
+        return GaussianMixture.gaussian(x[0], cov)
+    divide = None
+    if not lin:
+        cov = broaden**2 * cov
+        divide = (x[0], cov)
+    kernels = GaussianMixture.kde(_draw(np.broadcast_to(x[0], (n, x.shape[1])), cov, rng))
+    return apply_evidence(kernels, nonlin if lin else views, target, rng, divide=divide, max_iter=max_iter)
