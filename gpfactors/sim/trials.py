@@ -183,8 +183,54 @@ def _worker_trial(args):
     return run_trial(targets, seed=seed, noise=noise, stop_on_fall=stop_on_fall, solver_iterations=solver_iterations)
 
 
+class TrialPool:
+    """Worker processes that keep their worlds between calls (for an imitation loop that
+    runs a batch of trials per iteration). Use as a context manager or ``close()`` it.
+
+    workers: number of processes (default: #CPUs); mp_context: start method (default
+    "fork" where available: needs no ``if __name__ == "__main__"`` guard; else "spawn").
+    """
+
+    def __init__(self, workers: int | None = None, mp_context: str | None = None):
+        import multiprocessing
+
+        self.workers = int(workers or os.cpu_count() or 1)
+        if self.workers < 1:
+            raise ValueError(f"workers: expected >= 1, got {workers}")
+        if mp_context is None:
+            mp_context = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        self._pool = multiprocessing.get_context(mp_context).Pool(processes=self.workers, initializer=_worker_init)
+
+    def run(self, targets_list, seeds=None, noise=1.0, stop_on_fall: bool = False,
+            solver_iterations: int = 50) -> list[TrialResult]:
+        """Like ``run_trials`` on this pool's workers; results in the order of ``targets_list``."""
+        jobs = _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations)
+        return self._pool.map(_worker_trial, jobs, chunksize=1)
+
+    def close(self) -> None:
+        """Stop the workers."""
+        self._pool.close()
+        self._pool.join()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations):
+    targets_list = [check_joint_targets(t, f"targets_list[{i}]") for i, t in enumerate(targets_list)]
+    seeds = list(range(len(targets_list))) if seeds is None else list(seeds)
+    if len(seeds) != len(targets_list):
+        raise ValueError(f"seeds: expected {len(targets_list)} seeds (one per trial), got {len(seeds)}")
+    noise = _as_noise(noise)
+    return [(t, s, noise, stop_on_fall, solver_iterations) for t, s in zip(targets_list, seeds)]
+
+
 def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, stop_on_fall: bool = False,
-               solver_iterations: int = 50, mp_context: str | None = None) -> list[TrialResult]:
+               solver_iterations: int = 50, mp_context: str | None = None,
+               pool: TrialPool | None = None) -> list[TrialResult]:
     """Run many trials, in parallel worker processes; results in the order of ``targets_list``.
 
     targets_list: sequence of (T_i, 21) joint-target arrays (rad).
@@ -194,24 +240,17 @@ def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, 
     mp_context: multiprocessing start method (default "fork" where available: it needs no
         ``if __name__ == "__main__"`` guard in scripts; "spawn" elsewhere). Workers build
         their own world; a world of the parent process is never used by a child.
+    pool: a ``TrialPool`` to run on (its workers keep their worlds; ``workers`` ignored).
     Other arguments as in ``run_trial``. Returns a list of ``TrialResult``.
     """
-    targets_list = [check_joint_targets(t, f"targets_list[{i}]") for i, t in enumerate(targets_list)]
-    seeds = list(range(len(targets_list))) if seeds is None else list(seeds)
-    if len(seeds) != len(targets_list):
-        raise ValueError(f"seeds: expected {len(targets_list)} seeds (one per trial), got {len(seeds)}")
+    jobs = _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations)
+    if pool is not None:
+        return pool._pool.map(_worker_trial, jobs, chunksize=1)
     if workers is None:
-        workers = min(len(targets_list), os.cpu_count() or 1)
+        workers = min(len(jobs), os.cpu_count() or 1)
     if workers < 0:
         raise ValueError(f"workers: expected >= 0, got {workers}")
-    noise = _as_noise(noise)
-    jobs = [(t, s, noise, stop_on_fall, solver_iterations) for t, s in zip(targets_list, seeds)]
     if workers <= 1 or len(jobs) <= 1:
         return [_worker_trial(j) for j in jobs]
-    import multiprocessing
-
-    if mp_context is None:
-        mp_context = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    ctx = multiprocessing.get_context(mp_context)
-    with ctx.Pool(processes=workers, initializer=_worker_init) as pool:
-        return pool.map(_worker_trial, jobs, chunksize=1)
+    with TrialPool(workers, mp_context) as tmp:
+        return tmp._pool.map(_worker_trial, jobs, chunksize=1)

@@ -9,7 +9,7 @@ import pytest
 
 from gpfactors.sim.humanoid import JOINT_NAMES, N_JOINTS, STANDING_POSE, motor_force_limits
 from gpfactors.sim.humanoid_sensors import pressure_features, torso_gyro
-from gpfactors.sim.trials import run_trial, run_trials, standing_targets
+from gpfactors.sim.trials import TrialPool, run_trial, run_trials, standing_targets
 
 
 def test_joint_vector_and_motor_limits_come_from_the_file():
@@ -116,9 +116,13 @@ def test_parallel_trials_do_not_depend_on_the_worker_count():
     targets = [standing_targets(12), make_demonstration("squat", seed=0).repetitions[0][:12],
                make_demonstration("one-leg", seed=0).repetitions[0][:12]]
     serial = run_trials(targets, seeds=[4, 5, 6], workers=1)
-    parallel = run_trials(targets, seeds=[4, 5, 6], workers=2)
-    for a, b in zip(serial, parallel):
+    with TrialPool(2) as pool:
+        parallel = run_trials(targets, seeds=[4, 5, 6], pool=pool)
+        # the same warm workers again, in another order: each trial still starts afresh
+        reordered = pool.run(targets[::-1], seeds=[6, 5, 4])[::-1]
+    for a, b, c in zip(serial, parallel, reordered):
         assert np.array_equal(a.d, b.d) and np.array_equal(a.q, b.q) and a.fall_step == b.fall_step
+        assert np.array_equal(a.d, c.d) and np.array_equal(a.q, c.q)
     with pytest.raises(ValueError, match="seeds"):
         run_trials(targets, seeds=[1])
 

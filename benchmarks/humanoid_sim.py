@@ -1,0 +1,84 @@
+"""Humanoid world speed: control steps per second with all sensors, one process and parallel.
+
+One control step = 8 physics steps at 240 Hz (1/30 s of simulated time) + the gyro and
+the 8 foot pressures read at every substep + the fall detector. Real-time factor =
+control steps per second / 30. Rows:
+
+- ``physics only``: the 8 ``stepSimulation`` calls of a control step, nothing read
+  (the floor the sensors add to);
+- ``trial, all sensors``: ``run_trial`` on the squat demonstration (63 steps, never
+  stopped at the fall), solver iterations 50 (default) and 20;
+- ``run_trials``: many such trials in W worker processes, pool start-up (fork + each
+  worker building and settling its world) included; ``TrialPool``: the same on warm
+  workers (as an imitation loop that keeps its pool); aggregate control steps per second.
+
+    python benchmarks/humanoid_sim.py [--quick] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
+
+from gpfactors.sim.demonstrations import make_demonstration  # noqa: E402
+from gpfactors.sim.humanoid import CONTROL_HZ, SUBSTEPS  # noqa: E402
+from gpfactors.sim.trials import TrialPool, run_trial, run_trials, shared_world  # noqa: E402
+
+
+def main() -> None:
+    args = parse_args("humanoid_sim", __doc__.splitlines()[0])
+    repeats = 3 if args.quick else 5
+    n_trials = 4 if args.quick else 8
+    targets = make_demonstration("squat", seed=0).repetitions[0]
+    T = targets.shape[0]
+    rows = []
+
+    world = shared_world()
+    import pybullet as p
+
+    def physics_only():
+        world.reset()
+        for _ in range(T * SUBSTEPS):
+            p.stepSimulation(physicsClientId=world.client)
+
+    t = median_time(physics_only, repeats=repeats)
+    rows.append({"case": "physics only (no sensors)", "workers": 1, "steps_per_s": T / t,
+                 "real_time_factor": T / t / CONTROL_HZ})
+    for iters in (50, 20):
+        shared_world(iters)
+        t = median_time(lambda: run_trial(targets, seed=0, solver_iterations=iters), repeats=repeats)
+        rows.append({"case": f"trial, all sensors, {iters} solver it.", "workers": 1, "steps_per_s": T / t,
+                     "real_time_factor": T / t / CONTROL_HZ})
+
+    batch = [targets] * n_trials
+    for workers in sorted({2, os.cpu_count() or 1}):
+        t0 = time.perf_counter()
+        run_trials(batch, seeds=list(range(n_trials)), workers=workers)
+        t = time.perf_counter() - t0
+        rows.append({"case": f"run_trials x{n_trials}, incl. pool start-up", "workers": workers,
+                     "steps_per_s": n_trials * T / t, "real_time_factor": n_trials * T / t / CONTROL_HZ})
+        with TrialPool(workers) as pool:
+            pool.run([targets[:2]] * workers)  # workers build their worlds
+            t = median_time(lambda: pool.run(batch, seeds=list(range(n_trials))), repeats=max(1, repeats // 2),
+                            warmup=0)
+        rows.append({"case": f"TrialPool x{n_trials}, warm workers", "workers": workers,
+                     "steps_per_s": n_trials * T / t, "real_time_factor": n_trials * T / t / CONTROL_HZ})
+
+    base = rows[1]["steps_per_s"]
+    for r in rows:
+        r["ratio_vs_trial_50it"] = r["steps_per_s"] / base
+    print(f"load average at the end: {os.getloadavg()}")
+    print_table(rows, ["case", "workers", "steps_per_s", "real_time_factor", "ratio_vs_trial_50it"])
+    write_json(args.json, {"rows": rows, "control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "motion_length": T,
+                           "load_average": os.getloadavg(), "quick": args.quick})
+
+
+if __name__ == "__main__":
+    main()
