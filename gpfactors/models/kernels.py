@@ -173,8 +173,8 @@ class RBFKernel(Kernel):
         shift = x2.detach().mean(0)
         a = (x1 - shift) / self.lengthscale
         b = (x2 - shift) / self.lengthscale
-        sq = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * (a @ b.T)
-        return var * torch.exp(-0.5 * sq.clamp_min(0.0))
+        sq = torch.addmm((a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :], a, b.T, alpha=-2.0)
+        return var * torch.exp(sq.clamp_min(0.0) * -0.5)
 
     def numpy_kernel(self) -> "NumpyRBF":
         return NumpyRBF(self.lengthscale.detach().cpu().numpy(), float(self.variance.detach()))
@@ -239,7 +239,7 @@ class LinearKernel(Kernel):
         psi = self.psi
         if diag:
             return (x1 * x2 * psi[:-1]).sum(-1) + psi[-1]
-        return (x1 * psi[:-1]) @ x2.T + psi[-1]
+        return torch.addmm(psi[-1].expand(1, 1), x1 * psi[:-1], x2.T)
 
     def numpy_kernel(self) -> "NumpyLinear":
         return NumpyLinear(self.psi.detach().cpu().numpy())

@@ -134,6 +134,39 @@ def test_nll_gradient_matches_finite_differences_hyperparameters_and_X():
     assert np.abs(gX).max() > 1e-2  # the X gradient is not trivially zero
 
 
+def test_nll_gradient_wrt_Y_and_against_autograd_through_cholesky():
+    """CGPDM's dynamics targets Y depend on latent X: d NLL / d Y must be right too; and the
+    closed-form backward equals autograd through a plain Cholesky."""
+    X, Y = _data(N=10)
+    k = _kernel()
+    noise = torch.tensor(0.07, dtype=torch.float64, requires_grad=True)
+    w = torch.tensor([0.8, 1.7], dtype=torch.float64, requires_grad=True)
+    Xt = torch.tensor(X, requires_grad=True)
+    Yt = torch.tensor(Y, requires_grad=True)
+    multi_output_nll(k, noise, Xt, Yt, w).backward()
+
+    def f(v):
+        with torch.no_grad():
+            return float(multi_output_nll(k, noise, torch.as_tensor(X), torch.as_tensor(v), w))
+
+    np.testing.assert_allclose(Yt.grad.numpy(), _central_grad(f, Y), rtol=1e-6, atol=1e-7)
+
+    # reference: the same NLL written with autograd through torch.linalg.cholesky
+    params = [noise, w, Xt, Yt] + list(k.parameters())
+    got = [p.grad.clone() for p in [noise, w, Xt, Yt]] + [p.grad.clone() for p in k.parameters()]
+    for p in params:
+        p.grad = None
+    N, D = Y.shape
+    K = k(Xt, Xt) + noise * torch.eye(N, dtype=torch.float64)
+    L = torch.linalg.cholesky(K)
+    V = torch.linalg.solve_triangular(L, Yt, upper=False)
+    ref = (0.5 * ((V * V).sum(0) * w**2).sum() + D * torch.log(torch.diagonal(L)).sum()
+           - N * torch.log(w).sum() + 0.5 * N * D * np.log(2 * np.pi))
+    ref.backward()
+    for g, p in zip(got, params):
+        np.testing.assert_allclose(g.numpy(), p.grad.numpy(), rtol=1e-10, atol=1e-12)
+
+
 def test_model_nll_gradient_matches_finite_differences():
     """Same check through GPRegression's own raw parameters (kernel, noise, output scales)."""
     gp, _, _ = _model()
