@@ -39,6 +39,15 @@ import gtsam
 import numpy as np
 
 
+def as_generator(rng) -> np.random.Generator:
+    """``rng`` as a ``numpy.random.Generator``: a Generator is used as is, an int is a seed."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        return np.random.default_rng(int(rng))
+    raise ValueError(f"rng must be a numpy.random.Generator or an int seed, got {type(rng).__name__}")
+
+
 def key_name(key: int) -> str:
     """Human-readable name of a gtsam key (``x3`` for ``X(3)``, else the integer)."""
     return gtsam.DefaultKeyFormatter(key)
@@ -88,7 +97,10 @@ class BatchedFactor(gtsam.CustomFactor):
         raise NotImplementedError
 
     def sample(self, target_key: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
-        """Draw ``target_key`` given the factor's other keys: ``(S, dim_target)``."""
+        """Draw ``target_key`` given the factor's other keys: ``(S, dim_target)``.
+
+        ``rng``: a ``numpy.random.Generator`` (or an int seed, see :func:`as_generator`).
+        """
         raise NotImplementedError(f"{type(self).__name__} is not a conditional density of {key_name(target_key)}")
 
     # ---- optional: stacking (see the module docstring) ----------------------------

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
+from gpfactors.factors.base import BatchedFactor, as_generator, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_vector, check_prediction, check_predictor, distinct_keys
 
 
@@ -166,7 +166,7 @@ class GPDynamicsFactor(BatchedFactor):
         Z = self.gp_inputs(batch)
         mean, var = self.predictor.mean_var(Z)
         check_prediction(type(self).__name__, mean, var, (Z.shape[0], self.residual_dim))
-        draw = mean + np.sqrt(var) * rng.standard_normal(mean.shape)
+        draw = mean + np.sqrt(var) * as_generator(rng).standard_normal(mean.shape)
         if self.base is not None:
             draw = draw + batch[self.base]
         return draw

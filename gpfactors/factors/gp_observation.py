@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor
+from gpfactors.factors.base import BatchedFactor, as_generator
 from gpfactors.factors.validation import as_key, as_vector, check_prediction, check_predictor
 
 
@@ -97,4 +97,4 @@ class GPObservationFactor(BatchedFactor):
         X = self.check_batch(batch)[self.key]
         mean, var = self.predictor.mean_var(X)
         check_prediction(type(self).__name__, mean, var, (X.shape[0], self.predictor.output_dim))
-        return mean + np.sqrt(var) * rng.standard_normal(mean.shape)
+        return mean + np.sqrt(var) * as_generator(rng).standard_normal(mean.shape)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
+from gpfactors.factors.base import BatchedFactor, as_generator, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_matrix, as_vector, covariance_factor
 
 
@@ -88,5 +88,5 @@ class LinearGaussianFactor(BatchedFactor):
         if self.z_key is None or target_key != self.z_key:
             return super().sample(target_key, batch, rng)
         A = self.check_batch(batch, [self.a_key])[self.a_key]
-        eps = rng.standard_normal((A.shape[0], self.C.shape[0]))
+        eps = as_generator(rng).standard_normal((A.shape[0], self.C.shape[0]))
         return A @ self.C.T + self.mean + eps @ self.L.T

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, key_name, repeat_block
+from gpfactors.factors.base import BatchedFactor, as_generator, key_name, repeat_block
 from gpfactors.factors.validation import as_key, as_positive
 
 
@@ -59,4 +59,4 @@ class SmoothnessFactor(BatchedFactor):
             return super().sample(target_key, batch, rng)
         other = self.next if target_key == self.prev else self.prev
         given = self.check_batch(batch, [other])[other]
-        return given + self.sigma * rng.standard_normal(given.shape)
+        return given + self.sigma * as_generator(rng).standard_normal(given.shape)

@@ -168,6 +168,9 @@ class FactorContract:
             np.testing.assert_allclose(np.cov(r.T).reshape(r.shape[1], r.shape[1]), np.eye(r.shape[1]), atol=0.05)
             again = factor.sample(target, given, np.random.default_rng(3))
             np.testing.assert_array_equal(draws, again)
+            np.testing.assert_array_equal(factor.sample(target, given, 3), draws)  # an int is a seed
+            with pytest.raises(ValueError, match="rng must be a numpy.random.Generator"):
+                factor.sample(target, given, "seed")
 
 
     def test_stacked_residuals_equal_each_factors_own(self):
