@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.linalg.blas as _blas
 import torch
 from torch import nn
 
@@ -358,6 +359,11 @@ class PreparedKernel:
     #: whether the ``K`` returned by ``cross(Z)`` is the cache itself
     aliases_cache: bool = False
 
+    def add_cross_into(self, Z: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``K += k(Z, X)`` for ``K: (S, N)``; returns ``K`` (subclasses may avoid the temporary)."""
+        K += self.cross(Z, keep_cache=False)[0]
+        return K
+
 
 class NumpyRBF(NumpyKernel):
     """Numpy twin of :class:`RBFKernel`: ``s2 * exp(-0.5 * sum((x - x')**2 / ell**2))``.
@@ -406,6 +412,8 @@ class _PreparedRBF(PreparedKernel):
         self.XsT = np.ascontiguousarray(Xs.T)  # (q, N): Zs @ XsT is the cross term
         # exponent = Zs.Xs - 0.5|Zs|^2 - 0.5|Xs|^2 + log s2; fold constants into c (N,)
         self.c = math.log(k.variance) - 0.5 * (Xs * Xs).sum(1)
+        # one GEMM for the whole exponent: [Zs, 1, |Zs|^2] @ [Xs^T; c; -1/2]  (q+2, N)
+        self.XaugT = np.ascontiguousarray(np.vstack([self.XsT, self.c[None, :], np.full((1, N), -0.5)]))
         # for the mean Jacobian: sum_n k_sn alpha_nd X_nj = K @ AX, AX (N, D*q)
         self.AX = (alpha[:, :, None] * X[:, None, :]).reshape(N, D * q)
         self.alphaT = np.ascontiguousarray(alpha.T)  # (D, N): row-major GEMV for mean_one
@@ -413,11 +421,14 @@ class _PreparedRBF(PreparedKernel):
         self.q = q
 
     def _exponent(self, Z: np.ndarray) -> np.ndarray:
-        Zs = (Z - self.shift) * self.inv_ell
-        E = Zs @ self.XsT
-        E += self.c
-        E -= 0.5 * np.einsum("ij,ij->i", Zs, Zs)[:, None]
-        return E
+        S, q = Z.shape
+        Za = np.empty((S, q + 2))
+        Zs = Za[:, :q]
+        np.subtract(Z, self.shift, out=Zs)
+        Zs *= self.inv_ell
+        Za[:, q] = 1.0
+        Za[:, q + 1] = np.einsum("ij,ij->i", Zs, Zs)
+        return Za @ self.XaugT
 
     def cross(self, Z: np.ndarray, keep_cache: bool = True):
         E = self._exponent(Z)
@@ -486,6 +497,7 @@ class _PreparedLinear(PreparedKernel):
         self.w = k.w
         self.b = k.b
         self.XwT = np.ascontiguousarray((X * k.w).T)  # (q, N)
+        self.Xw1_f = np.asfortranarray(np.hstack([X * k.w, np.full((X.shape[0], 1), k.b)]))  # (N, q+1)
         # k(Z, X) @ alpha = Z @ A + a0 with A = diag(w) X^T alpha (q, D), a0 = b * sum_n alpha_n
         self.A = self.XwT @ alpha
         self.a0 = self.b * alpha.sum(0)
@@ -494,6 +506,19 @@ class _PreparedLinear(PreparedKernel):
         K = Z @ self.XwT
         K += self.b
         return K, None
+
+    def add_cross_into(self, Z: np.ndarray, K: np.ndarray) -> np.ndarray:
+        S, q = Z.shape
+        if S < 16 or not K.flags.c_contiguous:
+            K += Z @ self.XwT
+            K += self.b
+            return K
+        # K^T (N, S), Fortran view of K, += [X w, b] @ [Z, 1]^T: one BLAS call, no temporary
+        Z1 = np.empty((S, q + 1), order="F")
+        Z1[:, :q] = Z
+        Z1[:, q] = 1.0
+        KT = _blas.dgemm(1.0, self.Xw1_f, Z1, beta=1.0, c=K.T, trans_b=1, overwrite_c=1)
+        return KT.T
 
     def diag(self, Z: np.ndarray) -> np.ndarray:
         return (Z * Z) @ self.w + self.b
@@ -544,16 +569,21 @@ class _PreparedSum(PreparedKernel):
         self.parts = parts
 
     def cross(self, Z: np.ndarray, keep_cache: bool = True):
+        # parts without a cache (linear) go last so that they accumulate into K in place
+        order = sorted(range(len(self.parts)), key=lambda i: isinstance(self.parts[i], _PreparedLinear))
         if not keep_cache:
-            K, _ = self.parts[0].cross(Z, keep_cache=False)
-            for p in self.parts[1:]:
-                K += p.cross(Z, keep_cache=False)[0]
+            K, _ = self.parts[order[0]].cross(Z, keep_cache=False)
+            for i in order[1:]:
+                K = self.parts[i].add_cross_into(Z, K)
             return K, None
-        caches = []
+        caches = [None] * len(self.parts)
         K = None
-        for p in self.parts:
-            Kp, c = p.cross(Z)
-            caches.append(c)
+        for i in order:
+            p = self.parts[i]
+            if K is not None and isinstance(p, _PreparedLinear):
+                K = p.add_cross_into(Z, K)
+                continue
+            Kp, caches[i] = p.cross(Z)
             if K is None:
                 K = Kp.copy() if p.aliases_cache else Kp
             else:
