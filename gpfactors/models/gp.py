@@ -208,7 +208,8 @@ class FitResult(NamedTuple):
     converged : bool
         True if the optimiser stopped on its tolerance before ``max_iter``.
     stop_reason : str
-        ``"converged"``, ``"max_iter"``, or ``"numerical: ..."`` when an evaluation gave a
+        ``"converged"``, ``"max_iter"``, ``"max_eval"`` (L-BFGS evaluation budget), or
+        ``"numerical: ..."`` when an evaluation gave a
         non-finite loss/gradient or a hopeless kernel matrix (fitting then stops).
         In every case the model ends in the best finite state seen, never NaN.
     """
@@ -409,8 +410,10 @@ class GPRegression(nn.Module):
                     return loss.detach()  # LBFGS reads float(loss); gradients are in p.grad
 
                 opt.step(closure)
-                n_iter = opt.state[opt._params[0]].get("n_iter", 0)
-                if n_iter < max_iter:
+                state = opt.state[opt._params[0]]
+                if state.get("func_evals", 0) >= opt.defaults["max_eval"]:
+                    stop_reason = "max_eval"
+                elif state.get("n_iter", 0) < max_iter:
                     stop_reason, converged = "converged", True
             else:
                 opt = torch.optim.Adam(params, lr=lr)
