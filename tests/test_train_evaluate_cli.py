@@ -3,9 +3,19 @@
 import json
 
 import numpy as np
+import pytest
+import torch
 
 from gpfactors.cli import main
 from gpfactors.sim.dataset import ClothTrajectory, write_cloth_dataset
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def small_dataset(folder, n=5, T=12, seed=1):

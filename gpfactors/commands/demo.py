@@ -1,102 +1,179 @@
-"""`gpfactors demo`: a small GP-factor demo (until the cloth pipeline takes over this verb).
+"""``gpfactors demo``: the main job. Cloth swings -> CGPDM -> held-out rollouts vs baselines.
 
-A damped pendulum is simulated; a GP learns its one-step change from random transitions;
-the GP becomes GPDynamicsFactors of a gtsam graph together with noisy angle
-measurements; ``gpfactors.inference.optimize`` recovers the full state trajectory
-(angle *and* the unmeasured angular velocity) and ``gtsam.Marginals`` its uncertainty.
+By default it simulates a small large-swing dataset with the PyBullet cloth world
+(``gpfactors.sim``; 60 degrees, ``--train`` + ``--test`` trajectories), or reads one in
+the real layout with ``--data DIR`` (e.g. ``../shared/data/cloth/8x8_rng_swing_60_deg``;
+then the first ``--train`` trajectories train and the last ``--test`` ones test).
+It trains a CGPDM (d = 5), rolls out every held-out trajectory open loop from its first
+two observations on its own controls, and prints Eq. 21 errors (data frame, %) and
+train / predict times beside the two baselines. Plots go to ``--out``:
+``latent_trajectories.png``, ``predicted_vs_true.png``, ``error_over_time.png``, with
+``results.json`` and the trained ``model.npz``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-HELP = "small GP-factor demo: learn pendulum dynamics, MAP-smooth a noisy trajectory in gtsam"
-
-DT, DAMPING, GRAVITY = 0.05, 0.3, 9.81
+HELP = "main job: simulate cloth swings, train a CGPDM, roll out held-out swings vs baselines, save plots"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, default=200, help="trajectory length T (default: %(default)s)")
-    parser.add_argument("--train", type=int, default=80, help="GP training transitions (default: %(default)s)")
-    parser.add_argument("--noise", type=float, default=0.1, help="angle measurement noise, rad (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON to this path")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="a dataset folder in the real layout instead of simulating one")
+    parser.add_argument("--angle", type=float, default=60.0, help="simulated swing inclination, degrees (default: %(default)s)")
+    parser.add_argument("--train", type=int, default=5, help="training trajectories (default: %(default)s)")
+    parser.add_argument("--test", type=int, default=5, help="held-out test trajectories (default: %(default)s)")
+    parser.add_argument("--steps", type=int, default=None, help="simulated steps per trajectory (default: 102)")
+    parser.add_argument("--latent-dim", type=int, default=5, help="latent dimension d (default: %(default)s)")
+    parser.add_argument("--adam-steps", type=int, default=200, help="Adam steps (default: %(default)s)")
+    parser.add_argument("--lbfgs-steps", type=int, default=50, help="L-BFGS iterations (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="simulation seed (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("gpfactors_demo"), help="output folder (default: %(default)s)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results JSON here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads for training (default: torch's choice; 1 is faster on a busy machine)")
 
 
-def pendulum_step(x: np.ndarray) -> np.ndarray:
-    """One semi-implicit Euler step of a damped pendulum; ``x: (..., 2)`` = (angle, velocity)."""
-    theta, omega = x[..., 0], x[..., 1]
-    omega = omega + DT * (-GRAVITY * np.sin(theta) - DAMPING * omega)
-    return np.stack([theta + DT * omega, omega], axis=-1)
+def _dataset(args):
+    from gpfactors.sim.dataset import load_cloth_dataset
+
+    if args.data is not None:
+        everything = load_cloth_dataset(args.data)
+        if len(everything) < args.train + args.test:
+            raise ValueError(f"--data: {len(everything)} trajectories, need --train + --test = {args.train + args.test}")
+        return everything[:args.train], everything[-args.test:], f"{args.data}"
+    from gpfactors.sim.swing_dataset import make_swing_dataset
+
+    trajs = make_swing_dataset(args.angle, "large", n_trajectories=args.train + args.test, seed=args.seed,
+                               n_steps=args.steps, progress=not args.no_progress)
+    return trajs[:args.train], trajs[args.train:], f"simulated large swings, {args.angle:g} deg, seed {args.seed}"
 
 
 def run(args: argparse.Namespace) -> int:
-    import gtsam
-    from gtsam.symbol_shorthand import X
+    if args.train < 1 or args.test < 1:
+        print("gpfactors demo: error: need --train >= 1 and --test >= 1", file=sys.stderr)
+        return 2
+    if args.steps is not None and args.steps < 3:
+        print("gpfactors demo: error: need --steps >= 3", file=sys.stderr)
+        return 2
+    import numpy as np
 
-    from gpfactors.factors import GPDynamicsFactor, LinearGaussianFactor
-    from gpfactors.inference import optimize
-    from gpfactors.models.gp import GPRegression
-    from gpfactors.models.kernels import RBFKernel
+    from gpfactors.models.cgpdm import CGPDM
+    from gpfactors.models.evaluation import evaluate_with_baselines
 
-    if args.steps < 2 or args.train < 5 or not args.noise > 0:
-        raise SystemExit("gpfactors demo: need --steps >= 2, --train >= 5 and --noise > 0")
-    start = time.perf_counter()
-    rng = np.random.default_rng(args.seed)
+    if args.threads is not None:
+        import torch
 
-    # 1. data: random transitions of the true system (inputs x_t, targets x_{t+1} - x_t)
-    inputs = rng.uniform([-2.5, -5.0], [2.5, 5.0], size=(args.train, 2))
-    targets = pendulum_step(inputs) - inputs + 1e-3 * rng.normal(size=inputs.shape)
-    gp = GPRegression(inputs, targets, RBFKernel(2, lengthscale=[1.0, 2.0]), noise_var=1e-4)
-    gp.fit(method="lbfgs", max_iter=100)
-    predictor = gp.predictor()
-    print(f"[1/3] GP trained on {args.train} transitions (noise var {float(gp.noise_var.detach()):.2e})")
-
-    # 2. a trajectory of the true system, angle measured with noise
-    truth = np.zeros((args.steps, 2))
-    truth[0] = [2.0, 0.0]
-    for t in range(1, args.steps):
-        truth[t] = pendulum_step(truth[t - 1])
-    measured = truth[:, 0] + args.noise * rng.normal(size=args.steps)
-
-    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for t in range(args.steps):
-        graph.add(LinearGaussianFactor(X(t), np.array([[1.0, 0.0]]), [args.noise**2], measured=[measured[t]]))
-        initial.insert(X(t), np.array([measured[t], 0.0]))  # velocity unknown: start at 0
-        if t > 0:
-            graph.add(GPDynamicsFactor(predictor, X(t), [X(t - 1)], base=X(t - 1)))
-    print(f"[2/3] graph: {graph.size()} factors over {args.steps} states")
-
-    # 3. MAP and marginals
-    result, info = optimize(graph, initial, return_info=True)
-    estimate = np.array([result.atVector(X(t)) for t in range(args.steps)])
-    marginals = gtsam.Marginals(graph, result)
-    sd = np.array([np.sqrt(np.diag(marginals.marginalCovariance(X(t)))) for t in range(args.steps)])
-    figures = {
-        "steps": args.steps,
-        "lm_iterations": info.iterations,
-        "initial_error": info.errors[0],
-        "final_error": info.errors[-1],
-        "angle_rmse_measured": float(np.sqrt(np.mean((measured - truth[:, 0]) ** 2))),
-        "angle_rmse_map": float(np.sqrt(np.mean((estimate[:, 0] - truth[:, 0]) ** 2))),
-        "velocity_rmse_map": float(np.sqrt(np.mean((estimate[:, 1] - truth[:, 1]) ** 2))),
-        "velocity_rms": float(np.sqrt(np.mean(truth[:, 1] ** 2))),
-        "mean_marginal_sd": sd.mean(axis=0).tolist(),
-        "seconds": time.perf_counter() - start,
+        torch.set_num_threads(max(1, args.threads))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        t0 = time.perf_counter()
+        train, test, source = _dataset(args)
+        data_s = time.perf_counter() - t0
+        print(f"[1/4] data: {source}; {len(train)} training + {len(test)} test trajectories "
+              f"of {train[0].n_steps} steps ({data_s:.1f} s)")
+        model = CGPDM(latent_dim=args.latent_dim)
+        report = model.fit(train, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps,
+                           progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"gpfactors demo: error: {exc}", file=sys.stderr)
+        return 2
+    d = model.latent_dim
+    print(f"[2/4] CGPDM trained on N = {int(model.lengths.sum())} points in {report.seconds:.1f} s "
+          f"(loss {report.losses[0]:.6g} -> {report.final_loss:.6g}, {report.stop_reason}); frame: {report.frame}; "
+          f"PCA variance ratio with d = {d}: {report.pca_variance_ratio[min(d, len(report.pca_variance_ratio)) - 1]:.5f}")
+    print(f"      {report.controls}")
+    t1 = time.perf_counter()
+    evals = evaluate_with_baselines(model, test, name="cgpdm")
+    print(f"[3/4] held-out rollouts ({time.perf_counter() - t1:.1f} s); Eq. 21 relative error, % (data frame), "
+          f"mean [95% t-interval] over {len(test)} trajectories")
+    print(f"      {'model':>14}  {'eps_mean':>8}  {'ci95':>16}  {'eps_sum':>8}  {'ms/step':>8}")
+    for name, ev in evals.items():
+        ci = "n/a" if ev.eps_mean.ci95 is None else f"[{ev.eps_mean.ci95[0]:.2f}, {ev.eps_mean.ci95[1]:.2f}]"
+        print(f"      {name:>14}  {ev.eps_mean.mean:8.2f}  {ci:>16}  {ev.eps_sum.mean:8.1f}  "
+              f"{ev.predict_ms_per_step:8.4f}")
+    model_path = model.save(out / "model.npz")
+    plots = _plots(model, test, evals, out)
+    results = {
+        "source": source, "n_train": len(train), "n_test": len(test), "N": int(model.lengths.sum()),
+        "train_seconds": report.seconds, "stop_reason": report.stop_reason, "frame": report.frame,
+        "pca_variance_ratio": [float(v) for v in report.pca_variance_ratio],
+        "models": {name: ev.to_dict() for name, ev in evals.items()},
+        "plots": [str(p) for p in plots], "model": str(model_path),
     }
-    print(f"[3/3] MAP in {info.iterations} LM iterations ({info.reason}); error {info.errors[0]:.3g} -> "
-          f"{info.errors[-1]:.3g}")
-    print(f"  angle RMSE: measurements {figures['angle_rmse_measured']:.4f} rad, MAP {figures['angle_rmse_map']:.4f} rad")
-    print(f"  velocity (never measured) RMSE: MAP {figures['velocity_rmse_map']:.4f} rad/s "
-          f"(velocity RMS {figures['velocity_rms']:.3f})")
-    print(f"  mean marginal sd (angle, velocity): {sd.mean(axis=0).round(4).tolist()}")
-    print(f"  done in {figures['seconds']:.1f} s")
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=2) + "\n")
-    return 0
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"[4/4] plots: {', '.join(p.name for p in plots)} in {out}/; model: {model_path.name}")
+    return 0 if np.isfinite(evals["cgpdm"].eps_mean.mean) else 1
+
+
+def _plots(model, test, evals, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    paths = []
+    # 1. latent trajectories: training latents and the held-out rollouts
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    start = 0
+    for T in model.lengths:
+        X = model.X[start:start + T]
+        axes[0].plot(X[:, 0], X[:, 1], color="0.6", lw=0.8)
+        start += T
+    for traj in test:
+        X0 = model.observations_to_latent(traj.states[:2])
+        X = model.rollout(X0[0], X0[1], traj.controls)
+        axes[0].plot(X[:, 0], X[:, 1], lw=1.2)
+    axes[0].set(xlabel="latent 1", ylabel="latent 2", title="latent space: training (grey), held-out rollouts")
+    for j in range(min(model.latent_dim, 5)):
+        axes[1].plot(model.X[:model.lengths[0], j], label=f"x{j + 1}")
+    axes[1].set(xlabel="step", ylabel="latent value", title="latent coordinates, first training trajectory")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "latent_trajectories.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    # 2. predicted vs true cloth (first test trajectory) at four steps
+    Y = test[0].states
+    P = evals["cgpdm"].predictions[0]
+    steps = np.linspace(2, Y.shape[0] - 1, 4).astype(int)
+    fig = plt.figure(figsize=(14, 3.8))
+    for i, t in enumerate(steps):
+        ax = fig.add_subplot(1, 4, i + 1, projection="3d")
+        tru, pre = Y[t].reshape(-1, 3), P[t].reshape(-1, 3)
+        ax.scatter(tru[:, 0], tru[:, 1], tru[:, 2], s=6, c="k", label="true")
+        ax.scatter(pre[:, 0], pre[:, 1], pre[:, 2], s=6, c="tab:red", label="CGPDM")
+        ax.set_title(f"step {t}")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        if i == 0:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out / "predicted_vs_true.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    # 3. error over time, mean over test trajectories
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, ev in evals.items():
+        L = min(e.per_step.size for e in ev.per_trajectory)
+        curve = np.mean([e.per_step[:L] for e in ev.per_trajectory], axis=0)
+        ax.plot(np.arange(2, 2 + L), curve, label=f"{name} (mean {ev.eps_mean.mean:.1f}%)")
+    ax.set(xlabel="step", ylabel="relative error, %", title="held-out rollouts: Eq. 21 error per step", yscale="log")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out / "error_over_time.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths

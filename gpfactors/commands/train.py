@@ -25,9 +25,10 @@ def train_cgpdm(args: argparse.Namespace, trajectories):
     from gpfactors.models.cgpdm import CGPDM
 
     torch.manual_seed(args.seed)  # CGPDM training is deterministic; the seed is recorded for models that sample
-    model = CGPDM(latent_dim=args.latent_dim, frame=args.frame, neighbours=args.neighbours)
+    model = CGPDM(latent_dim=args.latent_dim, frame=args.frame, neighbours=args.neighbours,
+                  latent_training=args.latent_training)
     report = model.fit(trajectories, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps, lr=args.lr,
-                       progress=not args.no_progress)
+                       latent_steps=args.latent_steps, progress=not args.no_progress)
     summary = {
         "model_type": model.model_type,
         "trajectories": [int(k) for k in model.trajectory_indices],
@@ -54,7 +55,12 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame observations are modelled in (default: grasp where a grasped node is detected)")
     parser.add_argument("--neighbours", type=int, default=3,
                         help="k of the latent mapping rule for new observations (default: %(default)s)")
-    parser.add_argument("--adam-steps", type=int, default=300, help="Adam steps (default: %(default)s)")
+    parser.add_argument("--latent-training", choices=["fixed", "staged", "joint"], default="fixed",
+                        help="latent points: kept at PCA (default), PCA then a short joint refinement, "
+                             "or joint with the hyperparameters from the start (the paper's Eq. 8)")
+    parser.add_argument("--latent-steps", type=int, default=50,
+                        help="joint Adam steps of --latent-training staged (default: %(default)s)")
+    parser.add_argument("--adam-steps", type=int, default=200, help="Adam steps (default: %(default)s)")
     parser.add_argument("--lbfgs-steps", type=int, default=100, help="L-BFGS iterations after Adam (default: %(default)s)")
     parser.add_argument("--lr", type=float, default=0.01, help="Adam learning rate (default: %(default)s)")
 
@@ -69,12 +75,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="MODEL", help="where to save the trained model (.npz)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the training summary as JSON")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads for training (default: torch's choice; 1 is faster for small N or a busy machine)")
     add_model_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from gpfactors.sim.dataset import load_cloth_dataset
 
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
     try:
         trajectories = load_cloth_dataset(args.data, args.trajectories)
         model, summary = MODELS[args.model](args, trajectories)

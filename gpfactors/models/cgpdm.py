@@ -196,12 +196,16 @@ class CGPDM:
         Include the linear + bias term of Eq. 14 in the dynamics kernel.
     noise_floor : float
         Lower bound of both GPs' noise variances (in normalised units).
+    latent_training : "fixed", "staged" or "joint"
+        How X is trained (see :meth:`fit`): kept at PCA while the hyperparameters train
+        (default: the most accurate rollouts measured on the large swings); PCA first,
+        then a short joint refinement; or jointly from the start (the paper's Eq. 8).
     """
 
     model_type = "cgpdm"
 
     def __init__(self, latent_dim: int = 5, frame: str = "auto", neighbours: int = 3, linear_term: bool = True,
-                 noise_floor: float = 1e-6):
+                 noise_floor: float = 1e-6, latent_training: str = "fixed"):
         if int(latent_dim) != latent_dim or latent_dim < 1:
             raise ValueError(f"latent_dim: expected a positive integer, got {latent_dim}")
         if frame not in ("auto", "grasp", "world"):
@@ -215,6 +219,9 @@ class CGPDM:
         self.neighbours = int(neighbours)
         self.linear_term = bool(linear_term)
         self.noise_floor = float(noise_floor)
+        if latent_training not in ("staged", "joint", "fixed"):
+            raise ValueError(f"latent_training: expected 'staged', 'joint' or 'fixed', got {latent_training!r}")
+        self.latent_training = latent_training
         self.objective: CGPDMObjective | None = None
         self.report: TrainingReport | None = None
 
@@ -261,21 +268,36 @@ class CGPDM:
     # ------------------------------------------------------------------------------------
     # training
     # ------------------------------------------------------------------------------------
-    def fit(self, trajectories, adam_steps: int = 200, lbfgs_steps: int = 200, lr: float = 0.01,
-            progress: bool = False, callback=None, indices=None) -> TrainingReport:
+    def fit(self, trajectories, adam_steps: int = 200, lbfgs_steps: int = 100, lr: float = 0.01,
+            latent_steps: int = 50, latent_lr: float = 0.002, progress: bool = False, callback=None,
+            indices=None) -> TrainingReport:
         """Train on ``trajectories`` (ClothTrajectory objects or ``(Y (T, D), U (T, c))`` pairs).
 
-        PCA initialisation of X, then ``adam_steps`` Adam steps (learning rate ``lr``) and
-        up to ``lbfgs_steps`` L-BFGS iterations (strong Wolfe), jointly over X and all
-        hyperparameters. ``progress`` shows a tqdm bar with the loss; ``callback(stage,
-        count, loss)`` is called after every evaluation. Returns a :class:`TrainingReport`.
+        PCA initialisation of X, then (``latent_training`` of the constructor):
+
+        - ``"fixed"`` (default): X stays at its PCA values; ``adam_steps`` Adam steps
+          (learning rate ``lr``) and up to ``lbfgs_steps`` L-BFGS iterations train all
+          hyperparameters of both GPs (measured best for rollouts, BENCHMARKS.md);
+        - ``"staged"``: ``adam_steps`` Adam steps (learning rate ``lr``) and up to
+          ``lbfgs_steps`` L-BFGS iterations over the hyperparameters with X at its PCA
+          values, then ``latent_steps`` Adam steps (``latent_lr``) jointly over X and all
+          hyperparameters (Eq. 8);
+        - ``"joint"``: the Adam and L-BFGS stages run jointly over X and all
+          hyperparameters from the start (the paper's procedure; it overfits X on the
+          large swings, see BENCHMARKS.md);
+
+        ``progress`` shows a tqdm bar with the loss; ``callback(stage, count, loss)`` is
+        called after every evaluation. Returns a :class:`TrainingReport`.
 
         Raises ValueError on bad input (mismatched Y/U lengths, T < 3, NaN, d > D) and
         NumericalError if the loss is not finite at the PCA initialisation.
         """
-        for name, v in (("adam_steps", adam_steps), ("lbfgs_steps", lbfgs_steps)):
+        for name, v in (("adam_steps", adam_steps), ("lbfgs_steps", lbfgs_steps), ("latent_steps", latent_steps)):
             if int(v) != v or v < 0:
                 raise ValueError(f"{name}: expected a non-negative integer, got {v}")
+        for name, v in (("lr", lr), ("latent_lr", latent_lr)):
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name}: expected a positive number, got {v}")
         self._prepare(trajectories, indices)
         pca = PCA.fit(self.Yn, self.latent_dim)
         ratio = PCA.fit(self.Yn, min(10, *self.Yn.shape)).explained_variance_ratio.cumsum()
@@ -284,7 +306,10 @@ class CGPDM:
         self.objective = CGPDMObjective(self.Yn, self.V, X0, self.prev, self.curr, self.nxt,
                                         linear_term=self.linear_term, noise_floor=self.noise_floor)
         obj = self.objective
-        params = [p for p in obj.parameters() if p.requires_grad]
+        everything = list(obj.parameters())
+        hyper = [p for p in everything if p is not obj.X]
+        first = everything if self.latent_training == "joint" else hyper
+        last_steps = int(latent_steps) if self.latent_training == "staged" else 0
         t_start = time.perf_counter()
         with torch.no_grad():
             try:
@@ -294,15 +319,18 @@ class CGPDM:
         if not math.isfinite(loss0):
             raise NumericalError(f"CGPDM loss is not finite at the PCA initialisation ({loss0})")
         losses = [loss0]
-        best = {"loss": loss0, "state": [p.detach().clone() for p in params]}
+        best = {"loss": loss0, "state": [p.detach().clone() for p in everything]}
+        total = int(adam_steps) + int(lbfgs_steps) + last_steps
         bar = None
         if progress:
             from tqdm.auto import tqdm
-            bar = tqdm(total=int(adam_steps) + int(lbfgs_steps), desc="CGPDM training", unit="it")
+            bar = tqdm(total=total, desc="CGPDM training", unit="it")
+        done = [0]
 
-        def evaluate(stage):
-            for p in params:
+        def evaluate(stage, params):
+            for p in everything:
                 p.grad = None
+                p.requires_grad_(any(p is q for q in params))
             try:
                 loss = obj.loss()
             except NumericalError as exc:
@@ -317,49 +345,65 @@ class CGPDM:
             losses.append(value)
             if value < best["loss"]:
                 best["loss"] = value
-                best["state"] = [p.detach().clone() for p in params]
+                best["state"] = [p.detach().clone() for p in everything]
             if callback is not None:
                 callback(stage, len(losses) - 1, value)
             return loss
 
+        def tick(stage, n=1):
+            done[0] += n
+            if bar is not None:
+                bar.n = min(done[0], total)
+                bar.set_postfix(loss=f"{losses[-1]:.6g}", stage=stage)
+                bar.refresh()
+
+        def adam(params, steps, step_lr, stage):
+            opt = torch.optim.Adam(params, lr=step_lr)
+            for _ in range(steps):
+                evaluate(stage, params)
+                opt.step()
+                tick(stage)
+            return steps
+
         stop_reason, n_adam, n_lbfgs = "max_iter", 0, 0
         try:
-            if adam_steps:
-                opt = torch.optim.Adam(params, lr=lr)
-                for _ in range(int(adam_steps)):
-                    evaluate("adam")
-                    opt.step()
-                    n_adam += 1
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(loss=f"{losses[-1]:.6g}", stage="adam")
+            n_adam += adam(first, int(adam_steps), lr, "adam")
             if lbfgs_steps:
-                lbfgs = torch.optim.LBFGS(params, lr=1.0, max_iter=int(lbfgs_steps),
+                lbfgs = torch.optim.LBFGS(first, lr=1.0, max_iter=int(lbfgs_steps),
                                           max_eval=int(lbfgs_steps) * 5 // 4 + 10, tolerance_grad=1e-9,
                                           tolerance_change=1e-10, history_size=30, line_search_fn="strong_wolfe")
-                seen = [0]
+                seen = [0, 0]
 
                 def closure():
-                    loss = evaluate("lbfgs")
+                    loss = evaluate("lbfgs", first)
                     seen[0] += 1
-                    n_iter = lbfgs.state[lbfgs._params[0]].get("n_iter", 0)
-                    if bar is not None:
-                        bar.n = int(adam_steps) + min(int(n_iter), int(lbfgs_steps))
-                        bar.set_postfix(loss=f"{losses[-1]:.6g}", stage="lbfgs")
+                    n_iter = int(lbfgs.state[lbfgs._params[0]].get("n_iter", 0))
+                    tick("lbfgs", n_iter - seen[1])
+                    seen[1] = n_iter
                     return loss.detach()
 
                 lbfgs.step(closure)
                 n_lbfgs = seen[0]
                 if lbfgs.state[lbfgs._params[0]].get("n_iter", 0) < lbfgs_steps:
                     stop_reason = "converged"
+                    tick("lbfgs", int(lbfgs_steps) - seen[1])
+                # continue from the best state L-BFGS saw
+                with torch.no_grad():
+                    for p, v in zip(everything, best["state"]):
+                        p.copy_(v)
+            if last_steps:
+                n_adam += adam(everything, last_steps, latent_lr, "joint")
         except _Stop as exc:
             stop_reason = f"numerical: {exc}"
         finally:
             if bar is not None:
                 bar.close()
         with torch.no_grad():
-            for p, s in zip(params, best["state"]):
-                p.copy_(s)
+            for p, v in zip(everything, best["state"]):
+                p.copy_(v)
+        for p in everything:
+            p.requires_grad_(True)
+            p.grad = None
         losses.append(best["loss"])
         self._build_predictors()
         self.report = TrainingReport(np.array(losses), n_adam, n_lbfgs, time.perf_counter() - t_start, stop_reason,
@@ -505,7 +549,7 @@ class CGPDM:
     # ------------------------------------------------------------------------------------
     # factors
     # ------------------------------------------------------------------------------------
-    def factor_graph(self, Y_obs, U, mask=None, symbol: str = "x"):
+    def factor_graph(self, Y_obs, U, mask=None, symbol: str = "x", start_prior: bool = True):
         """The trained model as a GTSAM factor graph over a latent trajectory.
 
         ``Y_obs: (T, D)`` observations in the data frame (entries where ``mask`` is False
@@ -519,7 +563,12 @@ class CGPDM:
         corner path is integrated from ``U`` starting at step 0's corner, which must be
         observed). Returns ``(graph, initial)``; ``initial`` maps observed steps to latent
         space by the nearest-neighbour rule on their observed columns and fills the rest
-        with the dynamics mean. Optimise with :func:`gpfactors.inference.optimize`.
+        with the dynamics mean. With ``start_prior`` (default) the two initial states get
+        a weak Gaussian prior (gtsam ``PriorFactorVector``) at their initial values with
+        the spread of the training latents per coordinate as sigma: the dynamics only
+        constrain ``x_0, x_1`` through their effect on later steps, which can be nearly
+        flat along a latent direction the mapping ignores. Optimise with
+        :func:`gpfactors.inference.optimize`.
         """
         import gtsam
 
@@ -577,6 +626,10 @@ class CGPDM:
         initial = gtsam.Values()
         for t in range(T):
             initial.insert(key(t), X_init[t])
+        if start_prior:
+            sigma = np.maximum(self.X.std(0), 1e-6)
+            for t in (0, 1):
+                graph.add(gtsam.PriorFactorVector(key(t), X_init[t], gtsam.noiseModel.Diagonal.Sigmas(sigma)))
         return graph, initial
 
     def normalised_observations(self, Y, corner=None) -> np.ndarray:
@@ -607,7 +660,8 @@ class CGPDM:
         meta = {
             "model_type": self.model_type, "format_version": FORMAT_VERSION,
             "config": {"latent_dim": self.latent_dim, "frame": self.frame_kind, "neighbours": self.neighbours,
-                       "linear_term": self.linear_term, "noise_floor": self.noise_floor},
+                       "linear_term": self.linear_term, "noise_floor": self.noise_floor,
+                       "latent_training": self.latent_training},
             "frame": {"kind": self.frame.kind, "node": -1 if self.frame.node is None else self.frame.node,
                       "control_columns": list(self.frame.control_columns)},
             "controls": {"input_dim": self.controls.input_dim,

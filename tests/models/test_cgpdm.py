@@ -30,8 +30,17 @@ def swing_data(n_traj=3, T=14, D=9, seed=0, duplicate_controls=True):
     return out
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Small problems: one torch thread is faster (and much faster on a loaded machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
-def trained():
+def trained(one_torch_thread):
     data = swing_data()
     model = CGPDM(latent_dim=2, neighbours=2)
     report = model.fit(data, adam_steps=60, lbfgs_steps=30)
@@ -84,6 +93,17 @@ def test_training_lowers_the_loss(trained):
     assert report.final_loss < report.losses[0]
     assert report.adam_steps == 60
     assert not report.stop_reason.startswith("numerical")
+
+
+@pytest.mark.parametrize("mode", ["joint", "staged"])
+def test_joint_training_moves_the_latents_and_lowers_the_loss(mode):
+    data = swing_data(n_traj=2, T=10)
+    model = CGPDM(latent_dim=2, latent_training=mode)
+    report = model.fit(data, adam_steps=15, lbfgs_steps=5, latent_steps=10)
+    assert np.isfinite(report.losses).all() and report.final_loss < report.losses[0]
+    fixed = CGPDM(latent_dim=2, latent_training="fixed")
+    fixed.fit(data, adam_steps=0, lbfgs_steps=0)
+    assert np.abs(model.X - fixed.X).max() > 1e-4  # X left its PCA initialisation
 
 
 def test_rank_deficient_controls_are_reduced(trained):
@@ -141,7 +161,7 @@ def test_factor_export_reproduces_one_step_prediction(trained):
     Y, U = data[0]
     graph, initial = model.factor_graph(Y, U)
     T = len(Y)
-    assert graph.size() == T + (T - 2)
+    assert graph.size() == T + (T - 2) + 2  # + weak priors on x0, x1
     X = np.vstack([initial.atVector(gtsam.symbol("x", t)) for t in range(T)])
     # put x_{t+1} at the model's one-step prediction: each dynamics factor's residual vanishes
     values = gtsam.Values()
@@ -216,7 +236,7 @@ def test_training_on_real_large_swings_never_gives_nan(cloth_data_dir):
 
     train = load_cloth_dataset(cloth_data_dir / "8x8_rng_swing_120_deg", "0-1")
     test = load_cloth_dataset(cloth_data_dir / "8x8_rng_swing_120_deg", "50")
-    model = CGPDM()
+    model = CGPDM(latent_training="joint")  # the paper's joint training, the case that diverged to NaN
     report = model.fit(train, adam_steps=25, lbfgs_steps=10)
     assert np.isfinite(report.losses).all()
     assert report.final_loss < report.losses[0]
