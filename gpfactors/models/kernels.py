@@ -98,6 +98,12 @@ class Kernel(nn.Module):
         """The numpy twin of this kernel with the current hyperparameter values."""
         raise NotImplementedError
 
+    def numpy_params(self) -> dict:
+        """Current *positive* hyperparameter values as numpy arrays (the numpy twin's arguments):
+        RBF ``{"lengthscale": (q,), "variance": ()}``, linear ``{"psi": (q+1,)}``,
+        sum ``{"parts": [dict, ...]}``."""
+        raise NotImplementedError
+
     def to_spec(self) -> dict:
         """Plain-dict description: ``{"type", "input_dim", "params": {raw name: ndarray}, ...}``."""
         raise NotImplementedError
@@ -178,7 +184,11 @@ class RBFKernel(Kernel):
         return var * torch.exp(sq.clamp_min(0.0) * -0.5)
 
     def numpy_kernel(self) -> "NumpyRBF":
-        return NumpyRBF(self.lengthscale.detach().cpu().numpy(), float(self.variance.detach()))
+        return NumpyRBF(**self.numpy_params())
+
+    def numpy_params(self) -> dict:
+        return {"lengthscale": self.lengthscale.detach().cpu().numpy().copy(),
+                "variance": np.float64(self.variance.detach())}
 
     def to_spec(self) -> dict:
         return {"type": "RBFKernel", "input_dim": self.input_dim,
@@ -243,7 +253,10 @@ class LinearKernel(Kernel):
         return torch.addmm(psi[-1].expand(1, 1), x1 * psi[:-1], x2.T)
 
     def numpy_kernel(self) -> "NumpyLinear":
-        return NumpyLinear(self.psi.detach().cpu().numpy())
+        return NumpyLinear(**self.numpy_params())
+
+    def numpy_params(self) -> dict:
+        return {"psi": self.psi.detach().cpu().numpy().copy()}
 
     def to_spec(self) -> dict:
         return {"type": "LinearKernel", "input_dim": self.input_dim, "params": self._raw_params()}
@@ -286,6 +299,9 @@ class SumKernel(Kernel):
 
     def numpy_kernel(self) -> "NumpySum":
         return NumpySum([k.numpy_kernel() for k in self.parts])
+
+    def numpy_params(self) -> dict:
+        return {"parts": [k.numpy_params() for k in self.parts]}
 
     def to_spec(self) -> dict:
         return {"type": "SumKernel", "input_dim": self.input_dim,

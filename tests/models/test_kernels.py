@@ -129,6 +129,14 @@ def test_positive_properties_and_raw_storage():
         assert p.dtype == torch.float64
 
 
+def test_numpy_params_are_the_positive_values():
+    k = _kernels()["sum"]
+    params = k.numpy_params()["parts"]
+    np.testing.assert_allclose(params[0]["lengthscale"], [0.7, 1.3, 2.1], rtol=1e-12)
+    assert params[0]["variance"] == pytest.approx(1.0)
+    np.testing.assert_allclose(params[1]["psi"], [0.4, 0.4, 0.4, 0.2], rtol=1e-12)
+
+
 def test_sum_flattens_and_add_operator():
     s = RBFKernel(Q) + LinearKernel(Q) + RBFKernel(Q)
     assert isinstance(s, SumKernel) and len(s.parts) == 3
