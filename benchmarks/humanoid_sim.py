@@ -12,6 +12,10 @@ control steps per second / 30. Rows:
   worker building and settling its world) included; ``TrialPool``: the same on warm
   workers (as an imitation loop that keeps its pool); aggregate control steps per second.
 
+``steps_per_cpu_s`` (single-process rows): control steps per CPU second of this process,
+i.e. the speed on an otherwise idle core; on a loaded machine the wall-clock figures
+are lower by the share of the cores other processes take.
+
     python benchmarks/humanoid_sim.py [--quick] [--json PATH]
 """
 
@@ -32,6 +36,17 @@ from gpfactors.sim.humanoid import CONTROL_HZ, SUBSTEPS  # noqa: E402
 from gpfactors.sim.trials import TrialPool, run_trial, run_trials, shared_world  # noqa: E402
 
 
+def median_cpu_time(fn, repeats: int = 5) -> float:
+    """Median CPU seconds of this process for ``fn()``: what a step costs without the
+    time lost to other processes on a loaded machine."""
+    times = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        fn()
+        times.append(time.process_time() - c0)
+    return float(np.median(times))
+
+
 def main() -> None:
     args = parse_args("humanoid_sim", __doc__.splitlines()[0])
     repeats = 3 if args.quick else 5
@@ -48,14 +63,16 @@ def main() -> None:
         for _ in range(T * SUBSTEPS):
             p.stepSimulation(physicsClientId=world.client)
 
-    t = median_time(physics_only, repeats=repeats)
-    rows.append({"case": "physics only (no sensors)", "workers": 1, "steps_per_s": T / t,
-                 "real_time_factor": T / t / CONTROL_HZ})
+    def single(case, fn):
+        t = median_time(fn, repeats=repeats)
+        cpu = median_cpu_time(fn, repeats=repeats)
+        rows.append({"case": case, "workers": 1, "steps_per_s": T / t, "real_time_factor": T / t / CONTROL_HZ,
+                     "steps_per_cpu_s": T / cpu})
+
+    single("physics only (no sensors)", physics_only)
     for iters in (50, 20):
         shared_world(iters)
-        t = median_time(lambda: run_trial(targets, seed=0, solver_iterations=iters), repeats=repeats)
-        rows.append({"case": f"trial, all sensors, {iters} solver it.", "workers": 1, "steps_per_s": T / t,
-                     "real_time_factor": T / t / CONTROL_HZ})
+        single(f"trial, all sensors, {iters} solver it.", lambda: run_trial(targets, seed=0, solver_iterations=iters))
 
     batch = [targets] * n_trials
     for workers in sorted({2, os.cpu_count() or 1}):
@@ -75,7 +92,7 @@ def main() -> None:
     for r in rows:
         r["ratio_vs_trial_50it"] = r["steps_per_s"] / base
     print(f"load average at the end: {os.getloadavg()}")
-    print_table(rows, ["case", "workers", "steps_per_s", "real_time_factor", "ratio_vs_trial_50it"])
+    print_table(rows, ["case", "workers", "steps_per_s", "real_time_factor", "ratio_vs_trial_50it", "steps_per_cpu_s"])
     write_json(args.json, {"rows": rows, "control_hz": CONTROL_HZ, "substeps": SUBSTEPS, "motion_length": T,
                            "load_average": os.getloadavg(), "quick": args.quick})
 

@@ -22,7 +22,7 @@ Repetitions differ as a human's do: each has its own amplitude (2% s.d.) and tim
 sensitive that 0.2 degrees of jitter on every joint decides whether a shallow squat
 stands, and the demonstrations should stand or fall because of the motion itself.
 ``Demonstration.template`` is the noise-free motion. Measured with seeds 0-2 (14
-repetitions each): every ``squat`` falls (steps 46-56), every ``one-leg`` falls (steps
+repetitions each): every ``squat`` falls (steps 46-53), every ``one-leg`` falls (steps
 51-53), every ``shallow-squat`` and ``weight-shift`` stands for all 63 steps.
 """
 

@@ -61,6 +61,10 @@ PHYSICS_HZ = 240.0
 SUBSTEPS = 8
 CONTROL_HZ = PHYSICS_HZ / SUBSTEPS
 CONTROL_DT = 1.0 / CONTROL_HZ
+#: PyBullet's solver stops iterating below this residual. Its default 1e-7 costs 15% more
+#: time; with 1e-4 every demonstration repetition (seeds 0-2) still stands or falls as
+#: with 1e-7, fall steps moving by at most 2.
+SOLVER_RESIDUAL_THRESHOLD = 1e-4
 POSITION_GAIN = 0.3
 VELOCITY_GAIN = 1.0
 GRAVITY = 9.81
@@ -214,7 +218,12 @@ class HumanoidWorld:
 
     ``reset()`` restores the settled standing state (deterministically, without
     reloading), ``step(targets)`` runs one control step (8 physics steps) and returns a
-    ``Reading``. Use one world per process; ``close()`` disconnects.
+    ``Reading`` (its ``d`` is the noise-free d_t; ``add_sensor_noise`` makes the sensed
+    one). Use one world per process; ``close()`` disconnects.
+
+    Attributes: ``mass`` (kg) and ``body_weight`` (N); ``lower``, ``upper`` (21,) joint
+    limits (rad); ``force_limits`` (21,) N m; ``foot_centres`` (2, 2) left/right foot
+    centre in the foot frame (m); ``standing_height`` (m) of the torso after settling.
     """
 
     def __init__(self, solver_iterations: int = 50):
@@ -226,6 +235,7 @@ class HumanoidWorld:
         c = self.client
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / PHYSICS_HZ, numSolverIterations=solver_iterations,
+                                    solverResidualThreshold=SOLVER_RESIDUAL_THRESHOLD,
                                     deterministicOverlappingPairs=1, physicsClientId=c)
         p.setGravity(0, 0, -GRAVITY, physicsClientId=c)
         self.plane = p.loadURDF("plane.urdf", physicsClientId=c)
@@ -414,8 +424,9 @@ class HumanoidWorld:
             pass
 
 
-def noisy(reading: Reading, noise: SensorNoise, rng: np.random.Generator, body_weight: float):
-    """Sensor readings with Gaussian noise: (gyro (2,), pressures (8,), d (6,))."""
+def add_sensor_noise(reading: Reading, noise: SensorNoise, rng: np.random.Generator, body_weight: float):
+    """What the sensors report: Gaussian noise on the gyro and the 8 pressures of ``reading``,
+    and d_t from those. Returns (gyro (2,) rad/s, pressures (8,) N, d (6,))."""
     gyro = reading.gyro + noise.gyro * rng.standard_normal(2)
     pressures = reading.pressures + noise.pressure * rng.standard_normal(8)
     return gyro, pressures, dynamics_vector(gyro, pressures, body_weight)

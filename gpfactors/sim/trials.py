@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gpfactors.sim.humanoid import (CONTROL_DT, N_JOINTS, STANDING_POSE, HumanoidWorld, noisy)
+from gpfactors.sim.humanoid import CONTROL_DT, N_JOINTS, STANDING_POSE, HumanoidWorld, add_sensor_noise
 from gpfactors.sim.humanoid_sensors import SensorNoise
 
 
@@ -146,7 +146,7 @@ def run_trial(joint_targets, seed: int | None = 0, noise=1.0, stop_on_fall: bool
             fall_step, fall_cause = t, r.fall_cause
             if stop_on_fall:
                 break
-    sensed = [noisy(r, noise, rng, world.body_weight) for r in readings]
+    sensed = [add_sensor_noise(r, noise, rng, world.body_weight) for r in readings]
     return TrialResult(
         joint_targets=clipped,
         q=np.stack([r.q for r in readings]),
