@@ -58,15 +58,80 @@ def loss_grad_seconds(model: CGPDM, repeats: int) -> float:
     return median_time(once, repeats=repeats)
 
 
+def naive_loss_grad_seconds(model: CGPDM, repeats: int) -> float:
+    """The same loss written the plain way (dense kernels, torch.linalg.cholesky, cholesky_solve,
+    autograd through everything), a stand-in for a straightforward reference implementation,
+    timed in the same run so the ratio does not depend on the machine's load."""
+    obj = model.objective
+    Y = obj.Y
+
+    def rbf(A, ell):
+        a = A / ell
+        sq = (a * a).sum(1)
+        return torch.exp(-0.5 * (sq[:, None] + sq[None, :] - 2.0 * a @ a.T).clamp_min(0.0))
+
+    def nll(K, T, w):
+        L = torch.linalg.cholesky(K)
+        Tw = T * w
+        alpha = torch.cholesky_solve(Tw, L)
+        n, D = T.shape
+        return 0.5 * (Tw * alpha).sum() + D * torch.log(torch.diagonal(L)).sum() - n * torch.log(w).sum()
+
+    def once():
+        for p in obj.parameters():
+            p.grad = None
+        X = obj.X
+        N = X.shape[0]
+        Km = rbf(X, obj.map_kernel.lengthscale) + obj.map_noise * torch.eye(N, dtype=X.dtype)
+        Z, delta = obj.dynamics_data()
+        M = Z.shape[0]
+        rbf_k, lin = obj.dyn_kernel.parts
+        Zb = torch.cat([Z, torch.ones(M, 1, dtype=Z.dtype)], 1)
+        Kd = rbf(Z, rbf_k.lengthscale) + (Zb * lin.psi) @ Zb.T + obj.dyn_noise * torch.eye(M, dtype=Z.dtype)
+        (nll(Km, Y, obj.map_scales) + nll(Kd, delta, obj.dyn_scales)).backward()
+    return median_time(once, repeats=repeats)
+
+
+def timing_only(args) -> int:
+    """Loss+gradient of gpfactors' CGPDM vs the plain implementation, same run, at PCA initialisation."""
+    root = find_cloth_data()
+    if root is None:
+        print("benchmarks/cgpdm.py: real cloth data not found; skipped")
+        return 0
+    rows = []
+    for n in ([1, 2] if args.quick else [1, 5, 10]):
+        train = load_cloth_dataset(root / SETTINGS[1], list(range(n)))
+        model = CGPDM(latent_dim=5)
+        model.fit(train, adam_steps=0, lbfgs_steps=0)
+        N = int(sum(model.lengths))
+        reps = 7 if N <= 510 else 5
+        ours, plain = [], []
+        for _ in range(3):  # interleaved, so load changes hit both alike
+            ours.append(loss_grad_seconds(model, reps))
+            plain.append(naive_loss_grad_seconds(model, reps))
+        row = {"N": N, "loss_grad_ms": 1e3 * float(np.median(ours)), "plain_ms": 1e3 * float(np.median(plain)),
+               "ref_ms": REFERENCE["loss_grad_ms"].get(N), "threads": torch.get_num_threads()}
+        row["plain_over_ours"] = row["plain_ms"] / row["loss_grad_ms"]
+        rows.append(row)
+        print_table([row])
+        sys.stdout.flush()
+    write_json(args.json, {"timing_rows": rows, "reference": REFERENCE})
+    return 0
+
+
 def main() -> int:
     args = parse_args("cgpdm", __doc__.splitlines()[0], extra=lambda p: (
         p.add_argument("--latent-training", choices=["fixed", "staged", "joint"], default="fixed"),
         p.add_argument("--sizes", default=None, help="comma-separated training-set sizes (default 1,2,5,10)"),
         p.add_argument("--settings", default=None, help="comma-separated setting folders"),
+        p.add_argument("--timing-only", action="store_true",
+                       help="only loss+gradient timings, against a plain implementation in the same run"),
         p.add_argument("--threads", type=int, default=1,
                        help="torch threads (default 1: on a shared, loaded 2-core box one thread is several times "
                             "faster than two)")))
     torch.set_num_threads(args.threads)
+    if args.timing_only:
+        return timing_only(args)
     root = find_cloth_data()
     if root is None:
         print("benchmarks/cgpdm.py: real cloth data not found ($GPFACTORS_DATA/cloth or ../shared/data/cloth); skipped")
