@@ -58,6 +58,7 @@ __all__ = [
     "balance_loglik",
     "human_motion",
     "imitation_init",
+    "motion_preset",
     "imitation_step",
     "run_imitation",
 ]
@@ -87,10 +88,10 @@ class ImitationConfig:
     n_components: int = 4
     bootstrap_trials: int = 20
     constrained_trials: int = 20
-    stride: int = 2
+    stride: int = 3
     particles: int = 200
     nbp_iterations: int = 2
-    inference: str = "nbp"
+    inference: str = "map"
     max_points: int = 300
     reoptimize_every: int = 5
     gp_iterations: int = 60
@@ -134,6 +135,14 @@ class TrialRecord:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def motion_preset(motion: str) -> ImitationNoise:
+    """The DBN variances for a motion: the one-legged balance stands on one foot by design,
+    so its left-right foot feature p_2 (about +1) gets a broad balance sigma (1 body weight)."""
+    if motion == "one-leg":
+        return ImitationNoise(balance=(0.5, 0.5, 0.25, 1.0, 0.25, 0.25))
+    return ImitationNoise()
 
 
 # ---- the human motion and the trial measurements ------------------------------------------

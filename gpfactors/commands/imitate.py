@@ -1,0 +1,150 @@
+"""``gpfactors imitate``: dynamic imitation of a demonstrated motion (imitation paper Sec. VI).
+
+Bootstrap trials drawn from the beliefs given the human motion only, then constrained
+trials inferred in the DBN with the balance evidence (``gpfactors.models.imitation_loop``),
+all executed open-loop on the humanoid.
+
+``--motion`` is a built-in demonstration (``squat``, ``one-leg``, ``shallow-squat``,
+``weight-shift``: 3-5 noisy repetitions, ``gpfactors.sim.demonstrations``), a DeepMimic
+clip (path or shipped name) or a joint-trajectory file (``.json`` / ``.npz``); a clip or a
+file is one repetition.
+
+Outputs: ``--json OUT`` with ``trials`` (``index``, ``phase`` "bootstrap" |
+"constrained", ``balance_duration``, ``balance_loglik``, ``rms_joint_error``, ...),
+``motion_length``, ``kinematic_replay_duration``, ``first_full_balance_trial`` (null if
+none) and the run's settings; ``--out DIR`` also writes ``balance_duration.png`` (Fig. 4),
+``balance_loglik.png`` (Fig. 5), ``trials.json`` and ``final_motion.json`` (a joint
+trajectory that ``gpfactors replay --motion DIR/final_motion.json`` runs).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstrap + constrained trials)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--motion", default="squat",
+                        help="squat | one-leg | shallow-squat | weight-shift | a DeepMimic clip | a joint-trajectory "
+                             ".json/.npz file (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the demonstrations, exploration and inference")
+    parser.add_argument("--trials", type=int, default=20, help="constrained trials (default: %(default)s)")
+    parser.add_argument("--bootstrap", type=int, default=20, help="bootstrap trials (default: %(default)s)")
+    parser.add_argument("--particles", type=int, default=200, help="NBP particles per message (default: %(default)s)")
+    parser.add_argument("--inference", choices=("map", "nbp"), default="map",
+                        help="inference in the constrained trials (default: %(default)s)")
+    parser.add_argument("--stride", type=int, default=3, help="control steps per DBN slice (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=None, help="processes for the bootstrap trials")
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the trial log as JSON")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="write the plots of Figs. 4 and 5, the trial log and the final joint trajectory here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def load_demonstrations(motion: str, seed: int = 0):
+    """(repetitions: list of (T, 21) rad, source str) for a ``--motion`` value."""
+    from gpfactors.sim.demonstrations import MOTIONS, make_demonstration
+
+    if motion in MOTIONS:
+        return make_demonstration(motion, seed=seed).repetitions, "demonstration"
+    from gpfactors.commands.replay import load_motion
+
+    targets, source = load_motion(motion, seed=seed)
+    return [targets], source
+
+
+def plot_trials(summary: dict, out_dir: Path) -> list[Path]:
+    """Figs. 4 and 5 of the paper from a summary: balance duration and summed balance
+    log-likelihood per trial (bootstrap red, constrained blue). Returns the written paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trials = summary["trials"]
+    paths = []
+    for field, ylabel, name in (("balance_duration", "balanced time steps", "balance_duration.png"),
+                                ("balance_loglik", "sum_t log P(b_t | d_t)", "balance_loglik.png")):
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for phase, colour in (("bootstrap", "tab:red"), ("constrained", "tab:blue")):
+            pts = [(t["index"], t[field]) for t in trials if t["phase"] == phase]
+            if pts:
+                x, y = zip(*pts)
+                ax.plot(x, y, "o-", color=colour, label=phase, ms=4)
+        if field == "balance_duration":
+            ax.axhline(summary["motion_length"], color="k", lw=0.8, ls=":", label="motion length")
+            ax.axhline(summary["kinematic_replay_duration"], color="gray", lw=0.8, ls="--", label="kinematic replay")
+        ax.set_xlabel("trial")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{summary.get('motion', '')}: {field.replace('_', ' ')} over trials")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / name
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def run(args) -> int:
+    from gpfactors.models.imitation_loop import ImitationConfig, motion_preset, run_imitation
+
+    for name in ("trials", "bootstrap", "particles", "stride"):
+        v = getattr(args, name)
+        if v < (0 if name == "trials" else 1):
+            print(f"gpfactors imitate: --{name}: expected a {'non-negative' if name == 'trials' else 'positive'} "
+                  f"integer, got {v}")
+            return 2
+    try:
+        demos, source = load_demonstrations(args.motion, args.seed)
+    except ValueError as err:
+        print(f"gpfactors imitate: {err}")
+        return 2
+    config = ImitationConfig(bootstrap_trials=args.bootstrap, constrained_trials=args.trials,
+                             particles=args.particles, inference=args.inference, stride=args.stride,
+                             workers=args.workers, noise=motion_preset(args.motion))
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.bootstrap + args.trials, desc=f"imitate {args.motion}", unit="trial")
+
+    def progress(rec):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(phase=rec.phase[0], balanced=rec.balance_duration)
+
+    try:
+        result = run_imitation(demos, config, seed=args.seed, progress=progress)
+    except ValueError as err:
+        print(f"gpfactors imitate: {err}")
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = {"motion": args.motion, "source": source, **result.to_dict(),
+               "settings": {"bootstrap": args.bootstrap, "trials": args.trials, "particles": args.particles,
+                            "inference": args.inference, "stride": args.stride}}
+    first = summary["first_full_balance_trial"]
+    print(f"{args.motion}: {result.motion_length} steps; kinematic replay balanced {result.kinematic_replay_duration}; "
+          f"first full-balance trial: {first if first is not None else 'none'}; final trial {result.final_trial} "
+          f"(RMS joint error {summary['final_rms_joint_error']:.3f} rad)")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.out is not None:
+        from gpfactors.sim.joint_trajectory import save_joint_trajectory
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "trials.json").write_text(json.dumps(summary, indent=1) + "\n")
+        written = plot_trials(summary, args.out)
+        written.append(save_joint_trajectory(args.out / "final_motion.json", result.final_targets,
+                                             name=f"{args.motion}-imitation",
+                                             meta={"trial": result.final_trial, "seed": args.seed}))
+        for p in written:
+            print(f"wrote {p}")
+    return 0

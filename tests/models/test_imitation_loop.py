@@ -1,0 +1,94 @@
+"""The learning loop of dynamic imitation on a tiny setting (real humanoid trials)."""
+
+import numpy as np
+import pytest
+
+from gpfactors.models.imitation import state_key
+from gpfactors.models.imitation_loop import (
+    ImitationConfig,
+    balance_loglik,
+    human_motion,
+    imitation_init,
+    imitation_step,
+    run_imitation,
+    slice_targets,
+)
+from gpfactors.sim.demonstrations import make_demonstration
+
+TINY = dict(bootstrap_trials=3, constrained_trials=1, stride=3, workers=0, gp_iterations=8, particles=20)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return make_demonstration("squat", seed=0, length=24, n_repetitions=3).repetitions
+
+
+def _log(result):
+    timing = {"inference_seconds"}
+    return [{k: v for k, v in t.to_dict().items() if k not in timing} for t in result.trials]
+
+
+@pytest.mark.slow
+def test_one_loop_iteration(demos):
+    cfg = ImitationConfig(**TINY)
+    state = imitation_init(demos, cfg, seed=1)
+    assert state.n_slices == 8 and state.motion_length == 24
+    state, boot = imitation_step(state)
+    assert [r.phase for r in boot] == ["bootstrap"] * 3 and [r.index for r in boot] == [1, 2, 3]
+    n_boot = len(state.data)
+    assert 0 < n_boot <= 3 * 8
+    assert state.models is not None and state.start_state.shape == (10,)
+    # states are [C^T (theta - mean); d]: k_0 of the data is the standing pose's projection
+    np.testing.assert_allclose(state.data.S[0, :4], state.space.encode(state.start_joints), atol=1e-12)
+    state, (rec,) = imitation_step(state)
+    assert rec.phase == "constrained" and rec.index == 4
+    assert len(state.data) > n_boot and rec.data_points == len(state.data)
+    assert 0 <= rec.balance_duration <= 24 and np.isfinite(rec.balance_loglik) and rec.rms_joint_error >= 0
+    assert rec.inference_seconds > 0
+    # the executed targets are the slice actions' postures (interpolated between slices)
+    tg = state.targets[-1]
+    assert tg.shape == (24, 21)
+    np.testing.assert_allclose(tg[2::3], state.space.decode(state.actions[-1]), atol=1e-12)
+    # the balance log-likelihood is Eq. 3 with its normaliser, summed over the motion
+    d = np.zeros((25, 6))
+    sig = np.asarray(cfg.noise.balance)
+    assert balance_loglik(d, sig, 24) == pytest.approx(24 * np.sum(-np.log(sig) - 0.5 * np.log(2 * np.pi)))
+
+
+@pytest.mark.slow
+def test_same_seed_same_trial_log(demos):
+    a = run_imitation(demos, ImitationConfig(**TINY), seed=5)
+    b = run_imitation(demos, ImitationConfig(**TINY), seed=5)
+    assert _log(a) == _log(b)
+    np.testing.assert_array_equal(a.final_targets, b.final_targets)
+    assert a.kinematic_replay_duration == b.kinematic_replay_duration
+    c = run_imitation(demos, ImitationConfig(**TINY), seed=6)
+    assert _log(c) != _log(a)          # another seed explores differently
+    summary = a.to_dict()
+    for key in ("trials", "motion_length", "kinematic_replay_duration", "first_full_balance_trial"):
+        assert key in summary
+    assert summary["motion_length"] == 24
+
+
+def test_nbp_inference_runs_on_the_dbn(demos):
+    cfg = ImitationConfig(**{**TINY, "inference": "nbp", "nbp_iterations": 1})
+    state = imitation_init(demos, cfg, seed=2)
+    state, _ = imitation_step(state)
+    state, (rec,) = imitation_step(state)
+    assert rec.phase == "constrained" and np.all(np.isfinite(state.actions[-1]))
+
+
+def test_helpers_and_bad_config(demos):
+    m = human_motion(demos)
+    np.testing.assert_allclose(m, np.mean(demos, axis=0))
+    assert human_motion(demos, length=12).shape == (12, 21)
+    with pytest.raises(ValueError, match="inference"):
+        ImitationConfig(inference="magic").validate()
+    with pytest.raises(ValueError, match="stride"):
+        ImitationConfig(stride=0).validate()
+    with pytest.raises(ValueError, match="bootstrap_trials"):
+        ImitationConfig(bootstrap_trials=0).validate()
+    state = imitation_init(demos, ImitationConfig(**TINY), seed=0)
+    tg = slice_targets(state.space, state.prior_mean, state.start_pose, 3)
+    assert tg.shape == (24, 21)
+    assert state_key(0) != state_key(1)
