@@ -430,8 +430,7 @@ class _PreparedRBF(PreparedKernel):
         self.c = math.log(k.variance) - 0.5 * (Xs * Xs).sum(1)
         # one GEMM for the whole exponent: [Zs, 1, |Zs|^2] @ [Xs^T; c; -1/2]  (q+2, N)
         self.XaugT = np.ascontiguousarray(np.vstack([self.XsT, self.c[None, :], np.full((1, N), -0.5)]))
-        # for the mean Jacobian: sum_n k_sn alpha_nd X_nj = K @ AX, AX (N, D*q)
-        self.AX = (alpha[:, :, None] * X[:, None, :]).reshape(N, D * q)
+        self._AX = None  # built on the first mean_grad (D*q columns: large for big D)
         self.alphaT = np.ascontiguousarray(alpha.T)  # (D, N): row-major GEMV for mean_one
         self.D = D
         self.q = q
@@ -467,6 +466,14 @@ class _PreparedRBF(PreparedKernel):
         e += self.c - 0.5 * (zs @ zs)
         np.exp(e, out=e)
         return self.alphaT @ e
+
+    @property
+    def AX(self) -> np.ndarray:
+        """``AX[n, d*q + j] = alpha[n, d] X[n, j]``, (N, D*q): sum_n k_sn alpha_nd X_nj = K @ AX."""
+        if self._AX is None:
+            N = self.X.shape[0]
+            self._AX = (self.alpha[:, :, None] * self.X[:, None, :]).reshape(N, self.D * self.q)
+        return self._AX
 
     def mean_grad(self, Z: np.ndarray, K: np.ndarray) -> np.ndarray:
         # dk(z, x_n)/dz_j = -k (z_j - x_nj) / ell_j^2
