@@ -475,7 +475,8 @@ class ImitationResult:
     first_full_balance_trial : index of the first trial balanced for the whole motion (None);
     final_targets : (T, 21) joint targets of the chosen final motion (the full-balance trial
     with the smallest RMS joint error, else the longest-balanced trial); final_trial : its index;
-    variance_explained : of the action space; inference_seconds : per constrained trial.
+    variance_explained : of the action space; state : the loop's final ``ImitationState``
+    (data, GP models, every trial's actions and targets).
     """
 
     trials: list[TrialRecord]
@@ -491,6 +492,7 @@ class ImitationResult:
     seed: int
     human_motion: np.ndarray
     wall_seconds: float
+    state: "ImitationState | None" = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trial log, no arrays)."""
@@ -547,4 +549,5 @@ def run_imitation(demonstrations: Sequence[np.ndarray], config: ImitationConfig 
         kinematic_replay_loglik=balance_loglik(replay.d, config.noise.balance, T),
         first_full_balance_trial=first, final_targets=state.targets[k], final_trial=state.trials[k].index,
         variance_explained=state.space.variance_explained, n_components=config.n_components,
-        stride=config.stride, seed=int(seed), human_motion=state.motion, wall_seconds=time.perf_counter() - t0)
+        stride=config.stride, seed=int(seed), human_motion=state.motion, wall_seconds=time.perf_counter() - t0,
+        state=state)

@@ -1,0 +1,97 @@
+"""Dynamic imitation (imitation paper Fig. 4): trials until the inferred motion stays balanced.
+
+For the squat and the one-legged balance (3 seeds each; ``--quick``: 1 seed, fewer
+trials) and one real DeepMimic mocap clip: the balance duration of kinematic replay
+(it falls), the first trial whose motion stays balanced for the whole motion (overall
+and among the constrained trials), its RMS joint error to the demonstration, the wall
+time of the whole loop and the median time of one inference (``--inference``, default
+MAP; ``--nbp-timing`` also times one NBP inference on each loop's final model).
+
+Target (against Fig. 4): full balance within 20 bootstrap + 20 constrained trials for
+both motions and every seed.
+
+    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp]
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from _harness import parse_args, print_table, write_json
+
+
+def extra(parser):
+    parser.add_argument("--inference", choices=("map", "nbp"), default="map")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
+    parser.add_argument("--clip", default="punch", help="DeepMimic clip for the mocap row ('' to skip)")
+    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference per loop")
+    parser.add_argument("--particles", type=int, default=200)
+
+
+def run_one(motion, demos, seed, args, n_boot, n_con):
+    from gpfactors.models.imitation_loop import ImitationConfig, infer_actions, motion_preset, run_imitation
+
+    cfg = ImitationConfig(bootstrap_trials=n_boot, constrained_trials=n_con, inference=args.inference,
+                          particles=args.particles, noise=motion_preset(motion), workers=2)
+    res = run_imitation(demos, cfg, seed=seed)
+    T = res.motion_length
+    full = [t for t in res.trials if t.balance_duration >= T]
+    full_con = [t for t in full if t.phase == "constrained"]
+    con = [t for t in res.trials if t.phase == "constrained"]
+    row = {
+        "motion": motion, "seed": seed, "T": T,
+        "replay": res.kinematic_replay_duration,
+        "first_full": res.first_full_balance_trial,
+        "first_full_constrained": full_con[0].index if full_con else None,
+        "rms_first_full": round(full[0].rms_joint_error, 4) if full else None,
+        "full_constrained": f"{len(full_con)}/{len(con)}",
+        "best_boot": max(t.balance_duration for t in res.trials if t.phase == "bootstrap"),
+        "final_rms": round(next(t.rms_joint_error for t in res.trials if t.index == res.final_trial), 4),
+        "wall_s": round(res.wall_seconds, 1),
+        "inference_s": round(float(np.median([t.inference_seconds for t in con])), 2) if con else None,
+        "durations": [t.balance_duration for t in res.trials],
+    }
+    if args.nbp_timing and res.state is not None:
+        st = res.state
+        st.config = replace(st.config, inference="nbp", particles=args.particles)
+        _, secs, _ = infer_actions(st, np.random.default_rng(0))
+        row["nbp_inference_s"] = round(secs, 2)
+    return row, res
+
+
+def main():
+    args = parse_args("imitation", __doc__.splitlines()[0], extra)
+    from gpfactors.commands.imitate import load_demonstrations
+
+    n_seeds = args.seeds or (1 if args.quick else 3)
+    n_boot, n_con = (10, 10) if args.quick else (20, 20)
+    rows = []
+    t0 = time.perf_counter()
+    jobs = [(m, s) for m in ("squat", "one-leg") for s in range(n_seeds)]
+    if args.clip:
+        jobs.append((args.clip, 0))
+    for motion, seed in jobs:
+        demos, _ = load_demonstrations(motion, seed)
+        row, _ = run_one(motion, demos, seed, args, n_boot, n_con)
+        rows.append(row)
+        print({k: v for k, v in row.items() if k != "durations"}, flush=True)
+    total = time.perf_counter() - t0
+    cols = ["motion", "seed", "T", "replay", "first_full", "first_full_constrained", "rms_first_full",
+            "full_constrained", "best_boot", "final_rms", "wall_s", "inference_s"]
+    if args.nbp_timing:
+        cols.append("nbp_inference_s")
+    print_table(rows, cols)
+    demo_rows = [r for r in rows if r["motion"] in ("squat", "one-leg")]
+    target = all(r["first_full"] is not None and r["first_full"] <= n_boot + n_con for r in demo_rows)
+    print(f"target (full balance within {n_boot}+{n_con} trials, squat and one-leg, every seed): "
+          f"{'met' if target else 'NOT met'}; whole benchmark {total:.0f} s")
+    write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
+                           "inference": args.inference, "target_met": target, "total_seconds": total})
+
+
+if __name__ == "__main__":
+    main()
