@@ -19,6 +19,7 @@ __all__ = ["MODEL_TYPES", "model_type_of", "load_model"]
 
 MODEL_TYPES: dict[str, str] = {
     "cgpdm": "gpfactors.models.cgpdm:CGPDM",
+    "mocgpdm": "gpfactors.models.mocgpdm:MoCGPDM",
 }
 
 

@@ -1,0 +1,198 @@
+r"""Gate-weighted mixture of GP experts as one predictor (the cloth paper's Eq. 20).
+
+Each expert j predicts ``N(mu_j(z), sigma_j^2(z))`` per output; the gates ``P(j | z)``
+are the normalized local occupancies of :func:`gpfactors.models.gating.log_gates`. The
+experts' predictions are treated as independent Gaussian variables and summed with the
+gate weights, so
+
+.. math:: y(z) \sim \mathcal{N}\Big(\sum_j P(j|z)\, \mu_j(z),\ \sum_j P(j|z)^2\, \sigma_j^2(z)\Big).
+
+Gates are computed in the log domain and never divide two vanishing sums (see
+:mod:`gpfactors.models.gating`): far from all training inputs the gate mass collapses
+onto the expert of the nearest training input — the documented fallback. Experts whose
+gate is below ``min_gate`` (default 1e-10) at every queried input are not evaluated
+(their contribution is below round-off), and the remaining gates are renormalized; so a
+prediction costs the gates (linear in the number of training points) plus a bounded
+number of experts of at most ``N_max`` points each.
+
+:class:`MixtureGPPredictor` implements :class:`gpfactors.factors.protocols.GPPredictor`,
+so a trained mixture exports the same GTSAM factors as one GP.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gpfactors.models.gating import log_gates, log_gating_kernel
+
+__all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
+
+
+def combine_expert_predictions(gates: np.ndarray, means: np.ndarray, variances: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 20: ``gates: (S, K)`` (rows sum to 1), ``means, variances: (K, S, D)`` ->
+    ``mean: (S, D) = sum_j P_j mu_j`` and ``var: (S, D) = sum_j P_j^2 sigma_j^2``."""
+    gates = np.asarray(gates, dtype=np.float64)
+    means = np.asarray(means, dtype=np.float64)
+    variances = np.asarray(variances, dtype=np.float64)
+    if means.shape != variances.shape or means.ndim != 3 or gates.shape != means.shape[1::-1]:
+        raise ValueError(f"gates, means, variances: expected (S, K), (K, S, D), (K, S, D); "
+                         f"got {gates.shape}, {means.shape}, {variances.shape}")
+    mean = np.einsum("sk,ksd->sd", gates, means)
+    var = np.einsum("sk,ksd->sd", gates ** 2, variances)
+    return mean, var
+
+
+class MixtureGPPredictor:
+    """Mixture of GP experts (Eq. 20) behind the :class:`GPPredictor` interface.
+
+    Parameters
+    ----------
+    experts : list of predictors
+        Each with ``mean_var``, ``mean_var_jacobian``, ``mean_one`` and ``input_dim`` /
+        ``output_dim`` (e.g. :class:`gpfactors.models.gp.ExactGPPredictor`), all alike.
+    gate_inputs : (n, q) array
+        The training inputs of the gates (every point of every expert).
+    gate_labels : (n,) int array
+        Expert of each gate input, in ``0 .. len(experts) - 1``.
+    gate_lengthscales : (q,) array
+        The gating kernel's ``phi`` (Eqs. 16-17).
+    min_gate : float
+        Gates below this (relative to 1) are dropped and the rest renormalized.
+    """
+
+    def __init__(self, experts, gate_inputs, gate_labels, gate_lengthscales, min_gate: float = 1e-10):
+        if not experts:
+            raise ValueError("experts: expected at least one expert")
+        self.experts = list(experts)
+        self.input_dim = int(self.experts[0].input_dim)
+        self.output_dim = int(self.experts[0].output_dim)
+        for e in self.experts:
+            if e.input_dim != self.input_dim or e.output_dim != self.output_dim:
+                raise ValueError("experts: every expert must have the same input_dim and output_dim")
+        self.gate_inputs = np.ascontiguousarray(gate_inputs, dtype=np.float64)
+        self.gate_labels = np.asarray(gate_labels, dtype=np.int64)
+        if self.gate_inputs.ndim != 2 or self.gate_inputs.shape[1] != self.input_dim:
+            raise ValueError(f"gate_inputs: expected shape (n, {self.input_dim}), got {self.gate_inputs.shape}")
+        if self.gate_labels.shape != (self.gate_inputs.shape[0],):
+            raise ValueError(f"gate_labels: expected shape ({self.gate_inputs.shape[0]},), got {self.gate_labels.shape}")
+        K = len(self.experts)
+        if self.gate_labels.min() < 0 or self.gate_labels.max() >= K:
+            raise ValueError(f"gate_labels: expected labels in 0..{K - 1}")
+        self.gate_lengthscales = np.asarray(gate_lengthscales, dtype=np.float64).reshape(-1)
+        if self.gate_lengthscales.shape != (self.input_dim,) or not (self.gate_lengthscales > 0).all():
+            raise ValueError(f"gate_lengthscales: expected ({self.input_dim},) positive values")
+        self.min_gate = float(min_gate)
+        self.n_experts = K
+        # one-point gate path for rollouts
+        self._inv = 1.0 / self.gate_lengthscales
+        self._Xs = self.gate_inputs * self._inv
+        self._Xs_sq = (self._Xs ** 2).sum(1)
+        self._onehot = np.zeros((self.gate_inputs.shape[0], K))
+        self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
+
+    def _check_Z(self, Z) -> np.ndarray:
+        Z = np.asarray(Z, dtype=np.float64)
+        if Z.ndim != 2 or Z.shape[1] != self.input_dim:
+            raise ValueError(f"Z: expected shape (S, {self.input_dim}), got {Z.shape}")
+        if not np.isfinite(Z).all():
+            raise ValueError("Z: contains NaN or inf")
+        return Z
+
+    def gates(self, Z) -> np.ndarray:
+        """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
+        below ``min_gate`` and renormalizing."""
+        Z = self._check_Z(Z)
+        P = np.exp(log_gates(Z, self.gate_inputs, self.gate_labels, self.n_experts, self.gate_lengthscales))
+        P[P < self.min_gate] = 0.0
+        P /= P.sum(1, keepdims=True)
+        return P
+
+    def _gates_and_grad(self, Z):
+        logk = log_gating_kernel(Z, self.gate_inputs, self.gate_lengthscales)
+        w = np.exp(logk - logk.max(1, keepdims=True))
+        w /= w.sum(1, keepdims=True)  # (S, n)
+        P = w @ self._onehot  # (S, K)
+        inv2 = self._inv ** 2
+        Xi = self.gate_inputs * inv2  # (n, q)
+        zi = Z * inv2  # (S, q)
+        mean_g = w @ Xi - zi  # sum_i w_i g_i with g_i = (x_i - z) / phi^2, (S, q)
+        dP = np.empty((Z.shape[0], self.n_experts, self.input_dim))
+        for j in range(self.n_experts):
+            sel = self.gate_labels == j
+            dP[:, j, :] = w[:, sel] @ Xi[sel] - P[:, j:j + 1] * zi - P[:, j:j + 1] * mean_g
+        drop = P < self.min_gate
+        P[drop] = 0.0
+        dP[drop] = 0.0
+        # renormalize: P' = P / s, dP' = (dP - P' ds) / s
+        s = P.sum(1, keepdims=True)
+        ds = dP.sum(1)
+        P /= s
+        dP = (dP - P[:, :, None] * ds[:, None, :]) / s[:, :, None]
+        return P, dP
+
+    def mean_var(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """Eq. 20 at ``Z: (S, q)`` -> ``mean: (S, D)``, ``var: (S, D)``."""
+        Z = self._check_Z(Z)
+        P = self.gates(Z)
+        mean = np.zeros((Z.shape[0], self.output_dim))
+        var = np.zeros_like(mean)
+        for j in np.flatnonzero(P.max(0) > 0):
+            rows = np.flatnonzero(P[:, j] > 0)
+            m, v = self.experts[j].mean_var(Z[rows])
+            p = P[rows, j][:, None]
+            mean[rows] += p * m
+            var[rows] += p * p * v
+        return mean, var
+
+    def mean(self, Z) -> np.ndarray:
+        """Mixture mean, ``Z: (S, q)`` -> ``(S, D)``."""
+        Z = self._check_Z(Z)
+        P = self.gates(Z)
+        mean = np.zeros((Z.shape[0], self.output_dim))
+        for j in np.flatnonzero(P.max(0) > 0):
+            rows = np.flatnonzero(P[:, j] > 0)
+            mean[rows] += P[rows, j][:, None] * self.experts[j].mean(Z[rows])
+        return mean
+
+    def mean_one(self, z: np.ndarray) -> np.ndarray:
+        """Mixture mean at one point ``z: (q,)`` -> ``(D,)`` (no input checks; rollouts)."""
+        zs = z * self._inv
+        e = self._Xs @ zs
+        e *= 2.0
+        e -= self._Xs_sq
+        e -= zs @ zs
+        e *= 0.5
+        e -= e.max()
+        np.exp(e, out=e)
+        P = e @ self._onehot
+        P /= P.sum()
+        keep = np.flatnonzero(P >= self.min_gate)
+        if keep.size == 1:
+            return self.experts[keep[0]].mean_one(z)
+        w = P[keep] / P[keep].sum()
+        out = w[0] * self.experts[keep[0]].mean_one(z)
+        for wj, j in zip(w[1:], keep[1:]):
+            out += wj * self.experts[j].mean_one(z)
+        return out
+
+    def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean, var: (S, D)`` and input Jacobians ``dmean, dvar: (S, D, q)``
+        of Eq. 20 (gate derivatives included)."""
+        Z = self._check_Z(Z)
+        P, dP = self._gates_and_grad(Z)
+        S, D, q = Z.shape[0], self.output_dim, self.input_dim
+        mean = np.zeros((S, D))
+        var = np.zeros((S, D))
+        dmean = np.zeros((S, D, q))
+        dvar = np.zeros((S, D, q))
+        for j in np.flatnonzero(P.max(0) > 0):
+            rows = np.flatnonzero(P[:, j] > 0)
+            m, v, dm, dv = self.experts[j].mean_var_jacobian(Z[rows])
+            p = P[rows, j]
+            dp = dP[rows, j, :]  # (s, q)
+            mean[rows] += p[:, None] * m
+            var[rows] += (p * p)[:, None] * v
+            dmean[rows] += dp[:, None, :] * m[:, :, None] + p[:, None, None] * dm
+            dvar[rows] += 2.0 * (p[:, None, None] * dp[:, None, :]) * v[:, :, None] + (p * p)[:, None, None] * dv
+        return mean, var, dmean, dvar

@@ -1,0 +1,632 @@
+r"""MoCGPDM: mixtures of CGPDM experts (the cloth paper's Secs. 2.2, 3.1-3.3).
+
+One shared latent space ``X: (N, d)`` and two separate mixtures of GP experts over it:
+
+- **mapping** (Eq. 9): expert ``z_map[i]`` explains ``y_i`` from ``x_i`` (RBF-ARD +
+  noise kernel, Eqs. 12-13);
+- **latent dynamics** (Eq. 10): expert ``z_dyn[m]`` explains the increment
+  ``x_{t+1} - x_t`` from ``[x_{t-1}, x_t, u_t]`` (RBF-ARD + linear + noise, Eqs. 14-15);
+  every dynamics triple of one trajectory shares one expert.
+
+Training (Sec. 3.3), :meth:`MoCGPDM.fit`:
+
+1. *Initialization.* PCA latents (as CGPDM); mapping experts from k-means on the
+   observations; dynamics experts by assigning whole trajectories to random experts;
+   every expert parameter drawn from UNIFORM(0.5, 1) in the data's units (lengthscales
+   times the input's standard deviation, output scales over the output's standard
+   deviation, noise standard deviation times 0.1; the linear term's variances times
+   0.1 over the input variance); gates pre-trained (step 4).
+2. *Expert likelihood optimization* (Eq. 18): Adam on every expert's parameters (and
+   on the latent points with ``latent_training="joint"``, the paper's choice; the
+   default keeps the PCA latents, which CGPDM measured to roll out best), minimizing
+   the sum of the experts' negative log likelihoods.
+3. *Gibbs sampling* (Eqs. 5-7) with :class:`gpfactors.inference.GibbsSampler`: one
+   :class:`~gpfactors.models.experts.GPExpertFactor` per expert (incremental Cholesky,
+   O(N_max^2) per candidate) plus the prior — for the mapping the input-dependent
+   Dirichlet-process prior :class:`~gpfactors.models.gating.GatingPrior` (Eq. 7), for
+   the dynamics the plain Dirichlet-process prior over whole trajectories (the paper
+   samples whole trajectories "avoiding the gating term"). At most ``N_max`` points
+   per expert; a new expert opens with probability ``alpha / (n - 1 + alpha)`` times its
+   likelihood; emptied experts close.
+4. *Gating optimization* (Eq. 19): the gating lengthscales that maximize the
+   log-probability the gates give the current assignments (each point predicted from
+   the other trajectories' points), see
+   :func:`~gpfactors.models.gating.fit_gating_lengthscales`.
+
+Steps 2-4 repeat until the loss changes by less than ``tol`` (relative) and the
+assignments settle (under 1% of mapping points and no trajectory changed expert), or
+``loops`` is reached.
+
+Prediction combines the experts by Eq. 20 (:class:`~gpfactors.models.mixture_predictor.
+MixtureGPPredictor`), with log-domain gates that fall back to the nearest training
+input's expert where every gate underflows (never 0/0). Everything else — data frames,
+control reduction, the nearest-neighbour latent mapping of new observations, rollouts,
+factor export — is :class:`~gpfactors.models.cgpdm.CGPDM`'s, whose ``mapping`` and
+``dynamics`` predictors are here the two mixtures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from gpfactors.inference import DirichletProcessPrior, GibbsSampler
+from gpfactors.models.cgpdm import CGPDM
+from gpfactors.models.controls import ControlReduction
+from gpfactors.models.experts import GPExpertFactor
+from gpfactors.models.gating import GatingPrior, fit_gating_lengthscales
+from gpfactors.models.gp import ExactGPPredictor, multi_output_nll
+from gpfactors.models.kernels import Kernel, LinearKernel, RBFKernel, softplus_inverse
+from gpfactors.models.linalg import NumericalError
+from gpfactors.models.mixture_predictor import MixtureGPPredictor
+from gpfactors.models.observation_frame import ObservationFrame
+from gpfactors.models.pca import PCA
+from gpfactors.models.threads import limited_threads
+
+__all__ = ["MoCGPDM", "MoCGPDMReport", "ExpertParameters", "kmeans"]
+
+DTYPE = torch.float64
+FORMAT_VERSION = 1
+
+
+@dataclass
+class MoCGPDMReport:
+    """What :meth:`MoCGPDM.fit` returns.
+
+    ``losses``: Eq. 18's objective (sum of expert NLLs) after each expert optimization;
+    ``loop_seconds``: wall time of each loop (expert optimization + Gibbs + gating);
+    ``map_sizes`` / ``dyn_sizes``: expert sizes after each loop's Gibbs sweep(s);
+    ``map_changed`` / ``dyn_changed``: fraction of mapping points / trajectories that
+    changed expert in each loop; ``gate_objectives``: (mapping, dynamics) mean
+    log-probability of the assignments under the gates after each gating optimization;
+    ``seconds``; ``loops``; ``stop_reason`` ("converged", "max_loops" or "numerical: ...").
+    """
+
+    losses: list = field(default_factory=list)
+    loop_seconds: list = field(default_factory=list)
+    map_sizes: list = field(default_factory=list)
+    dyn_sizes: list = field(default_factory=list)
+    map_changed: list = field(default_factory=list)
+    dyn_changed: list = field(default_factory=list)
+    gate_objectives: list = field(default_factory=list)
+    seconds: float = 0.0
+    loops: int = 0
+    stop_reason: str = ""
+
+    @property
+    def final_loss(self) -> float:
+        return float(self.losses[-1]) if self.losses else math.nan
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("losses", "loop_seconds", "map_sizes", "dyn_sizes", "map_changed",
+                                              "dyn_changed", "gate_objectives", "seconds", "loops", "stop_reason")}
+
+
+class ExpertParameters(nn.Module):
+    """Trainable parameters of one GP expert: kernel, noise variance (with a floor) and
+    output scales ``(D,)`` (softplus-positive raw storage)."""
+
+    def __init__(self, kernel: Kernel, noise_var: float, output_scales: np.ndarray, noise_floor: float):
+        super().__init__()
+        self.kernel = kernel
+        self.noise_floor = float(noise_floor)
+        self.raw_noise = nn.Parameter(torch.as_tensor(softplus_inverse(np.float64(max(noise_var - noise_floor, 1e-12))),
+                                                      dtype=DTYPE))
+        self.raw_scales = nn.Parameter(torch.as_tensor(softplus_inverse(np.asarray(output_scales, dtype=np.float64)),
+                                                       dtype=DTYPE))
+
+    @property
+    def noise_var(self) -> torch.Tensor:
+        return self.noise_floor + nn.functional.softplus(self.raw_noise)
+
+    @property
+    def output_scales(self) -> torch.Tensor:
+        return nn.functional.softplus(self.raw_scales)
+
+    def nll(self, X: torch.Tensor, Y: torch.Tensor, name: str) -> torch.Tensor:
+        """Negative log of Eq. 13/15 for ``X: (n, q)``, ``Y: (n, D)``."""
+        return multi_output_nll(self.kernel, self.noise_var, X, Y, self.output_scales, name=name)
+
+    def factor(self, label: int, inputs: np.ndarray, outputs: np.ndarray, name: str) -> GPExpertFactor:
+        """This expert as a Gibbs assignment factor over all ``inputs: (n, q)``, ``outputs: (n, D)``."""
+        with torch.no_grad():
+            return GPExpertFactor(label, self.kernel.numpy_kernel(), float(self.noise_var),
+                                  self.output_scales.numpy().copy(), inputs, outputs, name=name)
+
+    def predictor(self, X: np.ndarray, Y: np.ndarray, name: str) -> ExactGPPredictor:
+        with torch.no_grad():
+            return ExactGPPredictor.from_data(self.kernel.numpy_kernel(), X, Y, float(self.noise_var),
+                                              self.output_scales.numpy().copy(), name=name)
+
+
+def kmeans(Y: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 50,
+           capacity: int | None = None) -> np.ndarray:
+    """k-means (k-means++ seeding, Lloyd iterations) of ``Y: (N, D)`` -> labels ``(N,)``.
+
+    With ``capacity`` no cluster keeps more than that many points: the points of an
+    over-full cluster farthest from its centre move to the nearest cluster with room.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    N = Y.shape[0]
+    k = int(min(max(k, 1), N))
+    if capacity is not None and capacity * k < N:
+        raise ValueError(f"capacity: {k} clusters of at most {capacity} cannot hold {N} points")
+    centres = [Y[rng.integers(N)]]
+    d2 = ((Y - centres[0]) ** 2).sum(1)
+    for _ in range(1, k):
+        p = d2 / d2.sum() if d2.sum() > 0 else np.full(N, 1.0 / N)
+        centres.append(Y[rng.choice(N, p=p)])
+        d2 = np.minimum(d2, ((Y - centres[-1]) ** 2).sum(1))
+    C = np.array(centres)
+    labels = np.zeros(N, dtype=np.int64)
+    for _ in range(iterations):
+        dist = (Y ** 2).sum(1)[:, None] + (C ** 2).sum(1)[None, :] - 2.0 * Y @ C.T
+        new = dist.argmin(1)
+        if np.array_equal(new, labels) and _ > 0:
+            break
+        labels = new
+        for j in range(k):
+            if (labels == j).any():
+                C[j] = Y[labels == j].mean(0)
+    if capacity is not None:
+        dist = (Y ** 2).sum(1)[:, None] + (C ** 2).sum(1)[None, :] - 2.0 * Y @ C.T
+        counts = np.bincount(labels, minlength=k)
+        for j in np.argsort(-counts):
+            members = np.flatnonzero(labels == j)
+            if members.size <= capacity:
+                continue
+            far = members[np.argsort(-dist[members, j])][: members.size - capacity]
+            for i in far:
+                counts = np.bincount(labels, minlength=k)
+                room = np.flatnonzero(counts < capacity)
+                target = room[np.argmin(dist[i, room])]
+                labels[i] = target
+    # compact labels 0..K-1
+    _, labels = np.unique(labels, return_inverse=True)
+    return labels.astype(np.int64)
+
+
+def _compact(z: np.ndarray, modules: dict) -> tuple[np.ndarray, list]:
+    """Relabel ``z`` to ``0..K-1`` (sorted old labels) and return the matching module list."""
+    used = np.unique(z)
+    remap = {int(old): new for new, old in enumerate(used)}
+    return np.array([remap[int(v)] for v in z], dtype=np.int64), [modules[int(old)] for old in used]
+
+
+class MoCGPDM(CGPDM):
+    """Mixture of CGPDM experts (see the module docstring).
+
+    Parameters (beyond :class:`CGPDM`'s ``latent_dim``, ``frame``, ``neighbours``,
+    ``linear_term``, ``noise_floor``)
+    ----------
+    max_map_points, max_dyn_points : int
+        ``N_max`` of the mapping and of the dynamics experts (the dynamics cap must hold
+        one trajectory's ``T - 2`` triples).
+    alpha_map, alpha_dyn : float
+        Dirichlet-process concentrations (0: never open a new expert).
+    map_experts, dyn_experts : int or None
+        Initial number of experts (default: enough for the data at 80% of the cap for
+        the mapping, ``floor(N_max / (T - 2))`` trajectories per dynamics expert).
+    seed : int
+        Seeds every random choice of training (initial parameters, k-means, Gibbs).
+    latent_training : "fixed", "staged" or "joint"
+        As CGPDM's: X stays at PCA (default; CGPDM's measured best for rollouts), is
+        refined jointly only in the final expert optimization, or in every loop (Eq. 18
+        over X, the paper's procedure).
+    """
+
+    model_type = "mocgpdm"
+
+    def __init__(self, latent_dim: int = 5, frame: str = "auto", neighbours: int = 3, linear_term: bool = True,
+                 noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
+                 alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
+                 dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed"):
+        super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,
+                         noise_floor=noise_floor, latent_training=latent_training)
+        for name, v in (("max_map_points", max_map_points), ("max_dyn_points", max_dyn_points)):
+            if int(v) != v or v < 2:
+                raise ValueError(f"{name}: expected an integer >= 2, got {v}")
+        for name, v in (("alpha_map", alpha_map), ("alpha_dyn", alpha_dyn)):
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v}")
+        self.max_map_points = int(max_map_points)
+        self.max_dyn_points = int(max_dyn_points)
+        self.alpha_map = float(alpha_map)
+        self.alpha_dyn = float(alpha_dyn)
+        self.map_experts_init = map_experts
+        self.dyn_experts_init = dyn_experts
+        self.seed = int(seed)
+        self.map_modules: list[ExpertParameters] = []
+        self.dyn_modules: list[ExpertParameters] = []
+
+    def _config(self) -> dict:
+        return {"latent_dim": self.latent_dim, "frame": self.frame_kind, "neighbours": self.neighbours,
+                "linear_term": self.linear_term, "noise_floor": self.noise_floor,
+                "max_map_points": self.max_map_points, "max_dyn_points": self.max_dyn_points,
+                "alpha_map": self.alpha_map, "alpha_dyn": self.alpha_dyn, "map_experts": self.map_experts_init,
+                "dyn_experts": self.dyn_experts_init, "seed": self.seed, "latent_training": self.latent_training}
+
+    # ------------------------------------------------------------------------------------
+    # experts
+    # ------------------------------------------------------------------------------------
+    def _new_map_expert(self, rng: np.random.Generator) -> ExpertParameters:
+        u = lambda size=None: rng.uniform(0.5, 1.0, size)  # noqa: E731
+        d, Dp = self.latent_dim, self.Yn.shape[1]
+        kernel = RBFKernel(d, lengthscale=u(d) * self._x_std)
+        noise_std = 0.1 * u()
+        return ExpertParameters(kernel, noise_std ** 2, u(Dp) / self._y_std, self.noise_floor)
+
+    def _new_dyn_expert(self, rng: np.random.Generator) -> ExpertParameters:
+        u = lambda size=None: rng.uniform(0.5, 1.0, size)  # noqa: E731
+        q = self._z_std.size
+        kernel: Kernel = RBFKernel(q, lengthscale=u(q) * self._z_std)
+        if self.linear_term:
+            kernel = kernel + LinearKernel(q, variances=0.1 * u(q) / self._z_std ** 2, bias_variance=0.1 * u())
+        noise_std = 0.1 * u()
+        return ExpertParameters(kernel, noise_std ** 2 * self._delta_std.mean() ** 2, u(self.latent_dim) / self._delta_std,
+                                self.noise_floor)
+
+    def _dynamics_arrays(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Z = np.hstack([X[self.prev], X[self.curr], self.V[self.curr]])
+        return Z, X[self.nxt] - X[self.curr]
+
+    def _expert_loss(self, X: torch.Tensor, Yt: torch.Tensor, Vt: torch.Tensor) -> torch.Tensor:
+        loss = torch.zeros((), dtype=DTYPE)
+        for j, module in enumerate(self.map_modules):
+            idx = self._map_index[j]
+            loss = loss + module.nll(X[idx], Yt[idx], name=f"mapping expert {j}")
+        Z = torch.cat([X[self._prev_t], X[self._curr_t], Vt[self._curr_t]], dim=1)
+        delta = X[self._nxt_t] - X[self._curr_t]
+        for j, module in enumerate(self.dyn_modules):
+            idx = self._dyn_index[j]
+            loss = loss + module.nll(Z[idx], delta[idx], name=f"dynamics expert {j}")
+        return loss
+
+    def _set_assignments(self, z_map: np.ndarray, z_dyn: np.ndarray) -> None:
+        self.z_map = np.asarray(z_map, dtype=np.int64)
+        self.z_dyn = np.asarray(z_dyn, dtype=np.int64)
+        self._map_index = [torch.as_tensor(np.flatnonzero(self.z_map == j)) for j in range(len(self.map_modules))]
+        self._dyn_index = [torch.as_tensor(np.flatnonzero(self.z_dyn == j)) for j in range(len(self.dyn_modules))]
+
+    # ------------------------------------------------------------------------------------
+    # training
+    # ------------------------------------------------------------------------------------
+    def fit(self, trajectories, loops: int = 8, adam_steps: int = 100, lr: float = 0.02, gibbs_sweeps: int = 1,
+            gating_steps: int = 40, tol: float = 1e-3, progress: bool = False, callback=None,
+            indices=None) -> MoCGPDMReport:
+        """Train on ``trajectories`` (ClothTrajectory objects or ``(Y (T, D), U (T, c))`` pairs).
+
+        ``loops`` bounds the loop of Sec. 3.3; each loop runs ``adam_steps`` Adam steps
+        (learning rate ``lr``) of Eq. 18, ``gibbs_sweeps`` Gibbs sweeps of each mixture and
+        ``gating_steps`` Adam steps of Eq. 19. ``callback(loop, report)`` after each loop;
+        ``progress`` shows a tqdm bar. Returns a :class:`MoCGPDMReport`.
+        """
+        for name, v in (("loops", loops), ("adam_steps", adam_steps), ("gibbs_sweeps", gibbs_sweeps),
+                        ("gating_steps", gating_steps)):
+            if int(v) != v or v < 0:
+                raise ValueError(f"{name}: expected a non-negative integer, got {v}")
+        with limited_threads(1):  # thousands of small factorizations: threads only contend
+            return self._fit(trajectories, loops, adam_steps, lr, gibbs_sweeps, gating_steps, tol, progress,
+                             callback, indices)
+
+    def _fit(self, trajectories, loops, adam_steps, lr, gibbs_sweeps, gating_steps, tol, progress, callback,
+             indices) -> MoCGPDMReport:
+        t_start = time.perf_counter()
+        rng = np.random.default_rng(self.seed)
+        self._prepare(trajectories, indices)
+        T_min = int(self.lengths.min())
+        if self.max_dyn_points < int(self.lengths.max()) - 2:
+            raise ValueError(f"max_dyn_points: expected at least one trajectory's {int(self.lengths.max()) - 2} "
+                             f"dynamics triples, got {self.max_dyn_points}")
+        del T_min
+        N = self.Yn.shape[0]
+        pca = PCA.fit(self.Yn, self.latent_dim)
+        X = pca.transform(self.Yn)
+        X = X / X[:, 0].std()
+        self._x_std = np.maximum(X.std(0), 1e-3)
+        self._y_std = np.maximum(self.Yn.std(0), 1e-8)
+        Z, delta = self._dynamics_arrays(X)
+        self._z_std = np.maximum(Z.std(0), 1e-3)
+        self._delta_std = np.maximum(delta.std(0), 1e-8)
+        # trajectory of every point and of every dynamics triple
+        self._point_traj = np.repeat(np.arange(self.lengths.size), self.lengths)
+        self._triple_traj = self._point_traj[self.curr]
+        blocks = [np.flatnonzero(self._triple_traj == k) for k in range(self.lengths.size)]
+        # -- initialization: k-means mapping experts, random whole-trajectory dynamics experts
+        k_map = self.map_experts_init or max(1, math.ceil(N / (0.8 * self.max_map_points)))
+        z_map = kmeans(self.Yn, k_map, rng, capacity=self.max_map_points)
+        per = max(1, self.max_dyn_points // max(b.size for b in blocks))
+        k_dyn = self.dyn_experts_init or max(1, math.ceil(len(blocks) / per))
+        if k_dyn * per < len(blocks):
+            raise ValueError(f"dyn_experts: {k_dyn} experts of {per} trajectories cannot hold {len(blocks)} trajectories")
+        slots = np.tile(np.arange(k_dyn), per)[: len(blocks)]
+        traj_expert = rng.permutation(slots)
+        z_dyn = np.empty(self.prev.size, dtype=np.int64)
+        for k, b in enumerate(blocks):
+            z_dyn[b] = traj_expert[k]
+        _, z_dyn = np.unique(z_dyn, return_inverse=True)
+        self.map_modules = [self._new_map_expert(rng) for _ in range(int(z_map.max()) + 1)]
+        self.dyn_modules = [self._new_dyn_expert(rng) for _ in range(int(z_dyn.max()) + 1)]
+        self._set_assignments(z_map, z_dyn)
+        self.X_param = nn.Parameter(torch.as_tensor(X, dtype=DTYPE).clone())
+        Yt = torch.as_tensor(self.Yn, dtype=DTYPE)
+        Vt = torch.as_tensor(self.V, dtype=DTYPE)
+        self._prev_t, self._curr_t, self._nxt_t = (torch.as_tensor(a) for a in (self.prev, self.curr, self.nxt))
+        # gates: pre-train (Sec. 3.3, "Parameter initialization")
+        self.gate_map = self._x_std.copy()
+        self.gate_dyn = self._z_std.copy()
+        report = MoCGPDMReport()
+        self._fit_gates(X, report, gating_steps, rng)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=int(loops), desc="MoCGPDM training", unit="loop")
+        report.stop_reason = "max_loops"
+        prev_loss = None
+        try:
+            for loop in range(int(loops)):
+                t_loop = time.perf_counter()
+                # -- expert likelihood optimization (Eq. 18)
+                loss = self._optimize_experts(Yt, Vt, adam_steps, lr)
+                report.losses.append(loss)
+                X = self.X_param.detach().numpy().copy()
+                # -- Gibbs sampling of both assignments
+                changed_map, changed_dyn = self._gibbs(X, blocks, gibbs_sweeps, rng)
+                report.map_changed.append(changed_map)
+                report.dyn_changed.append(changed_dyn)
+                report.map_sizes.append(np.bincount(self.z_map).tolist())
+                report.dyn_sizes.append(np.bincount(self.z_dyn).tolist())
+                # -- gating optimization (Eq. 19)
+                self._fit_gates(X, report, gating_steps, rng)
+                report.loop_seconds.append(time.perf_counter() - t_loop)
+                report.loops = loop + 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.6g}", map=len(self.map_modules), dyn=len(self.dyn_modules))
+                if callback is not None:
+                    callback(loop, report)
+                if (prev_loss is not None and abs(loss - prev_loss) <= tol * max(abs(prev_loss), 1.0)
+                        and changed_map < 0.01 and changed_dyn == 0.0):
+                    report.stop_reason = "converged"
+                    break
+                prev_loss = loss
+        except NumericalError as exc:
+            report.stop_reason = f"numerical: {exc}"
+        finally:
+            if bar is not None:
+                bar.close()
+        # final expert fit on the final assignment, then the predictors
+        if report.stop_reason.startswith("numerical"):
+            pass
+        else:
+            report.losses.append(self._optimize_experts(Yt, Vt, adam_steps, lr, final=True))
+        self.X = self.X_param.detach().numpy().copy()
+        self._build_predictors()
+        report.seconds = time.perf_counter() - t_start
+        self.report = report
+        return report
+
+    def _optimize_experts(self, Yt, Vt, steps: int, lr: float, final: bool = False) -> float:
+        train_X = self.latent_training == "joint" or (final and self.latent_training == "staged")
+        params = ([self.X_param] if train_X else []) + [p for m in self.map_modules + self.dyn_modules for p in m.parameters()
+                                   if p.requires_grad]
+        best = [math.inf, None]
+
+        def snapshot():
+            return [p.detach().clone() for p in params]
+
+        with torch.no_grad():
+            loss0 = float(self._expert_loss(self.X_param, Yt, Vt))
+        if not math.isfinite(loss0):
+            raise NumericalError(f"MoCGPDM expert loss is not finite ({loss0})")
+        best = [loss0, snapshot()]
+        if steps:
+            opt = torch.optim.Adam(params, lr=lr)
+            for _ in range(int(steps)):
+                opt.zero_grad()
+                try:
+                    loss = self._expert_loss(self.X_param, Yt, Vt)
+                except NumericalError:
+                    break
+                if not bool(torch.isfinite(loss)):
+                    break
+                loss.backward()
+                if any(p.grad is not None and not bool(torch.isfinite(p.grad).all()) for p in params):
+                    break
+                value = float(loss.detach())
+                if value < best[0]:
+                    best = [value, snapshot()]
+                opt.step()
+            with torch.no_grad():
+                try:
+                    final = float(self._expert_loss(self.X_param, Yt, Vt))
+                except NumericalError:
+                    final = math.inf
+                if final < best[0]:
+                    best = [final, snapshot()]
+        with torch.no_grad():
+            for p, s in zip(params, best[1]):
+                p.copy_(s)
+        return best[0]
+
+    def _gibbs(self, X: np.ndarray, blocks, sweeps: int, rng: np.random.Generator) -> tuple[float, float]:
+        """Gibbs sweeps of the mapping assignment (singletons, gating prior) and of the
+        dynamics assignment (whole trajectories, DP prior). Returns the changed fractions."""
+        if sweeps == 0:
+            return 0.0, 0.0
+        # mapping mixture
+        modules = dict(enumerate(self.map_modules))
+
+        def open_map(label, rng_):
+            modules[label] = self._new_map_expert(rng_)
+            return [modules[label].factor(label, X, self.Yn, f"mapping expert (new {label})")]
+
+        sampler = GibbsSampler(
+            X.shape[0], [GatingPrior(X, self.gate_map, self.alpha_map)],
+            label_factors={j: [m.factor(j, X, self.Yn, f"mapping expert {j}")] for j, m in modules.items()},
+            open_label=open_map, capacity=self.max_map_points)
+        state = sampler.init(self.z_map, rng)
+        z_old = self.z_map.copy()
+        for _ in range(int(sweeps)):
+            state, info = sampler.step(rng, state)
+        changed_map = float(np.mean(state.z != z_old))
+        z_map, self.map_modules = _compact(state.z, modules)
+        # dynamics mixture
+        Z, delta = self._dynamics_arrays(X)
+        dmodules = dict(enumerate(self.dyn_modules))
+
+        def open_dyn(label, rng_):
+            dmodules[label] = self._new_dyn_expert(rng_)
+            return [dmodules[label].factor(label, Z, delta, f"dynamics expert (new {label})")]
+
+        sampler = GibbsSampler(
+            Z.shape[0], [DirichletProcessPrior(self.alpha_dyn)],
+            label_factors={j: [m.factor(j, Z, delta, f"dynamics expert {j}")] for j, m in dmodules.items()},
+            open_label=open_dyn, blocks=blocks, capacity=self.max_dyn_points)
+        state = sampler.init(self.z_dyn, rng)
+        zd_old = self.z_dyn.copy()
+        for _ in range(int(sweeps)):
+            state, info = sampler.step(rng, state)
+        changed_dyn = float(np.mean([state.z[b[0]] != zd_old[b[0]] for b in blocks]))
+        z_dyn, self.dyn_modules = _compact(state.z, dmodules)
+        self._set_assignments(z_map, z_dyn)
+        return changed_map, changed_dyn
+
+    def _fit_gates(self, X: np.ndarray, report: MoCGPDMReport, steps: int, rng: np.random.Generator) -> None:
+        Z, _ = self._dynamics_arrays(X)
+        x_std = np.maximum(X.std(0), 1e-3)
+        z_std = np.maximum(Z.std(0), 1e-3)
+        self.gate_map, obj_map = fit_gating_lengthscales(
+            X, self.z_map, self._point_traj, np.clip(self.gate_map, 0.02 * x_std, 20 * x_std), steps=steps, rng=rng,
+            bounds=(0.02 * x_std, 20 * x_std))
+        self.gate_dyn, obj_dyn = fit_gating_lengthscales(
+            Z, self.z_dyn, self._triple_traj, np.clip(self.gate_dyn, 0.02 * z_std, 20 * z_std), steps=steps, rng=rng,
+            bounds=(0.02 * z_std, 20 * z_std))
+        report.gate_objectives.append((obj_map, obj_dyn))
+
+    # ------------------------------------------------------------------------------------
+    # prediction
+    # ------------------------------------------------------------------------------------
+    def _require_trained(self):
+        if not self.map_modules or getattr(self, "mapping", None) is None:
+            raise ValueError("model: not trained (call fit or load first)")
+
+    def _build_predictors(self):
+        X = self.X
+        Z, delta = self._dynamics_arrays(X)
+        self.Z = Z
+        map_experts = [m.predictor(X[self.z_map == j], self.Yn[self.z_map == j], name=f"mapping expert {j}")
+                       for j, m in enumerate(self.map_modules)]
+        dyn_experts = [m.predictor(Z[self.z_dyn == j], delta[self.z_dyn == j], name=f"dynamics expert {j}")
+                       for j, m in enumerate(self.dyn_modules)]
+        self.mapping = MixtureGPPredictor(map_experts, X, self.z_map, self.gate_map)
+        self.dynamics = MixtureGPPredictor(dyn_experts, Z, self.z_dyn, self.gate_dyn)
+        self._Yn_sq = (self.Yn ** 2).sum(1)
+
+    def predict_trajectory(self, Y_init, U) -> np.ndarray:
+        """As :meth:`CGPDM.predict_trajectory` (``Y_init: (2, D)``, ``U: (T, c)`` -> ``(T, D)``),
+        with single-threaded BLAS (many small expert predictions)."""
+        with limited_threads(1):
+            return super().predict_trajectory(Y_init, U)
+
+    def loss(self) -> float:
+        """Eq. 18's objective (sum of the experts' NLLs) at the current state."""
+        self._require_trained()
+        with torch.no_grad():
+            Xt = torch.as_tensor(self.X, dtype=DTYPE)
+            self._prev_t, self._curr_t, self._nxt_t = (torch.as_tensor(a) for a in (self.prev, self.curr, self.nxt))
+            return float(self._expert_loss(Xt, torch.as_tensor(self.Yn, dtype=DTYPE),
+                                           torch.as_tensor(self.V, dtype=DTYPE)))
+
+    @property
+    def n_experts(self) -> tuple[int, int]:
+        """(number of mapping experts, number of dynamics experts)."""
+        return len(self.map_modules), len(self.dyn_modules)
+
+    # ------------------------------------------------------------------------------------
+    # save / load
+    # ------------------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write the model to one ``.npz`` (arrays + JSON metadata); :meth:`load` restores it."""
+        self._require_trained()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {"train_Y": self.train_Y, "train_U": self.train_U, "lengths": self.lengths,
+                  "trajectory_indices": self.trajectory_indices, "X": self.X, "z_map": self.z_map,
+                  "z_dyn": self.z_dyn, "gate_map": self.gate_map, "gate_dyn": self.gate_dyn,
+                  "frame/varying": self.frame.varying, "frame/constant": self.frame.constant,
+                  "controls/kept": self.controls.kept, "controls/mean": self.controls.mean,
+                  "controls/scale": self.controls.scale}
+        for kind, modules in (("map", self.map_modules), ("dyn", self.dyn_modules)):
+            for j, m in enumerate(modules):
+                for k, v in m.state_dict().items():
+                    arrays[f"{kind}/{j}/{k}"] = v.detach().numpy().copy()
+        meta = {
+            "model_type": self.model_type, "format_version": FORMAT_VERSION, "config": self._config(),
+            "frame": {"kind": self.frame.kind, "node": -1 if self.frame.node is None else self.frame.node,
+                      "control_columns": list(self.frame.control_columns)},
+            "controls": {"input_dim": self.controls.input_dim,
+                         "dropped": {str(k): v for k, v in self.controls.dropped.items()}},
+            "n_experts": [len(self.map_modules), len(self.dyn_modules)],
+            "report": self.report.to_dict() if self.report is not None else None,
+        }
+        with open(path, "wb") as fh:
+            np.savez(fh, meta_json=np.array(json.dumps(meta, default=float)), **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "MoCGPDM":
+        """Read a model written by :meth:`save` (identical predictions)."""
+        path = Path(path)
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model ({exc})") from None
+        with z:
+            if "meta_json" not in z:
+                raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model (no metadata)")
+            meta = json.loads(str(z["meta_json"]))
+            if meta.get("model_type") != cls.model_type:
+                raise ValueError(f"path: {str(path)!r} holds a {meta.get('model_type')!r} model, not {cls.model_type!r}")
+            arrays = {k: z[k] for k in z.files}
+        model = cls(**meta["config"])
+        cut = np.cumsum(arrays["lengths"])[:-1]
+        data = list(zip(np.split(arrays["train_Y"], cut), np.split(arrays["train_U"], cut)))
+        model._prepare(data, arrays["trajectory_indices"].tolist())
+        f = meta["frame"]
+        model.frame = ObservationFrame(f["kind"], None if f["node"] < 0 else f["node"], arrays["frame/varying"],
+                                       arrays["frame/constant"], f["control_columns"])
+        model.controls = ControlReduction(meta["controls"]["input_dim"], arrays["controls/kept"],
+                                          arrays["controls/mean"], arrays["controls/scale"],
+                                          {int(k): v for k, v in meta["controls"]["dropped"].items()})
+        model._prepare_normalised()
+        model.X = arrays["X"]
+        Z, delta = model._dynamics_arrays(model.X)
+        model._x_std = np.maximum(model.X.std(0), 1e-3)
+        model._y_std = np.maximum(model.Yn.std(0), 1e-8)
+        model._z_std = np.maximum(Z.std(0), 1e-3)
+        model._delta_std = np.maximum(delta.std(0), 1e-8)
+        rng = np.random.default_rng(0)
+        n_map, n_dyn = meta["n_experts"]
+        model.map_modules = [model._new_map_expert(rng) for _ in range(n_map)]
+        model.dyn_modules = [model._new_dyn_expert(rng) for _ in range(n_dyn)]
+        for kind, modules in (("map", model.map_modules), ("dyn", model.dyn_modules)):
+            for j, m in enumerate(modules):
+                state = m.state_dict()
+                for k in state:
+                    state[k] = torch.as_tensor(arrays[f"{kind}/{j}/{k}"], dtype=state[k].dtype)
+                m.load_state_dict(state)
+        model._set_assignments(arrays["z_map"], arrays["z_dyn"])
+        model.gate_map = arrays["gate_map"]
+        model.gate_dyn = arrays["gate_dyn"]
+        r = meta.get("report")
+        model.report = MoCGPDMReport(**r) if r else None
+        model._build_predictors()
+        return model
