@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-HELP = "train a cloth dynamics model (CGPDM) on trajectories in the real data layout"
+HELP = "train a cloth dynamics model (CGPDM or MoCGPDM) on trajectories in the real data layout"
 
 
 def train_cgpdm(args: argparse.Namespace, trajectories):
@@ -45,8 +45,38 @@ def train_cgpdm(args: argparse.Namespace, trajectories):
     return model, summary
 
 
+def train_mocgpdm(args: argparse.Namespace, trajectories):
+    """Fit a :class:`gpfactors.models.mocgpdm.MoCGPDM` (mixture of CGPDM experts)."""
+    import numpy as np
+
+    from gpfactors.models.mocgpdm import MoCGPDM
+
+    model = MoCGPDM(latent_dim=args.latent_dim, frame=args.frame, neighbours=args.neighbours,
+                    latent_training=args.latent_training, max_map_points=args.max_map_points,
+                    max_dyn_points=args.max_dyn_points, alpha_map=args.alpha, alpha_dyn=args.alpha, seed=args.seed)
+    report = model.fit(trajectories, loops=args.loops, adam_steps=args.steps_per_loop, lr=args.moe_lr,
+                       gibbs_sweeps=args.gibbs_sweeps, progress=not args.no_progress)
+    n_map, n_dyn = model.n_experts
+    summary = {
+        "model_type": model.model_type,
+        "trajectories": [int(k) for k in model.trajectory_indices],
+        "n_points": int(sum(model.lengths)),
+        "latent_dim": model.latent_dim,
+        "frame": model.frame.kind,
+        "controls": model.controls.report(),
+        "initial_loss": float(report.losses[0]),
+        "final_loss": report.final_loss,
+        "stop_reason": report.stop_reason,
+        "train_seconds": report.seconds,
+        "loops": report.loops,
+        "map_experts": n_map, "dyn_experts": n_dyn,
+        "map_sizes": np.bincount(model.z_map).tolist(), "dyn_sizes": np.bincount(model.z_dyn).tolist(),
+    }
+    return model, summary
+
+
 #: --model name -> trainer(args, trajectories) -> (model, summary dict)
-MODELS = {"cgpdm": train_cgpdm}
+MODELS = {"cgpdm": train_cgpdm, "mocgpdm": train_mocgpdm}
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,6 +93,18 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adam-steps", type=int, default=200, help="Adam steps (default: %(default)s)")
     parser.add_argument("--lbfgs-steps", type=int, default=100, help="L-BFGS iterations after Adam (default: %(default)s)")
     parser.add_argument("--lr", type=float, default=0.01, help="Adam learning rate (default: %(default)s)")
+    moe = parser.add_argument_group("mocgpdm (mixture of CGPDM experts)")
+    moe.add_argument("--loops", type=int, default=8,
+                     help="at most this many loops of expert optimization, Gibbs, gating (default: %(default)s)")
+    moe.add_argument("--steps-per-loop", type=int, default=100,
+                     help="Adam steps of the expert optimization per loop (default: %(default)s)")
+    moe.add_argument("--moe-lr", type=float, default=0.02, help="its learning rate (default: %(default)s)")
+    moe.add_argument("--gibbs-sweeps", type=int, default=1, help="Gibbs sweeps per loop (default: %(default)s)")
+    moe.add_argument("--max-map-points", type=int, default=150, help="N_max of a mapping expert (default: %(default)s)")
+    moe.add_argument("--max-dyn-points", type=int, default=300,
+                     help="N_max of a dynamics expert (default: %(default)s)")
+    moe.add_argument("--alpha", type=float, default=1.0,
+                     help="Dirichlet-process concentration of both mixtures (default: %(default)s)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
