@@ -4,8 +4,8 @@ One control step = 8 physics steps at 240 Hz (1/30 s of simulated time) + the gy
 the 8 foot pressures read at every substep + the fall detector. Real-time factor =
 control steps per second / 30. Rows:
 
-- ``physics only``: the 8 ``stepSimulation`` calls of a control step, nothing read
-  (the floor the sensors add to);
+- ``physics only``: the motor command and the 8 ``stepSimulation`` calls of each control
+  step of the same motion, nothing read (the floor the sensors add to);
 - ``trial, all sensors``: ``run_trial`` on the squat demonstration (63 steps, never
   stopped at the fall), solver iterations 50 (default) and 20;
 - ``run_trials``: many such trials in W worker processes, pool start-up (fork + each
@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
 
 from gpfactors.sim.demonstrations import make_demonstration  # noqa: E402
-from gpfactors.sim.humanoid import CONTROL_HZ, SUBSTEPS  # noqa: E402
+from gpfactors.sim.humanoid import CONTROL_HZ, N_JOINTS, POSITION_GAIN, SUBSTEPS, VELOCITY_GAIN  # noqa: E402
 from gpfactors.sim.trials import TrialPool, run_trial, run_trials, shared_world  # noqa: E402
 
 
@@ -60,8 +60,13 @@ def main() -> None:
 
     def physics_only():
         world.reset()
-        for _ in range(T * SUBSTEPS):
-            p.stepSimulation(physicsClientId=world.client)
+        for t in range(T):
+            p.setJointMotorControlArray(world.body, world.joint_ids, p.POSITION_CONTROL,
+                                        targetPositions=list(targets[t]), positionGains=[POSITION_GAIN] * N_JOINTS,
+                                        velocityGains=[VELOCITY_GAIN] * N_JOINTS,
+                                        forces=list(world.force_limits), physicsClientId=world.client)
+            for _ in range(SUBSTEPS):
+                p.stepSimulation(physicsClientId=world.client)
 
     def single(case, fn):
         t = median_time(fn, repeats=repeats)

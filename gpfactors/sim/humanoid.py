@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpfactors.sim.humanoid_sensors import SensorNoise, bin_contact, dynamics_vector, torso_gyro
+from gpfactors.sim.humanoid_sensors import SensorNoise, dynamics_vector, torso_gyro
 
 MJCF_FILE = "mjcf/humanoid.xml"
 PHYSICS_HZ = 240.0
@@ -275,6 +275,8 @@ class HumanoidWorld:
                                     physicsClientId=c)
         self._set_pose(np.zeros(N_JOINTS), height=2.0)
         self.foot_centres = np.stack([self._footprint_centre(f) for f in self.foot_ids])
+        self._foot_slot = {f: k for k, f in enumerate(self.foot_ids)}
+        self._foot_centres_list = self.foot_centres.tolist()
         self._place_standing()
         self._settled = p.saveState(physicsClientId=c)
         self.standing_height = float(self.read_state()[2][2])
@@ -334,7 +336,6 @@ class HumanoidWorld:
         pressures = np.zeros(8)
         omega = np.zeros(3)
         cause = None
-        left, right = self.foot_ids
         for _ in range(SUBSTEPS):
             if external_force is not None:
                 p.applyExternalForce(h, -1, list(map(float, external_force)), [0, 0, 0], p.LINK_FRAME,
@@ -342,20 +343,38 @@ class HumanoidWorld:
             p.stepSimulation(physicsClientId=c)
             contacts = p.getContactPoints(bodyA=h, bodyB=self.plane, physicsClientId=c)
             if contacts:
-                feet = p.getLinkStates(h, self.foot_ids, physicsClientId=c)
-                frames = {left: feet[0][4:6], right: feet[1][4:6]}
-                for cp in contacts:
-                    link = cp[3]
-                    if link in frames:
-                        k = 0 if link == left else 1
-                        pos, orn = frames[link]
-                        inv_pos, inv_orn = p.invertTransform(pos, orn)
-                        local = p.multiplyTransforms(inv_pos, inv_orn, cp[5], [0, 0, 0, 1])[0]
-                        pressures[4 * k + bin_contact(local, self.foot_centres[k])] += cp[9]
-                    elif cause is None:
-                        cause = f"contact:{self.link_names.get(link, str(link))}"
+                cause = self._bin_contacts(contacts, pressures, cause)
             omega += p.getBaseVelocity(h, physicsClientId=c)[1]
         return pressures / SUBSTEPS, omega / SUBSTEPS, cause
+
+    def _bin_contacts(self, contacts, pressures: np.ndarray, cause):
+        """Add the normal forces of ``contacts`` (getContactPoints rows) to ``pressures`` (8,),
+        each into its foot's corner sensor; returns the first non-foot contact as a fall cause.
+
+        (Plain Python on purpose: for ~8 contacts it is several times faster than numpy.)
+        """
+        p, c = self._p, self.client
+        frames = None
+        for cp in contacts:
+            link = cp[3]
+            k = self._foot_slot.get(link)
+            if k is None:
+                if cause is None:
+                    cause = f"contact:{self.link_names.get(link, str(link))}"
+                continue
+            if frames is None:
+                frames = [(st[4], p.getMatrixFromQuaternion(st[5]))
+                          for st in p.getLinkStates(self.body, self.foot_ids, physicsClientId=c)]
+            (px, py, pz), R = frames[k]
+            x, y, z = cp[5]
+            dx, dy, dz = x - px, y - py, z - pz
+            # foot-frame coordinates R^T (x - pos); R is row-major
+            local_x = R[0] * dx + R[3] * dy + R[6] * dz
+            local_y = R[1] * dx + R[4] * dy + R[7] * dz
+            cx, cy = self._foot_centres_list[k]
+            sensor = 4 * k + (0 if local_x >= cx else 2) + (0 if local_y >= cy else 1)
+            pressures[sensor] += cp[9]
+        return cause
 
     def step(self, targets: np.ndarray, external_force: np.ndarray | None = None) -> Reading:
         """One control step (``SUBSTEPS`` physics steps) towards joint ``targets`` (21,) rad.
@@ -383,18 +402,9 @@ class HumanoidWorld:
 
     def read_state_as_reading(self) -> Reading:
         """A ``Reading`` of the current state with the current contact forces (no substep mean)."""
-        p, c, h = self._p, self.client, self.body
         pressures = np.zeros(8)
-        cause = None
-        feet = p.getLinkStates(h, self.foot_ids, physicsClientId=c)
-        for cp in p.getContactPoints(bodyA=h, bodyB=self.plane, physicsClientId=c):
-            if cp[3] in self.foot_ids:
-                k = self.foot_ids.index(cp[3])
-                inv_pos, inv_orn = p.invertTransform(*feet[k][4:6])
-                local = p.multiplyTransforms(inv_pos, inv_orn, cp[5], [0, 0, 0, 1])[0]
-                pressures[4 * k + bin_contact(local, self.foot_centres[k])] += cp[9]
-            elif cause is None:
-                cause = f"contact:{self.link_names.get(cp[3], str(cp[3]))}"
+        contacts = self._p.getContactPoints(bodyA=self.body, bodyB=self.plane, physicsClientId=self.client)
+        cause = self._bin_contacts(contacts, pressures, None) if contacts else None
         return self._reading(pressures, None, cause)
 
     def _reading(self, pressures, omega_mean, contact_cause) -> Reading:

@@ -42,11 +42,13 @@ D_NAMES = ("g_x", "g_y", "p_front_rear", "p_left_right", "p_left_foot_side", "p_
 #: Units of the components of ``d_t``.
 D_UNITS = ("rad/s", "rad/s", "1 (body weights)", "1 (body weights)", "1 (body weights)", "1 (body weights)")
 
-# f index groups
-_FRONT = [0, 1, 4, 5]
-_REAR = [2, 3, 6, 7]
-_LEFT_FOOT = [0, 1, 2, 3]
-_RIGHT_FOOT = [4, 5, 6, 7]
+#: (4, 8) the linear features as a matrix: p = PRESSURE_FEATURES @ f / W
+PRESSURE_FEATURES = np.array([
+    [1, 1, -1, -1, 1, 1, -1, -1],   # front - rear, both feet
+    [1, 1, 1, 1, -1, -1, -1, -1],   # left foot - right foot
+    [-1, 1, -1, 1, 0, 0, 0, 0],     # left foot: right side - left side
+    [0, 0, 0, 0, -1, 1, -1, 1],     # right foot: right side - left side
+], dtype=np.float64)
 
 
 def pressure_features(f: np.ndarray, body_weight: float) -> np.ndarray:
@@ -54,18 +56,14 @@ def pressure_features(f: np.ndarray, body_weight: float) -> np.ndarray:
 
     f: (..., 8) foot pressures in N (order of ``PRESSURE_NAMES``); body_weight: W in N.
     Returns (..., 4): [front-rear, left-right foot, left foot right-left side,
-    right foot right-left side] / W.
+    right foot right-left side] / W (``PRESSURE_FEATURES @ f / W``).
     """
     f = np.asarray(f, dtype=np.float64)
     if f.shape[-1:] != (8,):
         raise ValueError(f"f: expected shape (..., 8) of foot pressures, got {f.shape}")
     if not body_weight > 0:
         raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight}")
-    p1 = f[..., _FRONT].sum(-1) - f[..., _REAR].sum(-1)
-    p2 = f[..., _LEFT_FOOT].sum(-1) - f[..., _RIGHT_FOOT].sum(-1)
-    p3 = (f[..., 1] + f[..., 3]) - (f[..., 0] + f[..., 2])
-    p4 = (f[..., 5] + f[..., 7]) - (f[..., 4] + f[..., 6])
-    return np.stack([p1, p2, p3, p4], axis=-1) / body_weight
+    return (f @ PRESSURE_FEATURES.T) / body_weight
 
 
 def torso_gyro(omega_world: np.ndarray, torso_rotation: np.ndarray) -> np.ndarray:
@@ -78,17 +76,6 @@ def torso_gyro(omega_world: np.ndarray, torso_rotation: np.ndarray) -> np.ndarra
     R = np.asarray(torso_rotation, dtype=np.float64)
     omega_torso = np.einsum("...ji,...j->...i", R, omega_world)
     return omega_torso[..., :2]
-
-
-def bin_contact(local_xy: np.ndarray, centre_xy: np.ndarray) -> int:
-    """Which of a foot's 4 corner sensors a contact at ``local_xy`` (foot frame, m) loads.
-
-    Returns 0 front-left, 1 front-right, 2 rear-left, 3 rear-right (front = +x of the
-    foot, left = +y), relative to the foot centre ``centre_xy`` (2,).
-    """
-    front = local_xy[0] >= centre_xy[0]
-    left = local_xy[1] >= centre_xy[1]
-    return (0 if front else 2) + (0 if left else 1)
 
 
 class SensorNoise(NamedTuple):
