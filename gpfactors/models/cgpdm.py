@@ -12,8 +12,12 @@ Several trajectories are joined as in Sec. 3.1 and Amadio et al.'s CGPDM: the ma
 GP sees every ``(x_t, y_t)``; the dynamics GP sees, per trajectory, the inputs
 ``[x_{t-1}, x_t, u_t]`` and targets ``x_{t+1} - x_t`` for ``t = 1 .. T-2`` (no pair
 crosses two trajectories). Training maximises Eq. 8,
-``log p(Y | X) + log p(X | U)``, jointly over the latent points ``X`` and all
-hyperparameters (Adam, then L-BFGS), starting from PCA.
+``log p(Y | X) + log p(X | U)``, with Adam then L-BFGS, starting from PCA: over all
+hyperparameters with X kept at PCA (``latent_training="fixed"``, the default), or
+jointly over the latent points X and the hyperparameters (``"joint"``, the paper's
+procedure, or ``"staged"``: fixed first, then a short joint refinement). On the real
+large swings the joint optimisation of X overfits the latent points and roughly
+doubles the held-out rollout error (BENCHMARKS.md, section cgpdm), hence the default.
 
 Data handling (documented choices, see :mod:`gpfactors.models.observation_frame` and
 :mod:`gpfactors.models.controls`):
@@ -40,7 +44,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +86,6 @@ class TrainingReport:
     pca_variance_ratio: np.ndarray
     controls: str
     frame: str
-    history: list = field(default_factory=list)
 
     @property
     def final_loss(self) -> float:

@@ -37,6 +37,9 @@ from gpfactors.models.pca import variance_ratio
 from gpfactors.sim.dataset import find_cloth_data, load_cloth_dataset
 
 CI = os.environ.get("GPFACTORS_NOTEBOOK_CI") == "1"
+if CI:
+    import torch
+    torch.set_num_threads(1)  # tiny problems: one thread is faster, above all on a busy CI machine
 folder = find_cloth_data("8x8_rng_swing_60_deg")
 if folder is not None:
     train = load_cloth_dataset(folder, "0-1" if CI else "0-4")
