@@ -329,6 +329,8 @@ class GibbsSampler:
             for f in self.global_factors:
                 log_w += np.asarray(f.log_score(block, cand_arr), dtype=np.float64).reshape(len(cands))
             for k, label in enumerate(cands):
+                if log_w[k] == -np.inf:
+                    continue  # impossible under the global factors: its label factors need not score it
                 if label == empty_label and not old_emptied:
                     factors = self._pending[1]
                 else:

@@ -10,8 +10,9 @@ gate weights, so
 Gates are computed in the log domain and never divide two vanishing sums (see
 :mod:`gpfactors.models.gating`): far from all training inputs the gate mass collapses
 onto the expert of the nearest training input — the documented fallback. Experts whose
-gate is below ``min_gate`` (default 1e-10) at every queried input are not evaluated
-(their contribution is below round-off), and the remaining gates are renormalized; so a
+gate is below ``min_gate`` (default 1e-4) at a queried input are not evaluated there
+and the remaining gates are renormalized (a relative change of the mean below
+``min_gate`` times the spread of the experts' means); so a
 prediction costs the gates (linear in the number of training points) plus a bounded
 number of experts of at most ``N_max`` points each.
 
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpfactors.models.gating import log_gates, log_gating_kernel
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
 
@@ -58,10 +58,11 @@ class MixtureGPPredictor:
     gate_lengthscales : (q,) array
         The gating kernel's ``phi`` (Eqs. 16-17).
     min_gate : float
-        Gates below this (relative to 1) are dropped and the rest renormalized.
+        Gates below this are dropped and the rest renormalized (default 1e-4; 0 keeps
+        every expert, the exact Eq. 20).
     """
 
-    def __init__(self, experts, gate_inputs, gate_labels, gate_lengthscales, min_gate: float = 1e-10):
+    def __init__(self, experts, gate_inputs, gate_labels, gate_lengthscales, min_gate: float = 1e-4):
         if not experts:
             raise ValueError("experts: expected at least one expert")
         self.experts = list(experts)
@@ -84,12 +85,22 @@ class MixtureGPPredictor:
             raise ValueError(f"gate_lengthscales: expected ({self.input_dim},) positive values")
         self.min_gate = float(min_gate)
         self.n_experts = K
-        # one-point gate path for rollouts
+        # log k(z, x_i) = zs . xs_i - |xs_i|^2 / 2 - |zs|^2 / 2 with zs = z / phi; the last term
+        # is shared by every i and cancels in the normalized gates, so it is never computed
         self._inv = 1.0 / self.gate_lengthscales
-        self._Xs = self.gate_inputs * self._inv
-        self._Xs_sq = (self._Xs ** 2).sum(1)
+        self._XsT = np.ascontiguousarray((self.gate_inputs * self._inv).T)  # (q, n)
+        self._half_sq = 0.5 * (self._XsT ** 2).sum(0)  # (n,)
         self._onehot = np.zeros((self.gate_inputs.shape[0], K))
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
+
+    def _point_weights(self, Z: np.ndarray) -> np.ndarray:
+        """Normalized gate weights of every training input, ``(S, n)`` (log domain, max-shifted)."""
+        e = (Z * self._inv) @ self._XsT
+        e -= self._half_sq
+        e -= e.max(1, keepdims=True)
+        np.exp(e, out=e)
+        e /= e.sum(1, keepdims=True)
+        return e
 
     def _check_Z(self, Z) -> np.ndarray:
         Z = np.asarray(Z, dtype=np.float64)
@@ -103,23 +114,22 @@ class MixtureGPPredictor:
         """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
         below ``min_gate`` and renormalizing."""
         Z = self._check_Z(Z)
-        P = np.exp(log_gates(Z, self.gate_inputs, self.gate_labels, self.n_experts, self.gate_lengthscales))
+        P = self._point_weights(Z) @ self._onehot
         P[P < self.min_gate] = 0.0
         P /= P.sum(1, keepdims=True)
         return P
 
     def _gates_and_grad(self, Z):
-        logk = log_gating_kernel(Z, self.gate_inputs, self.gate_lengthscales)
-        w = np.exp(logk - logk.max(1, keepdims=True))
-        w /= w.sum(1, keepdims=True)  # (S, n)
+        w = self._point_weights(Z)  # (S, n)
         P = w @ self._onehot  # (S, K)
         inv2 = self._inv ** 2
         Xi = self.gate_inputs * inv2  # (n, q)
         zi = Z * inv2  # (S, q)
-        mean_g = w @ Xi - zi  # sum_i w_i g_i with g_i = (x_i - z) / phi^2, (S, q)
+        mean_g = w @ Xi - zi  # sum_i w_i g_i with g_i = d log k_i / dz = (x_i - z) / phi^2, (S, q)
         dP = np.empty((Z.shape[0], self.n_experts, self.input_dim))
         for j in range(self.n_experts):
             sel = self.gate_labels == j
+            # sum_{i in j} w_i g_i - P_j sum_i w_i g_i
             dP[:, j, :] = w[:, sel] @ Xi[sel] - P[:, j:j + 1] * zi - P[:, j:j + 1] * mean_g
         drop = P < self.min_gate
         P[drop] = 0.0
@@ -157,12 +167,8 @@ class MixtureGPPredictor:
 
     def mean_one(self, z: np.ndarray) -> np.ndarray:
         """Mixture mean at one point ``z: (q,)`` -> ``(D,)`` (no input checks; rollouts)."""
-        zs = z * self._inv
-        e = self._Xs @ zs
-        e *= 2.0
-        e -= self._Xs_sq
-        e -= zs @ zs
-        e *= 0.5
+        e = (z * self._inv) @ self._XsT
+        e -= self._half_sq
         e -= e.max()
         np.exp(e, out=e)
         P = e @ self._onehot

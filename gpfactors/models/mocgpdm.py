@@ -339,6 +339,7 @@ class MoCGPDM(CGPDM):
         self._point_traj = np.repeat(np.arange(self.lengths.size), self.lengths)
         self._triple_traj = self._point_traj[self.curr]
         blocks = [np.flatnonzero(self._triple_traj == k) for k in range(self.lengths.size)]
+        self._blocks = blocks
         # -- initialization: k-means mapping experts, random whole-trajectory dynamics experts
         k_map = self.map_experts_init or max(1, math.ceil(N / (0.8 * self.max_map_points)))
         z_map = kmeans(self.Yn, k_map, rng, capacity=self.max_map_points)

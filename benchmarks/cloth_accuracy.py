@@ -1,0 +1,117 @@
+"""Held-out accuracy (Eq. 21 eps_mean, 95% intervals) per setting and on a mixed set, CGPDM vs MoCGPDM vs baselines (the cloth paper's Fig. 2).
+
+    python benchmarks/cloth_accuracy.py [--quick] [--json PATH] [--sizes 5,10,20] [--setups ...]
+
+Setups: every setting folder of ../shared/data/cloth (large swings at 60 and 120
+degrees, small swings at 30, 60, 90 and 120 degrees), and ``mixed`` — the paper's
+"disparate movement ranges": large swings of both angles plus small swings at 30 and 90
+degrees, the n training trajectories split evenly over the four (first indices of each).
+For n in 5, 10, 20 training trajectories (indices 0..n-1 of a setting), every model is
+evaluated open loop (from the first two observations, on the trajectory's own
+controls) on held-out trajectories 41-50 of the setting (mixed: 41-45 of each of the
+four components, 20 trajectories). Models: CGPDM (default schedule), MoCGPDM (default
+settings, 8 loops at most), and the baselines "linear_latent" and "repeat_last" fitted on
+the same training trajectories. Errors in %, data frame. Single-threaded BLAS/torch.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _harness import parse_args, print_table, write_json  # noqa: E402
+
+from gpfactors.models.cgpdm import CGPDM  # noqa: E402
+from gpfactors.models.evaluation import evaluate_model  # noqa: E402
+from gpfactors.models.baselines import fit_baselines  # noqa: E402
+from gpfactors.models.mocgpdm import MoCGPDM  # noqa: E402
+from gpfactors.models.threads import limited_threads  # noqa: E402
+from gpfactors.sim.dataset import find_cloth_data, load_cloth_dataset  # noqa: E402
+
+SETTINGS = ["8x8_rng_swing_60_deg", "8x8_rng_swing_120_deg", "8x8_small_swing_30_deg", "8x8_small_swing_60_deg",
+            "8x8_small_swing_90_deg", "8x8_small_swing_120_deg"]
+MIXED = ["8x8_rng_swing_60_deg", "8x8_rng_swing_120_deg", "8x8_small_swing_30_deg", "8x8_small_swing_90_deg"]
+
+
+def split(root: Path, setup: str, n: int, n_test: int):
+    if setup != "mixed":
+        train = load_cloth_dataset(root / setup, list(range(n)))
+        test = load_cloth_dataset(root / setup, list(range(41, 41 + n_test)))
+        return train, test
+    counts = [n // len(MIXED) + (1 if k < n % len(MIXED) else 0) for k in range(len(MIXED))]
+    train, test = [], []
+    for folder, c in zip(MIXED, counts):
+        if c:
+            train += load_cloth_dataset(root / folder, list(range(c)))
+        test += load_cloth_dataset(root / folder, list(range(41, 41 + max(1, n_test // 2))))
+    return train, test
+
+
+def summary(ev) -> dict:
+    e = ev.eps_mean
+    return {"eps_mean": float(e.mean), "ci95": [float(e.ci95[0]), float(e.ci95[1])],
+            "predict_ms_per_step": ev.predict_ms_per_step}
+
+
+def main() -> int:
+    args = parse_args("cloth_accuracy", __doc__.splitlines()[0], extra=lambda p: (
+        p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
+        p.add_argument("--setups", default=None, help="comma-separated setups (setting folders and/or 'mixed')"),
+        p.add_argument("--loops", type=int, default=8, help="MoCGPDM loops at most (default: %(default)s)")))
+    root = find_cloth_data()
+    if root is None:
+        print("benchmarks/cloth_accuracy.py: real cloth data not found; skipped")
+        return 0
+    sizes = [5] if args.quick else [5, 10, 20]
+    if args.sizes:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    setups = ["8x8_rng_swing_60_deg", "mixed"] if args.quick else SETTINGS + ["mixed"]
+    if args.setups:
+        setups = args.setups.split(",")
+    n_test = 4 if args.quick else 10
+    rows, results = [], []
+    out_path = Path(args.json)
+    with limited_threads(1):
+        for setup in setups:
+            for n in sizes:
+                train, test = split(root, setup, n, n_test)
+                res = {"setup": setup, "n_train": n, "n_test": len(test), "models": {}}
+                t0 = time.perf_counter()
+                cg = CGPDM(latent_dim=5)
+                if args.quick:
+                    cg.fit(train, adam_steps=50, lbfgs_steps=20)
+                else:
+                    cg.fit(train)
+                res["cgpdm_train_s"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                moe = MoCGPDM(seed=0)
+                rep = moe.fit(train, loops=2 if args.quick else args.loops, adam_steps=30 if args.quick else 100)
+                res["mocgpdm_train_s"] = time.perf_counter() - t0
+                res["mocgpdm_loops"] = rep.loops
+                res["mocgpdm_experts"] = list(moe.n_experts)
+                models = {"cgpdm": cg, "mocgpdm": moe}
+                models.update(fit_baselines(cg.training_trajectories(), latent_dim=5))
+                for name, m in models.items():
+                    res["models"][name] = summary(evaluate_model(m, test, name=name))
+                results.append(res)
+                row = {"setup": setup, "n": n}
+                for name in ("cgpdm", "mocgpdm", "linear_latent", "repeat_last"):
+                    s = res["models"][name]
+                    row[name] = f"{s['eps_mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
+                row["cg_s"], row["moe_s"] = res["cgpdm_train_s"], res["mocgpdm_train_s"]
+                rows.append(row)
+                print_table([row])
+                sys.stdout.flush()
+                write_json(out_path, {"results": results, "test": "41-50 (mixed: 41-45 of each component)"})
+    print()
+    print_table(rows)
+    write_json(out_path, {"results": results, "test": "41-50 (mixed: 41-45 of each component)"})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
