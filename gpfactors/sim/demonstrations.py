@@ -16,14 +16,21 @@ Motions (``MOTIONS``), 63 control steps (2.1 s at 30 Hz) by default:
 - ``"weight-shift"``: a shift of the weight onto the left foot and back (4 degrees of
   hip/ankle roll, 6 degrees of torso roll); it stands.
 
-Repetitions differ as a human's do: each has its own amplitude (2% s.d.) and timing
-(a shift of up to 1.5 steps), drawn from the seed; smooth per-joint noise is available
+Repetitions differ as a human's do: each has its own amplitude (2% s.d.), timing
+(a shift of up to 1.5 steps) and style (how the motion is shared among the joints, e.g.
+how far the torso leans in a squat), drawn from the seed; smooth per-joint noise is available
 (``joint_noise_deg``) but off by default: open-loop balance of this robot is so
 sensitive that 0.2 degrees of jitter on every joint decides whether a shallow squat
 stands, and the demonstrations should stand or fall because of the motion itself.
-``Demonstration.template`` is the noise-free motion. Measured with seeds 0-2 (14
-repetitions each): every ``squat`` falls (steps 46-53), every ``one-leg`` falls (steps
-51-53), every ``shallow-squat`` and ``weight-shift`` stands for all 63 steps.
+``Demonstration.template`` is the noise-free motion. Measured with seeds 0-5 (26-29
+repetitions per motion): every ``squat`` repetition falls (at control steps 43-62), every
+``one-leg`` falls (steps 50-54), every ``shallow-squat`` and ``weight-shift`` stands for
+all 63 steps. Nearby stable motions exist for the squat: at 70 degrees it stands with
+``lean_share`` 0.6-0.8 (1.0 tilts the torso past the fall threshold). The one-legged
+balance is at the edge of what this robot can do open-loop: the best variants found
+(full weight shift ``shift_deg=5``, ``torso_roll_deg`` 1.5-2, knee 70-90 degrees) keep
+balance for 61-63 of the 63 steps, drifting 0.6-0.8 m forward; with torso roll 0 it tips
+right, with 3 or more it tips left.
 """
 
 from __future__ import annotations
@@ -116,6 +123,15 @@ _MOTION_SPECS = {
 }
 
 
+#: per-repetition s.d. of the motions' style parameters (at ``style=1``)
+_STYLE_SD = {
+    "squat": {"lean_share": 0.02, "shin_share": 0.01},
+    "shallow-squat": {"lean_share": 0.02, "shin_share": 0.01},
+    "one-leg": {"torso_roll_deg": 1.0, "lift_knee_deg": 4.0},
+    "weight-shift": {"torso_roll_deg": 1.0},
+}
+
+
 def motion_template(name: str, length: int = DEFAULT_LENGTH, **overrides) -> np.ndarray:
     """(length, 21) the noise-free motion ``name`` (rad); ``overrides`` change its parameters."""
     if name not in _MOTION_SPECS:
@@ -131,12 +147,15 @@ def motion_template(name: str, length: int = DEFAULT_LENGTH, **overrides) -> np.
 
 def make_demonstration(name: str, seed: int = 0, n_repetitions: int | None = None,
                        length: int = DEFAULT_LENGTH, amplitude_sd: float = 0.02, timing_sd: float = 0.75,
-                       joint_noise_deg: float = 0.0, **overrides) -> Demonstration:
+                       joint_noise_deg: float = 0.0, style: float = 1.0, **overrides) -> Demonstration:
     """The demonstration ``name`` with ``n_repetitions`` noisy repetitions (default 3-5, from the seed).
 
     amplitude_sd: relative s.d. of each repetition's amplitude; timing_sd: s.d. (control
     steps, clipped to 2 s.d.) of its time shift; joint_noise_deg: s.d. of the smooth
-    per-joint noise. Returns a ``Demonstration`` whose repetitions are (length, 21) rad.
+    per-joint noise; style: scale of the per-repetition variation of how the motion is
+    spread over the joints (squat: torso lean and shin shares, s.d. 0.02 / 0.01;
+    one-leg: torso roll 1 degree, knee lift 4 degrees; weight shift: torso roll 1 degree),
+    so that the repetitions span more than one posture direction (for PCA, Eq. 1). Returns a ``Demonstration`` whose repetitions are (length, 21) rad.
     """
     if name not in _MOTION_SPECS:
         raise ValueError(f"name: expected one of {MOTIONS}, got {name!r}")
@@ -155,6 +174,9 @@ def make_demonstration(name: str, seed: int = 0, n_repetitions: int | None = Non
         shift = timing_sd * float(np.clip(rng.standard_normal(), -2, 2))
         # amplitude acts on the motion's angles (those that change), not on the standing pose
         scaled = {k: (v * scale if k.endswith("_deg") else v) for k, v in params.items()}
+        # style: each repetition distributes the motion a little differently over the joints
+        for k, sd in _STYLE_SD.get(name, {}).items():
+            scaled[k] = scaled[k] + style * sd * float(np.clip(rng.standard_normal(), -2, 2))
         Q = fn(np.clip(t - shift, 0, length - 1), length, **scaled)
         white = rng.standard_normal((length + 8, N_JOINTS))
         kernel = np.hanning(9)
