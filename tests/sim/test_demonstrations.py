@@ -18,8 +18,9 @@ def test_repetitions_are_noisy_copies_of_the_template(name):
     assert not np.allclose(reps[0], reps[1])  # they differ ...
     motion_range = np.ptp(demo.template, axis=0).max()
     assert motion_range > np.radians(5)  # the motion moves (the weight shift by 6 degrees)
-    # ... but stay close to it (amplitude 2% s.d., timing shifts below 1.5 steps)
-    assert np.abs(reps - demo.template).max() < 0.3 * motion_range
+    # ... but stay close to it (amplitude 2% s.d., timing shifts below 1.5 steps, style;
+    # the weight shift's torso roll of 6 degrees varies by up to 2)
+    assert np.abs(reps - demo.template).max() < 0.4 * motion_range
     again = make_demonstration(name, seed=3)
     assert np.array_equal(again.as_array(), reps)
 
