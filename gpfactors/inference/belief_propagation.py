@@ -55,6 +55,7 @@ from gpfactors.inference.messages import (
     apply_evidence,
     evidence_belief,
     factor_message,
+    linear_message,
 )
 from gpfactors.inference.mixture import GaussianMixture, _as_generator, systematic_indices
 from gpfactors.inference.products import DEFAULT_PRODUCT_METHOD, PRODUCT_METHODS, product
@@ -171,6 +172,7 @@ class NBPState:
                  belief_particles):
         self.n = n_particles
         self.belief_particles = belief_particles
+        self.evidence_oversample = 4
         self.damping = damping
         self.tol = tol
         self.product_method = product_method
@@ -234,24 +236,48 @@ class NBPState:
         self.converged = False
 
     # ---- building blocks ---------------------------------------------------------------
+    def nonlinear_evidence(self, v: int) -> bool:
+        return any(not view.linear_in(v) for view in self.unary[v])
+
     def evidence_only(self, v: int, rng) -> GaussianMixture | None:
+        """The density of v's unary factors alone (computed once).
+
+        Linear evidence: one exact Gaussian. Nonlinear evidence: importance sampling
+        with ``evidence_oversample * n`` kernels, kept as a weighted mixture with one
+        shared kernel, so it enters products like any message.
+        """
         if v not in self._evidence_cache:
             views = self.unary[v]
-            self._evidence_cache[v] = None if not views else evidence_belief(
-                views, v, self.point[v], self.n, rng, ref_prec=self.prior_prec[v],
-                null_precision=self.null_precision, max_iter=self.max_newton)
+            if not views:
+                self._evidence_cache[v] = None
+            else:
+                n_prop = self.n * (self.evidence_oversample if self.nonlinear_evidence(v) else 1)
+                mix = evidence_belief(views, v, self.point[v], n_prop, rng, ref_prec=self.prior_prec[v],
+                                      null_precision=self.null_precision, max_iter=self.max_newton)
+                if mix.n_components > 1:
+                    keep = mix.weights > 1e-9 * mix.weights.max()
+                    mix = mix.subset(np.flatnonzero(keep)).shared_kernel()
+                self._evidence_cache[v] = mix
         return self._evidence_cache[v]
 
     def product_at(self, v: int, exclude: int | None, rng) -> GaussianMixture | None:
-        """Product of v's incoming messages (except from ``exclude``) times its evidence."""
+        """Product of v's incoming messages (except from ``exclude``) times its evidence.
+
+        Linear evidence updates each component of the product exactly (Kalman);
+        nonlinear evidence enters the product as one more mixture (``evidence_only``).
+        """
         msgs = [self.messages[(g, v)] for g in self.neighbours[v] if g != exclude and self.messages[(g, v)] is not None]
+        linear_views = self.unary[v]
+        if self.nonlinear_evidence(v):
+            msgs.append(self.evidence_only(v, rng))
+            linear_views = []
         if not msgs:
             return self.evidence_only(v, rng)
         if len(msgs) == 1:
             mix = msgs[0]
         else:
             mix = product(msgs, self.n, rng, method=self.product_method).mixture
-        return apply_evidence(mix, self.unary[v], v, rng, max_iter=self.max_newton)
+        return apply_evidence(mix, linear_views, v, rng, max_iter=self.max_newton)
 
     def outgoing(self, v: int, factor: int, rng) -> GaussianMixture | None:
         key = (v, factor, self.version[v])
@@ -261,6 +287,17 @@ class NBPState:
 
     def compute_message(self, factor: int, v: int, rng) -> GaussianMixture | None:
         view = self.views[factor]
+        if self.message_mode == "auto" and view.linear and len(view.free) == 2:
+            (u,) = [k for k in view.free if k != v]
+            src = self.outgoing(u, factor, rng)
+            if src is None:
+                return None
+            if src.n_components <= self.n:
+                target_src = self.outgoing(v, factor, rng) or self.beliefs.get(v)
+                ref = self.prior_prec[v] if target_src is None else _precision_of(target_src, self.prior_prec[v])
+                msg = linear_message(view, v, u, src, ref_prec=ref, null_precision=self.null_precision)
+                self.message_count += 1
+                return self._damped(factor, v, msg, rng)
         others = {}
         for u in view.free:
             if u == v:
@@ -279,12 +316,15 @@ class NBPState:
         msg = factor_message(view, v, others, start, rng, mode=self.message_mode, ref_prec=ref,
                              null_precision=self.null_precision, bandwidth=self.bandwidth,
                              max_iter=self.max_newton)
+        self.message_count += 1
+        return self._damped(factor, v, msg, rng)
+
+    def _damped(self, factor: int, v: int, msg: GaussianMixture, rng) -> GaussianMixture:
         if not msg.shared:
             msg = msg.shared_kernel()
         old = self.messages[(factor, v)]
         if self.damping > 0 and old is not None:
             msg = GaussianMixture.combine([msg, old], [1.0 - self.damping, self.damping]).reduce(self.n, rng)
-        self.message_count += 1
         return msg
 
     def set_message(self, factor: int, v: int, msg) -> float:
@@ -419,7 +459,7 @@ def _tree_passes(state: NBPState) -> tuple[list[tuple[int, int]], list[tuple[int
 # ---- init / step / driver ---------------------------------------------------------------------
 def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, Sequence[float]] | None = None,
              ordering: Sequence[int] | None = None, schedule: str = "auto", damping: float = 0.0,
-             tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "sample",
+             tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "auto",
              bandwidth="silverman", prior_scale: float = 1.0, null_precision: float = 1e-2,
              max_newton: int = 8, belief_particles: int | None = None) -> NBPState:
     """Validate the inputs and build the NBP state (see ``nbp`` for the arguments)."""
@@ -512,7 +552,7 @@ def nbp_step(state: NBPState, rng) -> tuple[NBPState, StepInfo]:
 def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, schedule: str = "auto", *,
         evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None,
         damping: float = 0.0, tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD,
-        message_mode: str = "sample", bandwidth="silverman", prior_scale: float = 1.0,
+        message_mode: str = "auto", bandwidth="silverman", prior_scale: float = 1.0,
         null_precision: float = 1e-2, max_newton: int = 8, belief_particles: int | None = None) -> Beliefs:
     """Nonparametric belief propagation: marginal beliefs of every unobserved key.
 
@@ -541,8 +581,11 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         Convergence threshold on the per-iteration belief change (Hellinger distance
         between moment-matched Gaussians, in [0, 1]).
     product_method : one of ``products.PRODUCT_METHODS``.
-    message_mode : ``"sample"`` (a factor samples targets it is a conditional density of)
-        or ``"laplace"`` (always the linearization proposal).
+    message_mode : ``"auto"`` (linear factors: the exact linearization message; other
+        factors that are conditional densities of the target: ``sample``; the rest:
+        linearization proposal with importance weights), ``"sample"`` (every factor
+        samples the targets it is a conditional density of) or ``"laplace"`` (always
+        the linearization proposal).
     bandwidth : kernel bandwidth rule for sampled messages (``"silverman"``,
         ``"scott"``, ``"loo"`` or a float).
     prior_scale : std of the weak reference prior used only for directions no factor

@@ -22,6 +22,12 @@ free keys from their variable-to-factor messages:
     ``y_s`` from the proposal -- ``exp(-error) / proposal`` up to the proposal's
     normalizer, Rao-Blackwellized over y. For linear-Gaussian factors this is exact.
 
+``mode="auto"`` (the default of ``nbp``) uses (b) wherever the factor's residual is
+affine in the target (probed once: linear factors, and a GP dynamics factor towards
+its output), where one Newton step gives each draw's conditional Gaussian exactly --
+the GP's predictive mean and variance per draw, with no kernel bandwidth; (a) for the
+other factors that are conditional densities of the target; (b) for the rest.
+
 Unary factors and observed variables are evidence (``apply_evidence``): each component
 of a product of incoming messages is updated by the Laplace approximation of
 ``component x evidence`` (exact Kalman update for linear evidence), with an
@@ -39,7 +45,7 @@ from gpfactors.factors.base import BatchedFactor, key_name
 from gpfactors.inference.mixture import GaussianMixture, bandwidth_factor, logsumexp
 
 _LOG_2PI = np.log(2.0 * np.pi)
-MESSAGE_MODES = ("sample", "laplace")
+MESSAGE_MODES = ("auto", "sample", "laplace")  # "auto" adds exact linear messages
 
 
 class FactorView:
@@ -78,7 +84,43 @@ class FactorView:
         for k in self.keys:
             self._values.insert(k, np.asarray(point[k], dtype=np.float64))
         self._linear_cache = None
+        self._point = {k: np.asarray(point[k], dtype=np.float64) for k in self.keys}
         self.linear = self._probe_linear(point)
+        self._linear_in: dict[int, bool] = {}
+
+    def affine(self) -> tuple[dict[int, np.ndarray], np.ndarray]:
+        """For a linear factor: ``r = sum_k A_k x_k + c`` over its free keys (evidence folded
+        into ``c``); returns ``({key: A_k (m, dim)}, c (m,))``."""
+        if not self.linear:
+            raise ValueError(f"{self.name} is not linear")
+        if getattr(self, "_affine", None) is None:
+            x0 = {k: self._point[k][None, :] for k in self.free}
+            r0, jac = self.residual(x0, jacobians=True)
+            blocks = {k: np.array(jac[k][0]) for k in self.free}
+            c = r0[0] - sum(blocks[k] @ x0[k][0] for k in self.free)
+            self._affine = (blocks, c)
+        return self._affine
+
+    def linear_in(self, key: int) -> bool:
+        """True when the residual is affine in ``key`` with the other keys held fixed
+        (a GP dynamics factor in its target, for instance); probed once per key."""
+        if self.linear:
+            return True
+        if key not in self._linear_in:
+            probe = np.random.default_rng(104729)
+            base = {k: self._point[k][None, :] for k in self.free}
+            x0 = base[key]
+            x1 = x0 + probe.standard_normal(x0.shape) * (1.0 + np.abs(x0))
+            try:
+                r0, j0 = self.residual(base, jacobians=True)
+                r1, j1 = self.residual({**base, key: x1}, jacobians=True)
+            except (ValueError, RuntimeError, FloatingPointError):
+                self._linear_in[key] = False
+                return False
+            pred = r0 + np.einsum("smd,sd->sm", j0[key], x1 - x0)
+            self._linear_in[key] = bool(np.allclose(j0[key], j1[key], rtol=1e-9, atol=1e-12)
+                                        and np.allclose(pred, r1, rtol=1e-9, atol=1e-9))
+        return self._linear_in[key]
 
     # ---- evaluation -------------------------------------------------------------------
     def _full_batch(self, batch: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
@@ -239,7 +281,7 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
     """
     x = np.array(start, dtype=np.float64)
     s, d = x.shape
-    linear = all(v.linear for v in views)
+    linear = all(v.linear_in(target) for v in views)
     anchor = x.copy()
 
     def objective(xx, e):
@@ -255,6 +297,7 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
 
     def full_terms(xx):
         e, g, H = _gn_terms(views, target, xx, others)
+        factor_terms[:] = [e, g, H]
         if prior_prec is not None:
             dx = xx - prior_mean
             if prior_prec.ndim == 2:
@@ -268,12 +311,17 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
             H = H + ridge
         return e, g, H
 
+    factor_terms: list = []
     e, g, H = full_terms(x)
-    for it in range(1 if linear else max_iter):
+    if linear:
+        # quadratic objective: one Newton step is exact; E(x*) = E(x) + g_E' dx + dx' H_E dx / 2
         step = -np.linalg.solve(H, g[..., None])[..., 0]
-        if linear:
-            x = x + step
-            break
+        e_fac, g_fac, H_fac = factor_terms
+        e_star = e_fac + np.einsum("si,si->s", g_fac, step) + 0.5 * np.einsum("si,sij,sj->s", step, H_fac, step)
+        x = x + step
+        return x, np.maximum(e_star, 0.0), H, objective(x, np.zeros(s))
+    for it in range(max_iter):
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
         f0 = objective(x, e)
         t = np.ones(s)
         x_new = x + step
@@ -351,7 +399,7 @@ def _ridge_where_needed(H: np.ndarray, ref_prec: np.ndarray, null_precision: flo
 
 # ---- factor-to-variable messages --------------------------------------------------------
 def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
-                   rng: np.random.Generator, *, mode: str = "sample", ref_prec: np.ndarray,
+                   rng: np.random.Generator, *, mode: str = "auto", ref_prec: np.ndarray,
                    null_precision: float = 1e-2, bandwidth="silverman", max_iter: int = 8) -> GaussianMixture:
     """Monte-Carlo message from ``view`` to ``target`` given draws of its other free keys.
 
@@ -362,7 +410,7 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     makes directions the factor leaves free proper. Returns a mixture of S components.
     """
     s = start.shape[0]
-    if mode == "sample" and target in view.sample_targets:
+    if target in view.sample_targets and (mode == "sample" or (mode == "auto" and not view.linear_in(target))):
         draws = view.sample(target, others, rng)
         if not np.all(np.isfinite(draws)):
             raise FloatingPointError(f"{view.name} produced non-finite samples of {key_name(target)}")
@@ -373,7 +421,7 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     cov = np.linalg.inv(H)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     log_w = -e - 0.5 * _logdet(H)
-    if not view.linear:
+    if not view.linear_in(target):
         y = _draw(x, cov, rng)
         e_y = _energy([view], target, y, others)
         dy = y - x
@@ -383,6 +431,46 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
         raise FloatingPointError(f"{view.name}: all message weights to {key_name(target)} are zero")
     log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
     return _as_mixture(x, cov, log_w)
+
+
+def linear_message(view: FactorView, target: int, source: int, mixture: GaussianMixture, *,
+                   ref_prec: np.ndarray, null_precision: float = 1e-2) -> GaussianMixture:
+    """Exact message of a linear factor with one other free key ``source``.
+
+    With ``r = A_v v + A_u u + c`` and ``u ~ sum_j w_j N(mu_j, S_j)`` (the source's
+    variable-to-factor mixture), ``int exp(-||r||^2 / 2) N(u; mu_j, S_j) du`` is, per
+    component, a Gaussian in v with precision ``A_v' T_j^-1 A_v``, ``T_j = I + A_u S_j A_u'``:
+    the message has one component per source component and no Monte-Carlo error.
+    Directions of v the factor leaves free get the weak ridge ``null_precision * ref_prec``.
+    """
+    blocks, c = view.affine()
+    Av, Au = blocks[target], blocks[source]
+    m = c.shape[0]
+    mu = mixture.means
+    covs = mixture.shared_covariance if mixture.shared else mixture.covariances
+    T = np.eye(m) + (Au @ covs @ Au.T if mixture.shared else np.einsum("ij,njk,lk->nil", Au, covs, Au))
+    Tinv = np.linalg.inv(T)
+    off = mu @ Au.T + c  # (N, m): residual offset of each component
+    if mixture.shared:
+        P = Av.T @ Tinv @ Av
+        P = _ridge_where_needed(P[None], ref_prec, null_precision)[0]
+        cov = np.linalg.inv(P)
+        cov = 0.5 * (cov + cov.T)
+        mean = -(off @ Tinv.T @ Av) @ cov.T
+        e = mean @ Av.T + off
+        quad = np.einsum("ni,ij,nj->n", e, Tinv, e)
+        log_w = mixture.log_weights - 0.5 * quad - 0.5 * np.linalg.slogdet(T)[1] + 0.5 * np.linalg.slogdet(cov)[1]
+        return GaussianMixture(mean, cov, log_weights=log_w)
+    P = np.einsum("ji,njk,kl->nil", Av, Tinv, Av)
+    P = _ridge_where_needed(P, ref_prec, null_precision)
+    cov = np.linalg.inv(P)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    g = np.einsum("ji,njk,nk->ni", Av, Tinv, off)
+    mean = -np.einsum("nij,nj->ni", cov, g)
+    e = mean @ Av.T + off
+    quad = np.einsum("ni,nij,nj->n", e, Tinv, e)
+    log_w = mixture.log_weights - 0.5 * quad - 0.5 * np.linalg.slogdet(T)[1] + 0.5 * np.linalg.slogdet(cov)[1]
+    return _as_mixture(mean, cov, log_w)
 
 
 # ---- evidence (unary factors) -------------------------------------------------------------
@@ -413,7 +501,7 @@ def apply_evidence(mixture: GaussianMixture, views: Sequence[FactorView], target
     log_z = -e - prior_term - 0.5 * logdet_s - 0.5 * _logdet(H)
     cov = np.linalg.inv(H)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    linear = all(v.linear for v in views)
+    linear = all(v.linear_in(target) for v in views)
     if linear and divide is None:
         return _as_mixture(x, cov, mixture.log_weights + log_z)
     # importance-corrected kernels for nonlinear evidence
@@ -443,8 +531,8 @@ def evidence_belief(views: Sequence[FactorView], target: int, start: np.ndarray,
     the Gaussian of the linear evidence, or, if there is none, over the Laplace
     approximation of all evidence broadened ``broaden`` times (then divided out).
     """
-    lin = [v for v in views if v.linear]
-    nonlin = [v for v in views if not v.linear]
+    lin = [v for v in views if v.linear_in(target)]
+    nonlin = [v for v in views if not v.linear_in(target)]
     base = lin if lin else views
     x, e, H, _ = laplace(base, target, {}, start[None, :], ridge=1e-9 * ref_prec, max_iter=max_iter)
     H = _ridge_where_needed(H, ref_prec, null_precision)

@@ -400,9 +400,10 @@ class GaussianMixture:
 
     # ---- modes ------------------------------------------------------------------------
     def modes(self, n_starts: int = 32, max_iter: int = 200, tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
-        """Local maxima of the density by mean shift from the best component means.
+        """Local maxima of the density by mean shift from component means.
 
-        Starts at the ``n_starts`` component means of highest density, iterates the
+        Starts at the densest component mean and ``n_starts`` component means chosen
+        deterministically in proportion to the weights, iterates the
         fixed point ``x <- (sum_i r_i Sigma_i^-1)^-1 sum_i r_i Sigma_i^-1 mu_i`` with
         responsibilities ``r_i(x)``, and merges starts that reach the same point.
         Returns ``modes: (K, d)`` sorted by density (highest first) and their
@@ -412,7 +413,12 @@ class GaussianMixture:
         if n_starts < 1:
             raise ValueError(f"n_starts must be >= 1, got {n_starts}")
         dens = self.logpdf(self.means)
-        order = np.argsort(-dens)[:min(n_starts, self.n_components)]
+        # starts: the densest component mean plus component means spread by weight
+        # (deterministic systematic selection), so every substantial mode gets a start
+        cdf = np.cumsum(self.weights)
+        u = (0.5 + np.arange(n_starts)) / n_starts
+        spread = np.minimum(np.searchsorted(cdf, u * cdf[-1]), self.n_components - 1)
+        order = np.unique(np.concatenate([[int(np.argmax(dens))], spread]))
         x = self.means[order].copy()
         if self.shared:
             prec = None

@@ -1,0 +1,231 @@
+"""NBP against exact answers: gtsam.Marginals on linear-Gaussian graphs, grids on bimodal ones."""
+
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import A, X
+
+from gpfactors.factors import LinearGaussianFactor, SmoothnessFactor
+from gpfactors.inference import GaussianMixture, nbp, nbp_init, nbp_step
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _nbp_problems import (RangeMeasurement, bimodal_pair, exact_marginals, grid_kl,  # noqa: E402
+                           linear_chain, loopy_cycle)
+
+MEAN_TOL = 0.1  # belief mean error in posterior standard deviations
+VAR_TOL = 0.15  # relative error of each marginal variance
+
+
+def assert_matches_marginals(beliefs, exact):
+    for k, (mean, cov) in exact.items():
+        b = beliefs[k]
+        sd = np.sqrt(np.diag(cov))
+        z = np.abs(b.mean() - mean) / sd
+        rel = np.abs(np.diag(b.covariance()) / np.diag(cov) - 1.0)
+        assert z.max() < MEAN_TOL, (gtsam.DefaultKeyFormatter(k), z)
+        assert rel.max() < VAR_TOL, (gtsam.DefaultKeyFormatter(k), rel)
+
+
+@pytest.mark.parametrize("mode", ["auto", "laplace"])
+def test_linear_chain_matches_marginals(mode):
+    """``auto``: exact linear messages; ``laplace``: Monte-Carlo messages from 500 draws."""
+    graph, initial, keys = linear_chain(T=20, d=2)
+    exact = exact_marginals(graph, initial, keys)
+    beliefs = nbp(graph, initial, n_particles=500, seed=0, message_mode=mode)
+    assert beliefs.diagnostics.tree and beliefs.converged and beliefs.iterations == 1
+    assert_matches_marginals(beliefs, exact)
+    if mode == "auto":  # linear factors integrate the source mixture exactly
+        for k, (mean, cov) in exact.items():
+            np.testing.assert_allclose(beliefs[k].mean(), mean, atol=1e-6)
+            np.testing.assert_allclose(beliefs[k].covariance(), cov, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("schedule,damping,mode", [("synchronous", 0.0, "laplace"), ("residual", 0.0, "laplace"),
+                                                   ("forward-backward", 0.3, "laplace"), ("synchronous", 0.0, "auto")])
+def test_loopy_cycle_matches_marginals(schedule, damping, mode):
+    graph, initial, keys = loopy_cycle()
+    exact = exact_marginals(graph, initial, keys)
+    beliefs = nbp(graph, initial, n_particles=500, iterations=8, seed=0, schedule=schedule, damping=damping, tol=0.0,
+                  message_mode=mode)
+    assert not beliefs.diagnostics.tree and beliefs.iterations == 8
+    assert len(beliefs.changes) == 8 and np.isinf(beliefs.changes[0])
+    assert max(beliefs.changes[-3:]) < 0.1  # the beliefs have settled (Hellinger per iteration)
+    assert_matches_marginals(beliefs, exact)
+
+
+def test_loopy_convergence_flag_and_early_stop():
+    graph, initial, _ = loopy_cycle()
+    beliefs = nbp(graph, initial, n_particles=300, iterations=30, seed=1, schedule="synchronous", tol=0.05)
+    assert beliefs.converged
+    assert beliefs.iterations < 30 and beliefs.changes[-1] < 0.05
+
+
+def test_batched_factors_chain_matches_marginals():
+    """Our factors (fast path, ``sample`` messages): smoothness chain with linear observations."""
+    rng = np.random.default_rng(5)
+    T, d = 12, 2
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorVector(A(0), np.zeros(d), gtsam.noiseModel.Isotropic.Sigma(d, 1.0)))
+    C = np.array([[1.0, 0.5], [0.0, 1.0]])
+    truth = np.cumsum(rng.normal(size=(T, d)) * 0.4, axis=0)
+    for t in range(T):
+        initial.insert(A(t), np.zeros(d))
+        if t + 1 < T:
+            graph.add(SmoothnessFactor(A(t), A(t + 1), np.array([0.4, 0.3])))
+        z = C @ truth[t] + rng.normal(size=2) * np.array([0.3, 0.5])
+        graph.add(LinearGaussianFactor(A(t), C, np.array([0.09, 0.25]), measured=z))
+    exact = exact_marginals(graph, initial, [A(t) for t in range(T)])
+    for mode in ("auto", "laplace"):
+        beliefs = nbp(graph, initial, n_particles=500, seed=2, message_mode=mode)
+        assert_matches_marginals(beliefs, exact)
+
+
+def test_bimodal_pair_against_grid():
+    graph, initial, keys, truth = bimodal_pair()
+    beliefs = nbp(graph, initial, n_particles=1000, seed=0)
+    for k in keys:
+        grid, p = truth[k]
+        kl = grid_kl(p, beliefs[k].logpdf(grid[:, None]))
+        assert kl < 0.05, (gtsam.DefaultKeyFormatter(k), kl)
+    # the Gaussian answer is unimodal; the belief has two modes near +-1
+    modes, _ = beliefs[keys[0]].modes()
+    assert np.any(np.abs(modes[:, 0] - 1.0) < 0.15) and np.any(np.abs(modes[:, 0] + 1.0) < 0.15)
+
+
+def range_localization():
+    """Two 2-D positions: p0 ranged from two beacons (mirror-bimodal), p1 = p0 + step with a weak prior.
+
+    Returns graph, initial, keys, the grid points ``(G, 2)`` and the brute-force grid
+    marginals ``{key: (G,) weights}`` (the isotropic step factor is separable per axis).
+    """
+    p0, p1 = X(0), X(1)
+    beacons = [np.array([-1.0, 0.0]), np.array([1.0, 0.0])]
+    true_p0 = np.array([0.3, 1.2])
+    r_sigma, s_sigma, step = 0.25, 0.3, np.array([0.5, 0.2])
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorVector(p0, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 2.0)))
+    ranges = [float(np.linalg.norm(true_p0 - bc)) for bc in beacons]
+    for bc, z in zip(beacons, ranges):
+        graph.add(RangeMeasurement(p0, bc, z, r_sigma))
+    graph.add(gtsam.BetweenFactorVector(p0, p1, step, gtsam.noiseModel.Isotropic.Sigma(2, s_sigma)))
+    graph.add(gtsam.PriorFactorVector(p1, np.array([0.5, 0.5]), gtsam.noiseModel.Isotropic.Sigma(2, 2.5)))
+    initial.insert(p0, np.array([0.1, 0.1]))
+    initial.insert(p1, np.array([0.1, 0.1]))
+    g = np.linspace(-4.0, 4.0, 161)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([gx.ravel(), gy.ravel()], 1)  # (G, 2)
+    lp0 = -0.5 * (pts**2).sum(1) / 4.0
+    for bc, z in zip(beacons, ranges):
+        lp0 += -0.5 * ((np.linalg.norm(pts - bc, axis=1) - z) / r_sigma) ** 2
+    P0 = np.exp(lp0 - lp0.max()).reshape(g.size, g.size)
+    P1 = np.exp(-0.5 * ((pts - 0.5) ** 2).sum(1) / 2.5**2).reshape(g.size, g.size)
+    K = [np.exp(-0.5 * ((g[None, :] - g[:, None] - step[a]) / s_sigma) ** 2) for a in range(2)]  # [x, y]
+    m0 = P0 * (K[0] @ P1 @ K[1].T)
+    m1 = P1 * (K[0].T @ P0 @ K[1])
+    return graph, initial, (p0, p1), pts, {p0: m0.ravel() / m0.sum(), p1: m1.ravel() / m1.sum()}
+
+
+@pytest.mark.slow
+def test_bimodal_2d_localization_against_grid():
+    graph, initial, keys, pts, truth = range_localization()
+    beliefs = nbp(graph, initial, n_particles=1000, seed=0)
+    for k in keys:
+        kl = grid_kl(truth[k], beliefs[k].logpdf(pts))
+        assert kl < 0.05, (gtsam.DefaultKeyFormatter(k), kl)
+    # gtsam's Gaussian answer sits at one mirror image only; the belief keeps both
+    modes, _ = beliefs[keys[0]].modes()
+    assert np.any(modes[:, 1] > 0.8) and np.any(modes[:, 1] < -0.8)
+
+
+def test_same_seed_same_beliefs_and_step_driver():
+    graph, initial, keys = loopy_cycle()
+    kw = dict(n_particles=100, iterations=3, schedule="synchronous", tol=0.0, message_mode="laplace")
+    a = nbp(graph, initial, seed=11, **kw)
+    b = nbp(graph, initial, seed=11, **kw)
+    c = nbp(graph, initial, seed=12, **kw)
+    for k in keys:
+        np.testing.assert_array_equal(a[k].means, b[k].means)
+        assert not np.array_equal(a[k].means, c[k].means)
+    # the init/step driver with the same generator reproduces nbp
+    state = nbp_init(graph, initial, 100, schedule="synchronous", tol=0.0, message_mode="laplace")
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        state, info = nbp_step(state, rng)
+        assert info.messages == len(state.edges)
+    for k in keys:
+        np.testing.assert_array_equal(state.beliefs[k].means, a[k].means)
+
+
+def test_evidence_clamps_keys_and_beliefs_api():
+    graph, initial, keys = linear_chain(T=6, d=2)
+    observed = {keys[3]: np.array([3.0, 1.5])}
+    beliefs = nbp(graph, initial, n_particles=200, seed=0, evidence=observed)
+    assert keys[3] not in beliefs and len(beliefs) == 5
+    with pytest.raises(KeyError, match="observed"):
+        beliefs[keys[3]]
+    # same answer as a graph with a very tight prior on the observed key
+    tight = gtsam.NonlinearFactorGraph(graph)
+    tight.add(gtsam.PriorFactorVector(keys[3], observed[keys[3]], gtsam.noiseModel.Isotropic.Sigma(2, 1e-4)))
+    exact = exact_marginals(tight, initial, [k for k in keys if k != keys[3]])
+    assert_matches_marginals(beliefs, exact)
+    b = beliefs[keys[2]]
+    assert isinstance(b, GaussianMixture)
+    assert b.sample(7, np.random.default_rng(0)).shape == (7, 2)
+    assert b.logpdf(np.zeros((3, 2))).shape == (3,)
+    assert b.mode().shape == (2,) and np.linalg.norm(b.mode() - b.mean()) < 0.2
+    modes = beliefs.modes()
+    assert modes.exists(keys[0]) and not modes.exists(keys[3])
+    assert beliefs.means().atVector(keys[2]).shape == (2,)
+
+
+# ---- bad input ------------------------------------------------------------------------------
+def test_key_missing_from_initial_is_named():
+    graph, initial, keys = linear_chain(T=4, d=2)
+    graph.add(gtsam.BetweenFactorVector(keys[3], X(99), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)))
+    with pytest.raises(ValueError, match="x99.*initial does not give"):
+        nbp(graph, initial, n_particles=10)
+
+
+def test_non_vector_initial_value_rejected():
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+    initial = gtsam.Values()
+    initial.insert(X(0), gtsam.Pose2())
+    with pytest.raises(ValueError, match="must be a vector"):
+        nbp(graph, initial, n_particles=10)
+
+
+@pytest.mark.parametrize("n", [1, 0, -3, 2.5, True])
+def test_particle_count_below_two_rejected(n):
+    graph, initial, _ = linear_chain(T=3)
+    with pytest.raises(ValueError, match="n_particles"):
+        nbp(graph, initial, n_particles=n)
+
+
+def test_non_finite_evidence_rejected():
+    graph, initial, keys = linear_chain(T=3)
+    with pytest.raises(ValueError, match=r"evidence\[x1\].*NaN"):
+        nbp(graph, initial, n_particles=10, evidence={keys[1]: np.array([np.nan, 0.0])})
+    bad = gtsam.NonlinearFactorGraph(graph)
+    bad.add(gtsam.PriorFactorVector(keys[2], np.array([np.inf, 0.0]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)))
+    with pytest.raises(ValueError, match="non-finite error"):
+        nbp(bad, initial, n_particles=10)
+
+
+def test_other_bad_arguments_rejected():
+    graph, initial, keys = linear_chain(T=3)
+    with pytest.raises(ValueError, match="schedule"):
+        nbp(graph, initial, schedule="bogus")
+    with pytest.raises(ValueError, match="graph must be"):
+        nbp([1, 2], initial)
+    with pytest.raises(ValueError, match="initial must be"):
+        nbp(graph, {keys[0]: np.zeros(2)})
+    with pytest.raises(ValueError, match="ordering"):
+        nbp(graph, initial, ordering=[keys[0], keys[1], X(42)])
+    with pytest.raises(ValueError, match="damping"):
+        nbp(graph, initial, damping=1.0)
+    with pytest.raises(ValueError, match="iterations"):
+        nbp(graph, initial, iterations=0)
