@@ -19,7 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-HELP = "main job: simulate cloth swings, train a CGPDM, roll out held-out swings vs baselines, save plots"
+HELP = ("main job: simulate cloth swings, train a CGPDM and a MoCGPDM, roll out held-out swings vs baselines, "
+        "save plots")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads for training (default: torch's choice; 1 is faster on a busy machine)")
+    parser.add_argument("--no-mocgpdm", action="store_true",
+                        help="skip the side-by-side mixture of CGPDM experts (MoCGPDM)")
+    parser.add_argument("--moe-loops", type=int, default=4,
+                        help="MoCGPDM training loops at most (default: %(default)s)")
 
 
 def _dataset(args):
@@ -92,6 +97,24 @@ def run(args: argparse.Namespace) -> int:
     print(f"      {report.controls}")
     t1 = time.perf_counter()
     evals = evaluate_with_baselines(model, test, name="cgpdm")
+    moe_info = None
+    if not args.no_mocgpdm:  # the mixture of CGPDM experts, side by side
+        from gpfactors.models.evaluation import evaluate_model
+        from gpfactors.models.mocgpdm import MoCGPDM
+
+        t_train = time.perf_counter()
+        moe = MoCGPDM(latent_dim=args.latent_dim, seed=args.seed)
+        moe_report = moe.fit(train, loops=args.moe_loops, progress=not args.no_progress)
+        t1 += time.perf_counter() - t_train  # the rollout time below excludes this training
+        n_map, n_dyn = moe.n_experts
+        print(f"      MoCGPDM trained in {moe_report.seconds:.1f} s ({moe_report.loops} loops, "
+              f"{moe_report.stop_reason}): {n_map} mapping experts {np.bincount(moe.z_map).tolist()}, "
+              f"{n_dyn} dynamics experts {np.bincount(moe.z_dyn).tolist()}")
+        moe_eval = evaluate_model(moe, test, name="mocgpdm")
+        evals = {"cgpdm": evals["cgpdm"], "mocgpdm": moe_eval, **{k: v for k, v in evals.items() if k != "cgpdm"}}
+        moe_info = {"train_seconds": moe_report.seconds, "loops": moe_report.loops,
+                    "stop_reason": moe_report.stop_reason, "map_experts": n_map, "dyn_experts": n_dyn,
+                    "model": str(moe.save(out / "mocgpdm.npz"))}
     print(f"[3/4] held-out rollouts ({time.perf_counter() - t1:.1f} s); Eq. 21 relative error, % (data frame), "
           f"mean [95% t-interval] over {len(test)} trajectories")
     print(f"      {'model':>14}  {'eps_mean':>8}  {'ci95':>16}  {'eps_sum':>8}  {'ms/step':>8}")
@@ -106,14 +129,14 @@ def run(args: argparse.Namespace) -> int:
         "train_seconds": report.seconds, "stop_reason": report.stop_reason, "frame": report.frame,
         "pca_variance_ratio": [float(v) for v in report.pca_variance_ratio],
         "models": {name: ev.to_dict() for name, ev in evals.items()},
-        "plots": [str(p) for p in plots], "model": str(model_path),
+        "plots": [str(p) for p in plots], "model": str(model_path), "mocgpdm": moe_info,
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"[4/4] plots: {', '.join(p.name for p in plots)} in {out}/; model: {model_path.name}")
-    return 0 if np.isfinite(evals["cgpdm"].eps_mean.mean) else 1
+    return 0 if all(np.isfinite(evals[k].eps_mean.mean) for k in ("cgpdm", "mocgpdm") if k in evals) else 1
 
 
 def _plots(model, test, evals, out: Path) -> list[Path]:
