@@ -22,15 +22,14 @@ how far the torso leans in a squat), drawn from the seed; smooth per-joint noise
 (``joint_noise_deg``) but off by default: open-loop balance of this robot is so
 sensitive that 0.2 degrees of jitter on every joint decides whether a shallow squat
 stands, and the demonstrations should stand or fall because of the motion itself.
-``Demonstration.template`` is the noise-free motion. Measured with seeds 0-5 (26-29
-repetitions per motion): every ``squat`` repetition falls (at control steps 43-62), every
-``one-leg`` falls (steps 50-54), every ``shallow-squat`` and ``weight-shift`` stands for
-all 63 steps. Nearby stable motions exist for the squat: at 70 degrees it stands with
-``lean_share`` 0.6-0.8 (1.0 tilts the torso past the fall threshold). The one-legged
-balance is at the edge of what this robot can do open-loop: the best variants found
-(full weight shift ``shift_deg=5``, ``torso_roll_deg`` 1.5-2, knee 70-90 degrees) keep
-balance for 61-63 of the 63 steps, drifting 0.6-0.8 m forward; with torso roll 0 it tips
-right, with 3 or more it tips left.
+``Demonstration.template`` is the noise-free motion. Measured with seeds 0-5 (29
+repetitions per motion): every ``squat`` repetition falls (at control steps 44-60), every
+``one-leg`` falls (steps 50-55), every ``shallow-squat`` and ``weight-shift`` stands for
+all 63 steps. Nearby stable motions exist (``motion_template(name, **overrides)``): at
+70 degrees the squat stands with ``lean_share`` 0.6-0.8 (1.0 pitches the torso past the
+fall threshold); the one-legged balance stands with the full weight shift
+``shift_deg=5`` and the knee lifted to 90 degrees (``lift_knee_deg=90``, torso roll 0-1.5),
+while a 4-degree shift still tips it over; it is the harder of the two.
 """
 
 from __future__ import annotations

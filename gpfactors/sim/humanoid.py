@@ -37,7 +37,8 @@ sensor, like the HOAP-2's 1 kHz sensors read at the control rate). A pressure se
 sums the normal forces of the contact points with the ground in its quarter of the
 foot; the quarters split the foot's footprint (found once by ray casting) at its centre,
 in the foot link's frame. The feet are boxes over the footprint of the file's capsules
-(see ``box_feet_mjcf``), so a flat foot rests on its 4 corners, one per sensor.
+(see ``box_feet_mjcf``), so a flat foot rests on its 4 corners, one per sensor; their
+friction is ``FOOT_FRICTION``.
 
 Fall detector: a fall is the first control step at whose end (or during which) a body
 part other than the feet touches the ground (cause ``"contact:<link>"``), the torso
@@ -68,6 +69,9 @@ SOLVER_RESIDUAL_THRESHOLD = 1e-4
 POSITION_GAIN = 0.3
 VELOCITY_GAIN = 1.0
 GRAVITY = 9.81
+#: Friction of the soles (rubber on the floor). The MJCF import gives 0.5, on which the
+#: stance foot of a one-legged balance slips and yaws until the robot falls.
+FOOT_FRICTION = 1.0
 FALL_HEIGHT = 0.75
 FALL_TILT_DEG = 50.0
 SETTLE_STEPS = 90  # control steps (3 s) of standing before the state every trial starts from
@@ -264,6 +268,8 @@ class HumanoidWorld:
         self.link_names = {j: p.getJointInfo(h, j, physicsClientId=c)[12].decode() for j in range(n_all)}
         self.link_names[-1] = "torso"
         self.foot_ids = [link_by_name[n] for n in FOOT_LINKS]  # left, right
+        for f in self.foot_ids:
+            p.changeDynamics(h, f, lateralFriction=FOOT_FRICTION, physicsClientId=c)
         self.lower = np.array([p.getJointInfo(h, j, physicsClientId=c)[8] for j in self.joint_ids])
         self.upper = np.array([p.getJointInfo(h, j, physicsClientId=c)[9] for j in self.joint_ids])
         limits = motor_force_limits()
