@@ -2,8 +2,8 @@
 
 Body: ``mjcf/humanoid.xml`` from pybullet_data (loaded with ``p.loadMJCF``), 21 hinge
 joints, about 41 kg; each foot's two capsules are replaced by one box of the same
-footprint (``box_feet_mjcf``: PyBullet imports the capsules tilted, so feet rocked). It is chosen over DeepMimic's
-``humanoid/humanoid.urdf`` because its joint vector is a vector of hinge angles, like
+footprint (``box_feet_mjcf``: PyBullet imports the capsules tilted, so feet rocked).
+It is chosen over DeepMimic's ``humanoid/humanoid.urdf`` because its joint vector is a vector of hinge angles, like
 the HOAP-2 of the imitation paper: the paper embeds postures linearly with PCA
 (Eq. 1, ``m_t = C a_t``), which is meaningful for angles and not for the unit
 quaternions of spherical joints; its feet are separate bodies with a front and a rear, a
