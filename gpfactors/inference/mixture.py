@@ -274,7 +274,9 @@ class GaussianMixture:
     def logpdf(self, x) -> np.ndarray:
         """Log density at ``x: (S, d)`` -> ``(S,)`` (log-sum-exp stable); ``(d,)`` -> float."""
         x, single = self._check_points(x)
-        lp = logsumexp(self.component_logpdf(x) + self.log_weights[None, :], axis=1)
+        rows = max(1, 1_000_000 // self.n_components)
+        lp = np.concatenate([logsumexp(self.component_logpdf(x[i:i + rows]) + self.log_weights[None, :], axis=1)
+                             for i in range(0, x.shape[0], rows)])
         return float(lp[0]) if single else lp
 
     def pdf(self, x) -> np.ndarray:

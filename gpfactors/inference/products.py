@@ -478,7 +478,7 @@ def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: st
         ``"exact"`` for one or two inputs, or three shared-covariance inputs with at most
         ``exact_limit`` label tuples (the O(M^3) matrix-product sampler); else
         ``"multiscale"``.
-    sweeps : Gibbs sweeps (default 5 for the Gibbs samplers, 2 leaf sweeps for
+    sweeps : Gibbs sweeps (default 20 for the Gibbs samplers, 2 leaf sweeps for
         multiscale).
     oversample : proposals per output draw for ``"importance"``.
     full_level_nodes : multiscale runs Gibbs over all nodes of a level while it has at
@@ -514,9 +514,9 @@ def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: st
         except FloatingPointError:
             labels = _gibbs_sequential(infos, _init_labels(infos, n, rng), 10, rng)
     elif method == "gibbs-sequential":
-        labels = _gibbs_sequential(infos, _init_labels(infos, n, rng), _check_count(sweeps or 5, "sweeps"), rng)
+        labels = _gibbs_sequential(infos, _init_labels(infos, n, rng), _check_count(sweeps or 20, "sweeps"), rng)
     elif method == "gibbs-parallel":
-        labels = _gibbs_parallel(infos, _init_labels(infos, n, rng), _check_count(sweeps or 5, "sweeps"), rng)
+        labels = _gibbs_parallel(infos, _init_labels(infos, n, rng), _check_count(sweeps or 20, "sweeps"), rng)
     else:
         labels = _multiscale(mixtures, infos, n, rng, _check_count(sweeps or 2, "sweeps"), int(full_level_nodes))
     return _result(infos, labels, rng, method)

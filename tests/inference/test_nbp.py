@@ -114,7 +114,7 @@ def range_localization():
     graph.add(gtsam.PriorFactorVector(p1, np.array([0.5, 0.5]), gtsam.noiseModel.Isotropic.Sigma(2, 2.5)))
     initial.insert(p0, np.array([0.1, 0.1]))
     initial.insert(p1, np.array([0.1, 0.1]))
-    g = np.linspace(-4.0, 4.0, 161)
+    g = np.linspace(-4.0, 4.0, 121)
     gx, gy = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([gx.ravel(), gy.ravel()], 1)  # (G, 2)
     lp0 = -0.5 * (pts**2).sum(1) / 4.0
@@ -131,7 +131,7 @@ def range_localization():
 @pytest.mark.slow
 def test_bimodal_2d_localization_against_grid():
     graph, initial, keys, pts, truth = range_localization()
-    beliefs = nbp(graph, initial, n_particles=1000, seed=0)
+    beliefs = nbp(graph, initial, n_particles=1000, seed=0, belief_particles=2000)
     for k in keys:
         kl = grid_kl(truth[k], beliefs[k].logpdf(pts))
         assert kl < 0.05, (gtsam.DefaultKeyFormatter(k), kl)

@@ -1,0 +1,113 @@
+"""Every product sampler against the exact product of three 2-D mixtures."""
+
+import numpy as np
+import pytest
+from scipy.stats import ks_2samp
+
+from gpfactors.inference import PRODUCT_METHODS, GaussianMixture, exact_product, product
+from gpfactors.inference.products import MixtureTree
+
+N_DRAWS = 3000
+
+
+def three_mixtures(shared: bool, seed: int = 0):
+    """Three overlapping bimodal 2-D mixtures (KDE-like shared kernels, or one covariance each)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for j, m in enumerate((12, 15, 18)):
+        centres = np.array([[-1.0, 0.3], [1.0, -0.2]]) + rng.normal(size=(2, 2)) * 0.3
+        means = centres[rng.integers(0, 2, size=m)] + rng.normal(size=(m, 2)) * 0.6
+        if shared:
+            cov = np.array([[0.5, 0.1], [0.1, 0.4]]) * (1.0 + 0.3 * j)
+        else:
+            a = rng.normal(size=(m, 2, 2)) * 0.4
+            cov = a @ np.swapaxes(a, 1, 2) + 0.25 * np.eye(2)
+        out.append(GaussianMixture(means, cov, weights=rng.random(m) + 0.2))
+    return out
+
+
+def two_sample_pvalue(x, y, seed=0) -> float:
+    """Smallest Bonferroni-corrected KS p-value over the coordinates and 4 random projections."""
+    dirs = np.concatenate([np.eye(2), np.random.default_rng(seed).normal(size=(4, 2))])
+    ps = [ks_2samp(x @ u, y @ u).pvalue for u in dirs]
+    return min(1.0, min(ps) * len(ps))
+
+
+def test_exact_product_density_is_the_normalized_product():
+    mixtures = three_mixtures(shared=False)
+    prod = exact_product(mixtures)
+    assert prod.n_components == 12 * 15 * 18
+    g = np.linspace(-5, 5, 201)
+    pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    log_unnorm = sum(m.logpdf(pts) for m in mixtures)
+    cell = (g[1] - g[0]) ** 2
+    log_z = np.log(np.sum(np.exp(log_unnorm)) * cell)
+    np.testing.assert_allclose(prod.logpdf(pts[::97]), log_unnorm[::97] - log_z, atol=2e-3)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("method", [m for m in PRODUCT_METHODS])
+def test_sampler_matches_exact_product(method, shared):
+    mixtures = three_mixtures(shared)
+    exact = exact_product(mixtures)
+    res = product(mixtures, N_DRAWS, np.random.default_rng(1), method=method)
+    x = res.samples
+    assert x.shape == (N_DRAWS, 2) and res.mixture.n_components == N_DRAWS
+    mean, cov = exact.mean(), exact.covariance()
+    se = np.sqrt(np.diag(cov) / N_DRAWS)
+    assert np.all(np.abs(x.mean(0) - mean) < 5 * se + 0.01), (method, x.mean(0), mean)
+    d = np.diag(cov)
+    cov_se = np.sqrt((np.outer(d, d) + cov**2) / N_DRAWS)  # standard error of each covariance entry
+    assert np.all(np.abs(np.cov(x.T) - cov) < 5 * cov_se), (method, np.cov(x.T), cov)
+    reference = exact.sample(N_DRAWS, np.random.default_rng(2))
+    assert two_sample_pvalue(x, reference) > 1e-3
+    # the returned mixture is a representation of the same density
+    np.testing.assert_allclose(res.mixture.mean(), mean, atol=6 * se.max() + 0.01)
+
+
+def test_exact_three_way_matrix_sampler_matches_enumeration():
+    """Shared kernels, three inputs: the O(M^3) matrix-product sampler draws the exact labels."""
+    mixtures = three_mixtures(shared=True)
+    res = product(mixtures, 20_000, np.random.default_rng(3), method="exact")
+    prod = exact_product(mixtures)
+    p0 = prod.weights.reshape(12, 15, 18).sum((1, 2))
+    freq = np.bincount(res.labels[:, 0], minlength=12) / 20_000
+    assert np.all(np.abs(freq - p0) < 4 * np.sqrt(p0 * (1 - p0) / 20_000) + 1e-3)
+
+
+def test_product_of_gaussians_is_exact_gaussian():
+    a = GaussianMixture.gaussian([0.0, 1.0], [[1.0, 0.3], [0.3, 2.0]])
+    b = GaussianMixture.gaussian([2.0, -1.0], [[0.5, 0.0], [0.0, 0.5]])
+    prod = exact_product([a, b])
+    pa, pb = np.linalg.inv(a.covariance()), np.linalg.inv(b.covariance())
+    cov = np.linalg.inv(pa + pb)
+    np.testing.assert_allclose(prod.covariance(), cov, atol=1e-12)
+    np.testing.assert_allclose(prod.mean(), cov @ (pa @ a.mean() + pb @ b.mean()), atol=1e-12)
+
+
+def test_tree_levels_summarize_components():
+    mix = three_mixtures(shared=False)[2]
+    tree = MixtureTree(mix)
+    root, leaves = tree.levels[0], tree.levels[-1]
+    np.testing.assert_allclose(root.mu[0], mix.mean(), atol=1e-12)
+    np.testing.assert_allclose(root.cov[0], mix.covariance(), atol=1e-10)
+    assert len(leaves.log_w) == mix.n_components
+    np.testing.assert_allclose(leaves.mu, mix.means[tree.order])
+    for lev in tree.levels[1:]:
+        np.testing.assert_allclose(np.exp(lev.log_w).sum(), 1.0)
+
+
+def test_same_seed_same_draws_and_bad_input():
+    mixtures = three_mixtures(shared=True)
+    for method in ("multiscale", "gibbs-sequential", "importance"):
+        a = product(mixtures, 50, 7, method=method).samples
+        b = product(mixtures, 50, 7, method=method).samples
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="method"):
+        product(mixtures, 10, 0, method="nope")
+    with pytest.raises(ValueError, match="dimension"):
+        product([mixtures[0], GaussianMixture.gaussian([0.0], [[1.0]])], 10, 0)
+    with pytest.raises(ValueError, match="n_samples"):
+        product(mixtures, 0, 0)
+    with pytest.raises(ValueError, match="max_components"):
+        exact_product(mixtures, max_components=100)
