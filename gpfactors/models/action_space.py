@@ -16,7 +16,10 @@ import numpy as np
 
 from gpfactors.models.pca import PCA
 
-__all__ = ["ActionSpace"]
+__all__ = ["ActionSpace", "NULL_VARIANCE"]
+
+#: explained-variance ratio below which a principal direction counts as carrying no variance
+NULL_VARIANCE = 1e-12
 
 
 class ActionSpace:
@@ -52,6 +55,11 @@ class ActionSpace:
     def fit(cls, demonstrations: Sequence[np.ndarray], n_components: int = 4) -> "ActionSpace":
         """PCA of the postures of all demonstrations.
 
+        Components whose explained-variance ratio is below ``NULL_VARIANCE`` (the
+        demonstrations span fewer than d directions) are replaced, deterministically, by
+        the unit vectors of the joints with the largest spread, Gram-Schmidt
+        orthogonalised against the kept components (their ratio is reported as 0).
+
         demonstrations: sequence of ``(T_i, D)`` joint-angle arrays (rad), e.g. the 3-5
         repetitions of one motion; n_components: d (1 <= d <= min(sum T_i, D)).
         """
@@ -66,8 +74,30 @@ class ActionSpace:
                 raise ValueError(f"demonstrations[{i}]: expected shape (T, {D}), got {q.shape}")
             if not np.all(np.isfinite(q)):
                 raise ValueError(f"demonstrations[{i}]: contains NaN or infinite values")
-        pca = PCA.fit(np.concatenate(demos, axis=0), n_components)
-        return cls(pca.components.T, pca.mean, pca.explained_variance_ratio)
+        Q = np.concatenate(demos, axis=0)
+        pca = PCA.fit(Q, n_components)
+        C = pca.components.T.copy()
+        ratio = pca.explained_variance_ratio.copy()
+        # Directions without variance (rank-deficient demonstrations) are numerically
+        # arbitrary: replace them by the axes of the joints that move most, orthogonalised.
+        null = np.nonzero(ratio < NULL_VARIANCE)[0]
+        if null.size:
+            keep = [j for j in range(C.shape[1]) if j not in set(null)]
+            basis = [C[:, j] for j in keep]
+            spread = Q.std(0)
+            for joint in np.argsort(-spread, kind="stable"):
+                if len(basis) == C.shape[1]:
+                    break
+                v = np.zeros(C.shape[0])
+                v[joint] = 1.0
+                for b in basis:
+                    v -= (b @ v) * b
+                norm = np.linalg.norm(v)
+                if norm > 1e-6:
+                    basis.append(v / norm)
+            C = np.stack(basis, axis=1)
+            ratio = np.concatenate([ratio[keep], np.zeros(null.size)])
+        return cls(C, pca.mean, ratio)
 
     @property
     def n_components(self) -> int:

@@ -41,6 +41,7 @@ from gpfactors.models.action_space import ActionSpace
 __all__ = [
     "DYNAMICS_DIM",
     "ConcatPredictor",
+    "ScaledVariancePredictor",
     "ImitationDBN",
     "ImitationDynamicsFactor",
     "ImitationNoise",
@@ -141,6 +142,32 @@ class ConcatPredictor:
             mean[:, self._out] += Z[:, self._in]
             dmean[:, self._out, self._in] += 1.0
         return mean, var, dmean, dvar
+
+
+class ScaledVariancePredictor:
+    """A predictor with its predictive variance multiplied by ``scale`` (> 0).
+
+    For MAP planning: with ``scale`` << 1 the forward model's factors become near-equality
+    constraints ``s_{t+1} = mean(s_t, a_t)``, so the balance evidence on ``d_{t+1}`` acts on
+    the actions through the GP mean instead of being absorbed by a free ``d_{t+1}`` (MAP
+    has no belief over d to spread that evidence over, unlike NBP).
+    """
+
+    def __init__(self, predictor, scale: float):
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale: expected a positive number, got {scale}")
+        self.predictor = predictor
+        self.scale = float(scale)
+        self.input_dim = predictor.input_dim
+        self.output_dim = predictor.output_dim
+
+    def mean_var(self, Z):
+        mean, var = self.predictor.mean_var(Z)
+        return mean, var * self.scale
+
+    def mean_var_jacobian(self, Z):
+        mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)
+        return mean, var * self.scale, dmean, dvar * self.scale
 
 
 # ---- the forward model factor with backward samplers ---------------------------------------

@@ -42,6 +42,7 @@ from gpfactors.models.imitation import (
     DYNAMICS_DIM,
     ConcatPredictor,
     ImitationNoise,
+    ScaledVariancePredictor,
     build_imitation_graph,
     kinematic_posterior,
     sample_kinematic_posterior,
@@ -96,6 +97,8 @@ class ImitationConfig:
     reoptimize_every: int = 5
     gp_iterations: int = 60
     exploration_scale: float = 1.0
+    planning_variance_scale: float = 0.01
+    average_sensors: bool = False
     sensor_noise: float = 1.0
     workers: int | None = None
     noise: ImitationNoise = field(default_factory=ImitationNoise)
@@ -210,16 +213,26 @@ class TransitionData:
         return TransitionData(self.S[idx], self.A[idx], self.S_next[idx], self.trial[idx])
 
 
-def trial_states(space: ActionSpace, q: np.ndarray, d: np.ndarray, stride: int) -> np.ndarray:
-    """States ``s_t = [C^T (theta_t - mean); d_t]`` at the slice boundaries: ``(R', n)``."""
+def trial_states(space: ActionSpace, q: np.ndarray, d: np.ndarray, stride: int, average: bool = False) -> np.ndarray:
+    """States ``s_t = [C^T (theta_t - mean); d_t]`` at the slice boundaries: ``(R', n)``.
+
+    q: (R, D) measured joint angles, d: (R, 6) sensed dynamics, one row per control step.
+    With ``average`` the d_t of slice boundary t >= 1 is the mean of the slice's control
+    rows (a low-pass filtered reading, less bang-bang than one instant of the pressures).
+    """
     rows = np.arange(0, q.shape[0], stride)
-    return np.concatenate([space.encode(q[rows]), d[rows]], axis=1)
+    dd = d[rows]
+    if average and stride > 1:
+        dd = dd.copy()
+        for i, r in enumerate(rows[1:], start=1):
+            dd[i] = d[r - stride + 1:r + 1].mean(0)
+    return np.concatenate([space.encode(q[rows]), dd], axis=1)
 
 
-def trial_transitions(space, result, actions: np.ndarray, stride: int):
+def trial_transitions(space, result, actions: np.ndarray, stride: int, average: bool = False):
     """``(S, A, S_next)`` of one trial: the transitions whose end lies at or before the first
     fallen row (the transition into a fall is kept: it shows what falling looks like)."""
-    states = trial_states(space, result.q, result.d, stride)
+    states = trial_states(space, result.q, result.d, stride, average)
     T = actions.shape[0]
     last_row = result.q.shape[0] - 1 if result.fall_step is None else result.fall_step + 1
     n_tr = min(T, states.shape[0] - 1, last_row // stride)
@@ -355,7 +368,7 @@ def _rms(a, b) -> float:
 def _record(state: ImitationState, index: int, phase: str, result, actions, targets, seconds) -> TrialRecord:
     cfg = state.config
     T = state.motion_length
-    s, a, s1 = trial_transitions(state.space, result, actions, cfg.stride)
+    s, a, s1 = trial_transitions(state.space, result, actions, cfg.stride, cfg.average_sensors)
     state.data = state.data.add(s, a, s1, index)
     if state.start_state is None:
         state.start_state = trial_states(state.space, result.q[:1], result.d[:1], 1)[0]
@@ -418,7 +431,10 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
     models = state.models
     prev = state.actions[-1] if state.trials and state.trials[-1].phase == "constrained" else state.prior_mean
     init_states = models.rollout(state.start_state, prev)
-    dbn = build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=models.forward,
+    forward = models.forward
+    if cfg.inference == "map" and cfg.planning_variance_scale != 1.0:
+        forward = ScaledVariancePredictor(forward, cfg.planning_variance_scale)
+    dbn = build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
                                 backward_state=models.backward_state, backward_action=models.backward_action,
                                 start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
                                 balance=True, initial_actions=prev, initial_states=init_states)
@@ -427,7 +443,7 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
         values = optimize(dbn.graph, dbn.initial, max_iterations=50)
         actions = np.stack([values.atVector(k) for k in dbn.actions])
     else:
-        from gpfactors.inference.belief_propagation import nbp
+        from gpfactors.inference import nbp
 
         beliefs = nbp(dbn.graph, dbn.initial, n_particles=cfg.particles, iterations=cfg.nbp_iterations,
                       seed=int(rng.integers(2**31)), ordering=dbn.ordering)

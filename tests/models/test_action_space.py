@@ -60,3 +60,19 @@ def test_single_vectors_state_and_bad_input():
         ActionSpace.fit([np.zeros((5, 21)), np.zeros((5, 20))])
     with pytest.raises(ValueError, match="NaN"):
         space.decode(np.full(4, np.nan))
+
+
+def test_rank_deficient_demonstrations_get_deterministic_joint_directions():
+    demos, basis = _demos(rank=2)
+    space = ActionSpace.fit(demos, n_components=4)
+    np.testing.assert_allclose(space.C.T @ space.C, np.eye(4), atol=1e-12)
+    assert space.explained_variance_ratio[2:].tolist() == [0.0, 0.0]
+    # the two data directions are kept (span of the data basis)
+    proj = basis @ (basis.T @ space.C[:, :2])
+    np.testing.assert_allclose(proj, space.C[:, :2], atol=1e-10)
+    # the completion comes from the most-moving joints and does not depend on tiny perturbations
+    jitter = [q + 1e-14 * np.random.default_rng(9).standard_normal(q.shape) for q in demos]
+    again = ActionSpace.fit(jitter, n_components=4)
+    np.testing.assert_allclose(np.abs(again.C[:, 2:]), np.abs(space.C[:, 2:]), atol=1e-8)
+    top = np.argmax(np.concatenate(demos).std(0))
+    assert abs(space.C[top, 2]) > 0.1
