@@ -34,7 +34,7 @@ Training (Sec. 3.3), :meth:`MoCGPDM.fit`:
    :func:`~gpfactors.models.gating.fit_gating_lengthscales`.
 
 Steps 2-4 repeat until the loss changes by less than ``tol`` (relative) and the
-assignments settle (under 1% of mapping points and no trajectory changed expert), or
+assignments settle (under 5% of mapping points and no trajectory changed expert), or
 ``loops`` is reached.
 
 Prediction combines the experts by Eq. 20 (:class:`~gpfactors.models.mixture_predictor.
@@ -299,13 +299,14 @@ class MoCGPDM(CGPDM):
     # training
     # ------------------------------------------------------------------------------------
     def fit(self, trajectories, loops: int = 8, adam_steps: int = 100, lr: float = 0.02, gibbs_sweeps: int = 1,
-            gating_steps: int = 40, tol: float = 1e-3, progress: bool = False, callback=None,
+            gating_steps: int = 40, tol: float = 1e-2, progress: bool = False, callback=None,
             indices=None) -> MoCGPDMReport:
         """Train on ``trajectories`` (ClothTrajectory objects or ``(Y (T, D), U (T, c))`` pairs).
 
         ``loops`` bounds the loop of Sec. 3.3; each loop runs ``adam_steps`` Adam steps
         (learning rate ``lr``) of Eq. 18, ``gibbs_sweeps`` Gibbs sweeps of each mixture and
-        ``gating_steps`` Adam steps of Eq. 19. ``callback(loop, report)`` after each loop;
+        ``gating_steps`` Adam steps of Eq. 19 (half as many after the pre-training, which
+        starts from scratch). ``callback(loop, report)`` after each loop;
         ``progress`` shows a tqdm bar. Returns a :class:`MoCGPDMReport`.
         """
         for name, v in (("loops", loops), ("adam_steps", adam_steps), ("gibbs_sweeps", gibbs_sweeps),
@@ -385,7 +386,7 @@ class MoCGPDM(CGPDM):
                 report.map_sizes.append(np.bincount(self.z_map).tolist())
                 report.dyn_sizes.append(np.bincount(self.z_dyn).tolist())
                 # -- gating optimization (Eq. 19)
-                self._fit_gates(X, report, gating_steps, rng)
+                self._fit_gates(X, report, max(1, gating_steps // 2) if gating_steps else 0, rng)
                 report.loop_seconds.append(time.perf_counter() - t_loop)
                 report.loops = loop + 1
                 if bar is not None:
@@ -394,7 +395,7 @@ class MoCGPDM(CGPDM):
                 if callback is not None:
                     callback(loop, report)
                 if (prev_loss is not None and abs(loss - prev_loss) <= tol * max(abs(prev_loss), 1.0)
-                        and changed_map < 0.01 and changed_dyn == 0.0):
+                        and changed_map < 0.05 and changed_dyn == 0.0):
                     report.stop_reason = "converged"
                     break
                 prev_loss = loss
