@@ -188,7 +188,7 @@ def test_factor_graph_estimates_a_partially_observed_trajectory(trained):
     noisy = Y + 0.01 * rng.standard_normal(Y.shape)
     mask = np.ones(Y.shape, bool)
     mask[5:9] = False  # four steps unobserved
-    mask[:, ::2] &= rng.random(Y.shape[1])[::2] < 2  # keep shape; all other steps fully observed
+    mask[1::2, 3:6] = False  # and one 'node' hidden at every other step (partial observation)
     graph, initial = model.factor_graph(noisy, U, mask=mask)
     result = optimize(graph, initial)
     values = result[0] if isinstance(result, tuple) else result
