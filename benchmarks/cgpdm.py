@@ -112,6 +112,8 @@ def timing_only(args) -> int:
         row = {"N": N, "loss_grad_ms": 1e3 * float(np.median(ours)), "plain_ms": 1e3 * float(np.median(plain)),
                "ref_ms": REFERENCE["loss_grad_ms"].get(N), "threads": torch.get_num_threads()}
         row["plain_over_ours"] = row["plain_ms"] / row["loss_grad_ms"]
+        row["predict_step_ms"] = 1e3 * prediction_step_seconds(model)  # cost does not depend on training
+        row["ref_predict_step_ms"] = REFERENCE["predict_step_ms"].get(N)
         rows.append(row)
         print_table([row])
         sys.stdout.flush()
