@@ -22,11 +22,13 @@ free keys from their variable-to-factor messages:
     ``y_s`` from the proposal -- ``exp(-error) / proposal`` up to the proposal's
     normalizer, Rao-Blackwellized over y. For linear-Gaussian factors this is exact.
 
-``mode="auto"`` (the default of ``nbp``) uses (b) wherever the factor's residual is
-affine in the target (probed once: linear factors, and a GP dynamics factor towards
-its output), where one Newton step gives each draw's conditional Gaussian exactly --
-the GP's predictive mean and variance per draw, with no kernel bandwidth; (a) for the
-other factors that are conditional densities of the target; (b) for the rest.
+``mode="auto"`` (the default of ``nbp``): linear factors with one other free key get
+the exact message (``linear_message``: the source mixture pushed through the factor,
+no Monte-Carlo error); other linear factors (b), which is exact per draw; nonlinear
+factors that are conditional densities of the target (a), one batched ``sample`` call;
+the rest (b). Where the residual is affine in the target (a GP dynamics factor towards
+its output) (b) needs a single Newton step and gives each draw's conditional Gaussian
+-- the GP's predictive mean and variance -- exactly (``mode="laplace"``).
 
 Unary factors and observed variables are evidence (``apply_evidence``): each component
 of a product of incoming messages is updated by the Laplace approximation of
@@ -410,7 +412,7 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     makes directions the factor leaves free proper. Returns a mixture of S components.
     """
     s = start.shape[0]
-    if target in view.sample_targets and (mode == "sample" or (mode == "auto" and not view.linear_in(target))):
+    if target in view.sample_targets and (mode == "sample" or (mode == "auto" and not view.linear)):
         draws = view.sample(target, others, rng)
         if not np.all(np.isfinite(draws)):
             raise FloatingPointError(f"{view.name} produced non-finite samples of {key_name(target)}")
