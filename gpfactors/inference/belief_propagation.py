@@ -253,7 +253,7 @@ class NBPState:
             else:
                 n_prop = self.n * (self.evidence_oversample if self.nonlinear_evidence(v) else 1)
                 mix = evidence_belief(views, v, self.point[v], n_prop, rng, ref_prec=self.prior_prec[v],
-                                      null_precision=self.null_precision, max_iter=self.max_newton)
+                                      null_precision=self.null_precision, max_iter=max(8, self.max_newton))
                 if mix.n_components > 1:
                     keep = mix.weights > 1e-9 * mix.weights.max()
                     mix = mix.subset(np.flatnonzero(keep)).shared_kernel()

@@ -322,30 +322,43 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         e_star = e_fac + np.einsum("si,si->s", g_fac, step) + 0.5 * np.einsum("si,sij,sj->s", step, H_fac, step)
         x = x + step
         return x, np.maximum(e_star, 0.0), H, objective(x, np.zeros(s))
+    # Gauss-Newton; the energy at a trial point comes with its next linearization, and
+    # only particles whose objective went up are backtracked (halved steps)
+    f = objective(x, e)
     for it in range(max_iter):
         step = -np.linalg.solve(H, g[..., None])[..., 0]
-        f0 = objective(x, e)
-        t = np.ones(s)
         x_new = x + step
-        e_new = _energy(views, target, x_new, others)
-        f1 = objective(x_new, e_new)
-        for _ in range(6):
-            bad = ~(f1 <= f0 + 1e-12 * np.abs(f0))
+        e_new, g_new, H_new = full_terms(x_new)
+        f_new = objective(x_new, e_new)
+        t = np.ones(s)
+        for _ in range(5):
+            bad = ~(f_new <= f + 1e-12 * np.abs(f))
             if not np.any(bad):
                 break
             t[bad] *= 0.5
-            x_new = np.where(bad[:, None], x + t[:, None] * step, x_new)
-            e_bad = _energy(views, target, x_new[bad], {k: v[bad] for k, v in others.items()})
-            e_new[bad] = e_bad
-            f1 = objective(x_new, e_new)
-        still_bad = ~(f1 <= f0 + 1e-12 * np.abs(f0))
-        x = np.where(still_bad[:, None], x, x_new)
-        moved = np.max(np.abs(t[:, None] * step) * ~still_bad[:, None])
-        e, g, H = full_terms(x)
-        scale = 1.0 + np.max(np.abs(x))
-        if moved < tol * scale:
+            idx = np.flatnonzero(bad)
+            xb = x[idx] + t[idx, None] * step[idx]
+            sub = {k: v[idx] for k, v in others.items()}
+            eb, gb, Hb = _gn_terms(views, target, xb, sub)
+            if prior_prec is not None:
+                dxb = xb - prior_mean[idx]
+                pp = prior_prec if prior_prec.ndim == 2 else prior_prec[idx]
+                gb = gb + (dxb @ pp if pp.ndim == 2 else np.einsum("sij,sj->si", pp, dxb))
+                Hb = Hb + pp
+            if ridge is not None:
+                gb = gb + (xb - anchor[idx]) @ ridge
+                Hb = Hb + ridge
+            x_new[idx], e_new[idx], g_new[idx], H_new[idx] = xb, eb, gb, Hb
+            f_new = objective(x_new, e_new)
+        ok = f_new <= f + 1e-12 * np.abs(f)
+        moved = np.max(np.abs(t[:, None] * step)[ok]) if np.any(ok) else 0.0
+        x = np.where(ok[:, None], x_new, x)
+        e = np.where(ok, e_new, e)
+        g = np.where(ok[:, None], g_new, g)
+        H = np.where(ok[:, None, None], H_new, H)
+        f = np.where(ok, f_new, f)
+        if moved < tol * (1.0 + np.max(np.abs(x))):
             break
-    e, g, H = full_terms(x)
     prior_term = objective(x, np.zeros(s))
     return x, e, H, prior_term
 

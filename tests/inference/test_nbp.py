@@ -131,7 +131,7 @@ def range_localization():
 @pytest.mark.slow
 def test_bimodal_2d_localization_against_grid():
     graph, initial, keys, pts, truth = range_localization()
-    beliefs = nbp(graph, initial, n_particles=1000, seed=0, belief_particles=2000)
+    beliefs = nbp(graph, initial, n_particles=1000, seed=0)
     for k in keys:
         kl = grid_kl(truth[k], beliefs[k].logpdf(pts))
         assert kl < 0.05, (gtsam.DefaultKeyFormatter(k), kl)
