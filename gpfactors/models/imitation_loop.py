@@ -11,8 +11,9 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI).
    joint angles) and ``d_t`` from the sensors; the GP forward model and the backward GPs
    are refitted, their hyperparameters re-optimised every ``reoptimize_every`` trials
    (else kept), on a random subset once the data exceed ``max_points``.
-4. Constrained trials: NBP in the full DBN with the balance evidence b_t = 1 added,
-   execute ``argmax_a B(a_t)`` (each belief's mode), add the data, repeat.
+4. Constrained trials: inference in the full DBN with the balance evidence b_t = 1 added
+   (MAP by default, NBP with ``inference="nbp"``), execute the most probable actions
+   (NBP: ``argmax_a B(a_t)``, each belief's mode), add the data, refit, repeat.
 
 Time: one DBN slice spans ``stride`` control steps (1/30 s each); the joint targets are
 interpolated linearly between the slices' postures. Per-trial log (``TrialRecord``):
@@ -75,7 +76,16 @@ class ImitationConfig:
     bootstrap_trials, constrained_trials : trials of each phase.
     stride : control steps per DBN slice.
     particles, nbp_iterations : NBP particles per message and iterations.
-    inference : "nbp" (the paper) or "map" (``gpfactors.inference.optimize`` on the same graph).
+    inference : "map" (default: ``gpfactors.inference.optimize`` on the DBN, the mode of the
+        joint posterior) or "nbp" (the paper's nonparametric BP; each action's belief mode).
+        On this humanoid MAP is what finds balanced motions (BENCHMARKS.md, imitation):
+        NBP's messages against the arrows of the 10-D state are too noisy at affordable
+        particle counts and it is ~10x slower.
+    planning_variance_scale : MAP only: the forward model's predictive variance is
+        multiplied by this (0.01: the dynamics factors become near-equality constraints, so
+        the balance evidence moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
+    average_sensors : d_t of the data as the mean over the slice's control steps instead of
+        the reading at the slice boundary.
     max_points : GP training subset size once the data exceed it (random subset that
         always keeps the latest trial).
     reoptimize_every : trials between hyperparameter optimisations.
@@ -429,7 +439,14 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
 
     cfg = state.config
     models = state.models
-    prev = state.actions[-1] if state.trials and state.trials[-1].phase == "constrained" else state.prior_mean
+    # start from the best constrained plan so far (longest balanced, then most likely):
+    # MAP is local, and this keeps it in the basin of a motion known to work
+    con = [i for i, t in enumerate(state.trials) if t.phase == "constrained"]
+    if con:
+        best = max(con, key=lambda i: (state.trials[i].balance_duration, state.trials[i].balance_loglik))
+        prev = state.actions[best]
+    else:
+        prev = state.prior_mean
     init_states = models.rollout(state.start_state, prev)
     forward = models.forward
     if cfg.inference == "map" and cfg.planning_variance_scale != 1.0:
