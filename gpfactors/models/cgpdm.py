@@ -272,8 +272,8 @@ class CGPDM:
     # training
     # ------------------------------------------------------------------------------------
     def fit(self, trajectories, adam_steps: int = 200, lbfgs_steps: int = 100, lr: float = 0.01,
-            latent_steps: int = 50, latent_lr: float = 0.002, progress: bool = False, callback=None,
-            indices=None) -> TrainingReport:
+            latent_steps: int = 50, latent_lr: float = 0.002, tol: float = 1e-9, progress: bool = False,
+            callback=None, indices=None) -> TrainingReport:
         """Train on ``trajectories`` (ClothTrajectory objects or ``(Y (T, D), U (T, c))`` pairs).
 
         PCA initialisation of X, then (``latent_training`` of the constructor):
@@ -289,7 +289,8 @@ class CGPDM:
           hyperparameters from the start (the paper's procedure; it overfits X on the
           large swings, see BENCHMARKS.md);
 
-        ``progress`` shows a tqdm bar with the loss; ``callback(stage, count, loss)`` is
+        L-BFGS stops ("converged") when the loss changes by less than ``tol`` times its
+        magnitude. ``progress`` shows a tqdm bar with the loss; ``callback(stage, count, loss)`` is
         called after every evaluation. Returns a :class:`TrainingReport`.
 
         Raises ValueError on bad input (mismatched Y/U lengths, T < 3, NaN, d > D) and
@@ -298,7 +299,7 @@ class CGPDM:
         for name, v in (("adam_steps", adam_steps), ("lbfgs_steps", lbfgs_steps), ("latent_steps", latent_steps)):
             if int(v) != v or v < 0:
                 raise ValueError(f"{name}: expected a non-negative integer, got {v}")
-        for name, v in (("lr", lr), ("latent_lr", latent_lr)):
+        for name, v in (("lr", lr), ("latent_lr", latent_lr), ("tol", tol)):
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{name}: expected a positive number, got {v}")
         self._prepare(trajectories, indices)
@@ -374,7 +375,8 @@ class CGPDM:
             if lbfgs_steps:
                 lbfgs = torch.optim.LBFGS(first, lr=1.0, max_iter=int(lbfgs_steps),
                                           max_eval=int(lbfgs_steps) * 5 // 4 + 10, tolerance_grad=1e-9,
-                                          tolerance_change=1e-10, history_size=30, line_search_fn="strong_wolfe")
+                                          tolerance_change=float(tol) * max(1.0, abs(losses[-1])),
+                                          history_size=30, line_search_fn="strong_wolfe")
                 seen = [0, 0]
 
                 def closure():
@@ -387,7 +389,9 @@ class CGPDM:
 
                 lbfgs.step(closure)
                 n_lbfgs = seen[0]
-                if lbfgs.state[lbfgs._params[0]].get("n_iter", 0) < lbfgs_steps:
+                state = lbfgs.state[lbfgs._params[0]]
+                if (state.get("n_iter", 0) < lbfgs_steps
+                        and state.get("func_evals", 0) < lbfgs.param_groups[0]["max_eval"]):
                     stop_reason = "converged"
                     tick("lbfgs", int(lbfgs_steps) - seen[1])
                 # continue from the best state L-BFGS saw
