@@ -28,7 +28,7 @@ def extra(parser):
     parser.add_argument("--inference", choices=("map", "nbp"), default="map")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
     parser.add_argument("--clip", default="punch", help="DeepMimic clip for the mocap row ('' to skip)")
-    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference per loop")
+    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each seed-0 loop")
     parser.add_argument("--particles", type=int, default=200)
 
 
@@ -55,7 +55,7 @@ def run_one(motion, demos, seed, args, n_boot, n_con):
         "inference_s": round(float(np.median([t.inference_seconds for t in con])), 2) if con else None,
         "durations": [t.balance_duration for t in res.trials],
     }
-    if args.nbp_timing and res.state is not None:
+    if args.nbp_timing and res.state is not None and seed == 0:
         st = res.state
         st.config = replace(st.config, inference="nbp", particles=args.particles)
         _, secs, _ = infer_actions(st, np.random.default_rng(0))

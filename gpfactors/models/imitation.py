@@ -77,7 +77,8 @@ class ImitationNoise:
     sigma_a0 : broad prior on a_0 (latent units).
     sigma_k : joint encoder noise of Eq. 4 (rad).
     sigma_d : sensor noise of a measured d_t: (6,) for [g_x, g_y, p_1..p_4].
-    balance : the sigmas of Eq. 3 for [g_x, g_y, p_1..p_4] (rad/s, body weights).
+    balance : the sigmas of Eq. 3 for [g_x, g_y, p_1..p_4] (rad/s, body weights); an
+        infinite sigma leaves that component unconstrained.
     """
 
     sigma_m: float | tuple = 0.02
@@ -337,8 +338,10 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                                            measured=np.asarray(start_dynamics, dtype=np.float64)))
             counts["sensors"] += 1
         if balance:
+            sig = np.asarray(noise.balance, dtype=np.float64)
+            used = np.nonzero(np.isfinite(sig))[0]
             for t in range(1, T + 1):
-                graph.add(BalancePrior(states[t], n, np.arange(d, n), np.asarray(noise.balance, dtype=np.float64)))
+                graph.add(BalancePrior(states[t], n, d + used, sig[used]))
                 counts["balance"] += 1
         if initial_states is None:
             initial_states = np.zeros((T + 1, n))

@@ -152,9 +152,10 @@ class TrialRecord:
 
 def motion_preset(motion: str) -> ImitationNoise:
     """The DBN variances for a motion: the one-legged balance stands on one foot by design,
-    so its left-right foot feature p_2 (about +1) gets a broad balance sigma (1 body weight)."""
+    so its left-right foot feature p_2 (about +1 while the leg is up) is left out of the
+    balance evidence (a central Gaussian on it would ask the robot to put the foot down)."""
     if motion == "one-leg":
-        return ImitationNoise(balance=(0.5, 0.5, 0.25, 1.0, 0.25, 0.25))
+        return ImitationNoise(balance=(0.5, 0.5, 0.25, math.inf, 0.25, 0.25))
     return ImitationNoise()
 
 
@@ -178,9 +179,12 @@ def human_motion(demonstrations: Sequence[np.ndarray], length: int | None = None
 
 def balance_loglik(d: np.ndarray, sigmas, length: int) -> float:
     """``sum_{t=1..length} log N(d_t; 0, diag(sigmas^2))`` of the rows ``d: (R, 6)`` (row 0
-    the start state, excluded); missing rows after a fall repeat the last row."""
+    the start state, excluded; components with an infinite sigma left out); missing rows
+    after a fall repeat the last row."""
     d = np.asarray(d, dtype=np.float64)
     sig = np.asarray(sigmas, dtype=np.float64)
+    used = np.isfinite(sig)           # an infinite sigma: component not constrained
+    d, sig = d[:, used], sig[used]
     rows = d[1:length + 1]
     if rows.shape[0] < length:
         rows = np.concatenate([rows, np.repeat(d[-1:], length - rows.shape[0], axis=0)])
@@ -439,14 +443,11 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
 
     cfg = state.config
     models = state.models
-    # start from the best constrained plan so far (longest balanced, then most likely):
-    # MAP is local, and this keeps it in the basin of a motion known to work
-    con = [i for i, t in enumerate(state.trials) if t.phase == "constrained"]
-    if con:
-        best = max(con, key=lambda i: (state.trials[i].balance_duration, state.trials[i].balance_loglik))
-        prev = state.actions[best]
-    else:
-        prev = state.prior_mean
+    # start from the best executed plan so far (longest balanced, then most likely): MAP
+    # is local, and this keeps it in the basin of a motion known to work
+    best = max(range(len(state.trials)), key=lambda i: (state.trials[i].balance_duration,
+                                                         state.trials[i].balance_loglik))
+    prev = state.actions[best]
     init_states = models.rollout(state.start_state, prev)
     forward = models.forward
     if cfg.inference == "map" and cfg.planning_variance_scale != 1.0:
