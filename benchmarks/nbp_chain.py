@@ -71,6 +71,7 @@ def main() -> int:
     def extra(p):
         p.add_argument("--particles", type=int, default=1000)
         p.add_argument("--repeats", type=int, default=3)
+        p.add_argument("--max-newton", type=int, default=3, help="Gauss-Newton steps per backward message")
 
     args = parse_args("nbp_chain", __doc__.splitlines()[0], extra=extra)
     T = 12 if args.quick else 63
@@ -80,7 +81,7 @@ def main() -> int:
     rows = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        beliefs = nbp(graph, initial, n_particles=n, iterations=1, seed=r)
+        beliefs = nbp(graph, initial, n_particles=n, iterations=1, seed=r, max_newton=args.max_newton)
         sec = time.perf_counter() - t0
         est = np.array([beliefs[X(t)].mean() for t in range(T)])
         sd = np.array([np.sqrt(np.diag(beliefs[X(t)].covariance())) for t in range(T)])
@@ -91,7 +92,8 @@ def main() -> int:
                      "coverage_2sd": float(np.mean(z < 2.0))})
     print_table(rows)
     med = float(np.median([r["seconds_per_sweep"] for r in rows]))
-    summary = {"T": T, "latent_dim": D, "particles": n, "median_seconds_per_sweep": med, "target_seconds": 5.0,
+    summary = {"T": T, "latent_dim": D, "particles": n, "max_newton": args.max_newton,
+               "median_seconds_per_sweep": med, "target_seconds": 5.0,
                "meets_target": med < 5.0}
     print(summary)
     write_json(args.json, {"rows": rows, "summary": summary})

@@ -461,7 +461,7 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
              ordering: Sequence[int] | None = None, schedule: str = "auto", damping: float = 0.0,
              tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "auto",
              bandwidth="silverman", prior_scale: float = 1.0, null_precision: float = 1e-2,
-             max_newton: int = 4, belief_particles: int | None = None) -> NBPState:
+             max_newton: int = 3, belief_particles: int | None = None) -> NBPState:
     """Validate the inputs and build the NBP state (see ``nbp`` for the arguments)."""
     if not isinstance(graph, gtsam.NonlinearFactorGraph):
         raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
@@ -553,7 +553,7 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None,
         damping: float = 0.0, tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD,
         message_mode: str = "auto", bandwidth="silverman", prior_scale: float = 1.0,
-        null_precision: float = 1e-2, max_newton: int = 4, belief_particles: int | None = None) -> Beliefs:
+        null_precision: float = 1e-2, max_newton: int = 3, belief_particles: int | None = None) -> Beliefs:
     """Nonparametric belief propagation: marginal beliefs of every unobserved key.
 
     Parameters

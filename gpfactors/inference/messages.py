@@ -270,7 +270,7 @@ def _gn_terms(views, target, x, others):
 
 def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
             prior_mean: np.ndarray | None = None, prior_prec: np.ndarray | None = None,
-            ridge: np.ndarray | None = None, max_iter: int = 8, tol: float = 1e-9):
+            ridge: np.ndarray | None = None, max_iter: int = 8, tol: float = 1e-7):
     """Per-particle Gauss-Newton on ``E(x) = sum_views error(x, u_s) [+ prior]``.
 
     ``start: (S, d)``; ``others`` maps the views' other free keys to ``(S, dim)``.
