@@ -18,8 +18,8 @@ Schedules (``schedule=``):
 
 ``"forward-backward"``
     On a tree (a chain, an HMM) the two-pass schedule rooted at the last key of
-    ``ordering`` (default: the largest key of each connected part, so ``X(0..T)`` runs
-    forward in time, then backward): one iteration is exact BP. On a loopy graph
+    ``ordering`` (default time-major, so ``X(0..T)`` runs forward in time, then
+    backward): one iteration is exact BP. On a loopy graph
     (a DBN), forward and backward sweeps over ``ordering``: a factor's message to a
     variable is updated in the forward sweep when some other key of the factor comes
     earlier, in the backward sweep when some comes later.
@@ -57,7 +57,7 @@ from gpfactors.inference.messages import (
     factor_message,
     linear_message,
 )
-from gpfactors.inference.mixture import GaussianMixture, _as_generator, systematic_indices
+from gpfactors.inference.mixture import GaussianMixture, _as_generator
 from gpfactors.inference.products import DEFAULT_PRODUCT_METHOD, PRODUCT_METHODS, product
 
 SCHEDULES = ("auto", "forward-backward", "synchronous", "residual")
@@ -216,8 +216,11 @@ class NBPState:
         self._evidence_cache: dict[int, GaussianMixture | None] = {}
         self.prior_prec = {v: np.eye(dims[v]) / prior_scale**2 for v in self.variables}
         self.tree = _is_forest(self.variables, self.views)
+        unknown_ev = [key_name(k) for k in evidence if k not in dims]
+        if unknown_ev:
+            raise ValueError(f"evidence names keys that no factor of the graph involves: {unknown_ev}")
         if ordering is None:
-            order = list(self.variables)
+            order = sorted(self.variables, key=_time_major)
         else:
             order = [int(k) for k in ordering]
             missing = [key_name(k) for k in self.variables if k not in set(order)]
@@ -356,6 +359,15 @@ class NBPState:
         self.beliefs = new
         self._outgoing_cache = {}
         return change
+
+
+def _time_major(key: int) -> tuple:
+    """Sort key for the default sweep order: gtsam symbols by (index, letter), so a DBN's
+    ``a_0, s_0, a_1, s_1, ...`` are swept in time order; other keys by value."""
+    sym = gtsam.Symbol(key)
+    if sym.chr() and sym.key() == key:
+        return (0, sym.index(), sym.chr(), key)
+    return (1, key)
 
 
 def _precision_of(mix: GaussianMixture, fallback: np.ndarray) -> np.ndarray:
@@ -574,7 +586,8 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
     evidence : mapping key -> (dim,) array, optional
         Observed keys, clamped in every factor (they get no belief).
     ordering : sequence of keys, optional
-        Order of the variables for the sweeps (default: sorted keys).
+        Order of the variables for the sweeps and the tree root (its last key); default:
+        time-major (gtsam symbols by index, then letter: ``a0, s0, a1, s1, ...``).
     damping : float in [0, 1)
         Message damping (loopy schedules).
     tol : float

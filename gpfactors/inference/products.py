@@ -34,9 +34,10 @@ method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L
     Gibbs sweeps over the leaves (the original components).
 
 ``product(mixtures, n_samples, rng, method=DEFAULT_PRODUCT_METHOD)`` is the one entry
-point; the default ``"exact"`` is exact where it is cheap (two mixtures, or three
-kernel density estimates up to ``exact_limit`` label tuples) and uses ``"multiscale"``
-otherwise (chosen by ``benchmarks/nbp_products.py``).
+point; the default ``"auto"`` is ``"exact"`` where that is cheap (one or two mixtures,
+or three kernel density estimates up to ``exact_limit`` label tuples: at M = 1000 in
+4-D the matrix-product sampler is both the most accurate and among the fastest, see
+``benchmarks/nbp_products.py``) and ``"multiscale"`` otherwise.
 """
 
 from __future__ import annotations

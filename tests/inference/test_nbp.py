@@ -229,3 +229,49 @@ def test_other_bad_arguments_rejected():
         nbp(graph, initial, damping=1.0)
     with pytest.raises(ValueError, match="iterations"):
         nbp(graph, initial, iterations=0)
+    with pytest.raises(ValueError, match="no factor of the graph involves"):
+        nbp(graph, initial, evidence={X(77): np.zeros(2)})
+
+
+def test_dbn_with_gp_dynamics_and_balance_prior():
+    """Imitation-style DBN (loopy): actions a_t (smoothness, observed kinematics), states s_t with
+    ``s_{t+1} ~ GP(s_t, a_t)`` and a balance prior on s_t[0]; NBP runs and the prior acts on s."""
+    from gtsam.symbol_shorthand import S
+
+    from gpfactors.factors import BalancePrior, GPDynamicsFactor
+    from gpfactors.models.gp import ExactGPPredictor
+    from gpfactors.models.kernels import NumpyRBF
+
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(-2, 2, size=(80, 3))  # [s (2), a (1)]
+    Y = np.stack([0.3 * np.sin(Z[:, 0]) + 0.5 * Z[:, 2], 0.2 * Z[:, 1] - 0.1 * Z[:, 0]], 1)
+    gp = ExactGPPredictor.from_data(NumpyRBF(np.full(3, 1.0), variance=0.5), Z, Y, noise_var=1e-2,
+                                    output_scales=np.ones(2))
+    T = 5
+
+    def graph_for(balance: bool):
+        graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        graph.add(gtsam.PriorFactorVector(S(0), np.array([0.8, 0.0]), gtsam.noiseModel.Isotropic.Sigma(2, 0.1)))
+        for t in range(T):
+            initial.insert(A(t), np.zeros(1))
+            initial.insert(S(t), np.zeros(2))
+            graph.add(LinearGaussianFactor(A(t), np.eye(1), np.array([0.25]), measured=np.array([0.8])))
+            if t + 1 < T:
+                graph.add(SmoothnessFactor(A(t), A(t + 1), np.array([0.3])))
+                graph.add(GPDynamicsFactor(gp, S(t + 1), [S(t), A(t)], input_dims=[2, 1], base=S(t)))
+            if balance and t > 0:
+                graph.add(BalancePrior(S(t), 2, [0], 0.2))
+        return graph, initial
+
+    free = nbp(*graph_for(False), n_particles=200, iterations=3, seed=0)
+    held = nbp(*graph_for(True), n_particles=200, iterations=3, seed=0)
+    assert not held.diagnostics.tree and held.iterations == 3 and len(held.changes) == 3
+    for b in (free, held):
+        for t in range(T):
+            assert np.all(np.isfinite(b[S(t)].mean())) and np.all(np.isfinite(b[A(t)].covariance()))
+    # the balance prior pulls the balanced component of the later states towards 0
+    for t in range(2, T):
+        assert abs(held[S(t)].mean()[0]) < 0.5 * abs(free[S(t)].mean()[0]), t
+    # (known limitation: with a few hundred particles the three-key GP factor's Monte-Carlo
+    # messages to the actions are weight-degenerate, so the action beliefs move far less than
+    # the MAP actions do; not asserted here)
