@@ -331,33 +331,58 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         e_new, g_new, H_new = full_terms(x_new)
         f_new = objective(x_new, e_new)
         t = np.ones(s)
-        for _ in range(5):
-            bad = ~(f_new <= f + 1e-12 * np.abs(f))
-            if not np.any(bad):
-                break
-            t[bad] *= 0.5
+        bad = ~(f_new <= f + 1e-12 * np.abs(f))
+        if np.any(bad):
+            # backtrack the particles whose objective went up: energies only, then one
+            # linearization at the accepted points
             idx = np.flatnonzero(bad)
-            xb = x[idx] + t[idx, None] * step[idx]
             sub = {k: v[idx] for k, v in others.items()}
+            pm = None if prior_mean is None else prior_mean[idx]
+            pp = None if prior_prec is None else (prior_prec if prior_prec.ndim == 2 else prior_prec[idx])
+
+            def sub_objective(xb, eb):
+                tot = eb.copy()
+                if pp is not None:
+                    db = xb - pm
+                    tot += 0.5 * (np.einsum("si,ij,sj->s", db, pp, db) if pp.ndim == 2
+                                  else np.einsum("si,sij,sj->s", db, pp, db))
+                if ridge is not None:
+                    da = xb - anchor[idx]
+                    tot += 0.5 * np.einsum("si,ij,sj->s", da, ridge, da)
+                return tot
+
+            tb = np.ones(len(idx))
+            xb = x_new[idx]
+            fb = f_new[idx]
+            for _ in range(3):
+                worse = ~(fb <= f[idx] + 1e-12 * np.abs(f[idx]))
+                if not np.any(worse):
+                    break
+                tb[worse] *= 0.25
+                xb = np.where(worse[:, None], x[idx] + tb[:, None] * step[idx], xb)
+                fb = sub_objective(xb, _energy(views, target, xb, sub))
             eb, gb, Hb = _gn_terms(views, target, xb, sub)
-            if prior_prec is not None:
-                dxb = xb - prior_mean[idx]
-                pp = prior_prec if prior_prec.ndim == 2 else prior_prec[idx]
+            if pp is not None:
+                dxb = xb - pm
                 gb = gb + (dxb @ pp if pp.ndim == 2 else np.einsum("sij,sj->si", pp, dxb))
                 Hb = Hb + pp
             if ridge is not None:
                 gb = gb + (xb - anchor[idx]) @ ridge
                 Hb = Hb + ridge
             x_new[idx], e_new[idx], g_new[idx], H_new[idx] = xb, eb, gb, Hb
+            t[idx] = tb
             f_new = objective(x_new, e_new)
         ok = f_new <= f + 1e-12 * np.abs(f)
-        moved = np.max(np.abs(t[:, None] * step)[ok]) if np.any(ok) else 0.0
         x = np.where(ok[:, None], x_new, x)
         e = np.where(ok, e_new, e)
         g = np.where(ok[:, None], g_new, g)
         H = np.where(ok[:, None, None], H_new, H)
         f = np.where(ok, f_new, f)
-        if moved < tol * (1.0 + np.max(np.abs(x))):
+        # converged when every accepted step is tiny against the local posterior spread
+        # (2e-2 sd: well below the Monte-Carlo resolution) or the absolute tolerance
+        sd = np.sqrt(np.maximum(np.diagonal(np.linalg.inv(H), axis1=-2, axis2=-1), 0.0))
+        rel = np.abs(t[:, None] * step) / np.maximum(sd, 1e-300)
+        if not np.any(ok) or np.max(np.where(ok[:, None], np.minimum(rel, np.abs(t[:, None] * step) / tol), 0.0)) < 2e-2:
             break
     prior_term = objective(x, np.zeros(s))
     return x, e, H, prior_term
