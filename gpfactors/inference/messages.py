@@ -378,11 +378,12 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         g = np.where(ok[:, None], g_new, g)
         H = np.where(ok[:, None, None], H_new, H)
         f = np.where(ok, f_new, f)
-        # converged when every accepted step is tiny against the local posterior spread
-        # (2e-2 sd: well below the Monte-Carlo resolution) or the absolute tolerance
+        # converged when 95% of the particles' accepted steps are small against their local
+        # posterior spread (0.1 sd: below the Monte-Carlo resolution of a message)
         sd = np.sqrt(np.maximum(np.diagonal(np.linalg.inv(H), axis1=-2, axis2=-1), 0.0))
-        rel = np.abs(t[:, None] * step) / np.maximum(sd, 1e-300)
-        if not np.any(ok) or np.max(np.where(ok[:, None], np.minimum(rel, np.abs(t[:, None] * step) / tol), 0.0)) < 2e-2:
+        rel = np.max(np.abs(t[:, None] * step) / np.maximum(sd, 1e-300), axis=1)
+        rel = np.where(ok, rel, 0.0)
+        if not np.any(ok) or np.quantile(rel, 0.95) < 0.1:
             break
     prior_term = objective(x, np.zeros(s))
     return x, e, H, prior_term
@@ -456,6 +457,15 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
             raise FloatingPointError(f"{view.name} produced non-finite samples of {key_name(target)}")
         return GaussianMixture.kde(draws, bandwidth=bandwidth)
     ridge = 1e-9 * ref_prec
+    if not view.linear_in(target):
+        # where another key has the target's dimension (dynamics: x_t vs x_{t+1}), its draw
+        # is often a far better Gauss-Newton start than an unpaired draw of the target
+        alts = [others[k] for k in others if others[k].shape == start.shape]
+        if alts:
+            cand = [start, *alts]
+            energies = np.stack([_energy([view], target, c, others) for c in cand])
+            best = np.argmin(np.where(np.isfinite(energies), energies, np.inf), axis=0)
+            start = np.stack(cand)[best, np.arange(s)]
     x, e, H, _ = laplace([view], target, others, start, ridge=ridge, max_iter=max_iter)
     H = _ridge_where_needed(H, ref_prec, null_precision)
     cov = np.linalg.inv(H)
