@@ -86,6 +86,8 @@ class ImitationConfig:
         the balance evidence moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
     average_sensors : d_t of the data as the mean over the slice's control steps instead of
         the reading at the slice boundary.
+    separate_dynamics_gps : one forward GP per component of d_{t+1} (own lengthscales)
+        instead of one GP with shared lengthscales for all six.
     max_points : GP training subset size once the data exceed it (random subset that
         always keeps the latest trial).
     reoptimize_every : trials between hyperparameter optimisations.
@@ -109,6 +111,7 @@ class ImitationConfig:
     exploration_scale: float = 1.0
     planning_variance_scale: float = 0.01
     average_sensors: bool = False
+    separate_dynamics_gps: bool = False
     sensor_noise: float = 1.0
     workers: int | None = None
     noise: ImitationNoise = field(default_factory=ImitationNoise)
@@ -285,24 +288,28 @@ class ForwardModels:
 
     @classmethod
     def fit(cls, data: TransitionData, d: int, previous: "ForwardModels | None", optimise: bool,
-            iterations: int) -> "ForwardModels":
+            iterations: int, separate_dynamics: bool = False) -> "ForwardModels":
         n = d + DYNAMICS_DIM
         Zf = np.hstack([data.S, data.A])
         Zb = np.hstack([data.S_next, data.A])
         Za = np.hstack([data.S, data.S_next])
         targets = {
             "forward_k": (Zf, data.S_next[:, :d] - data.S[:, :d]),
-            "forward_d": (Zf, data.S_next[:, d:]),
             "backward_k": (Zb, data.S[:, :d] - data.S_next[:, :d]),
             "backward_d": (Zb, data.S[:, d:]),
             "action": (Za, data.A - data.S_next[:, :d]),
         }
+        # the forward d_{t+1}: one GP for all 6 components, or one per component (own lengthscales)
+        d_names = [f"forward_d{i}" for i in range(DYNAMICS_DIM)] if separate_dynamics else ["forward_d"]
+        for i, name in enumerate(d_names):
+            cols = slice(d + i, d + i + 1) if separate_dynamics else slice(d, n)
+            targets[name] = (Zf, data.S_next[:, cols])
         prev = previous.gps if previous is not None else {}
         gps = {name: _fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name)
                for name, (X, Y) in targets.items()}
         P = {name: gp.predictor() for name, gp in gps.items()}
         skip_k = list(range(d)) + [-1] * DYNAMICS_DIM
-        forward = ConcatPredictor([P["forward_k"], P["forward_d"]], skip=skip_k)
+        forward = ConcatPredictor([P["forward_k"], *[P[name] for name in d_names]], skip=skip_k)
         backward_state = ConcatPredictor([P["backward_k"], P["backward_d"]], skip=skip_k)
         backward_action = ConcatPredictor([P["action"]], skip=[n + i for i in range(d)])
         return cls(gps, forward, backward_state, backward_action)
@@ -413,7 +420,8 @@ def _refit(state: ImitationState) -> None:
     optimise = state.models is None or state.fits % cfg.reoptimize_every == 0
     saved = torch.get_num_threads()
     try:
-        state.models = ForwardModels.fit(data, cfg.n_components, state.models, optimise, cfg.gp_iterations)
+        state.models = ForwardModels.fit(data, cfg.n_components, state.models, optimise, cfg.gp_iterations,
+                                         cfg.separate_dynamics_gps)
     finally:
         torch.set_num_threads(saved)
     state.fits += 1

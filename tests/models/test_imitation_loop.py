@@ -92,3 +92,19 @@ def test_helpers_and_bad_config(demos):
     tg = slice_targets(state.space, state.prior_mean, state.start_pose, 3)
     assert tg.shape == (24, 21)
     assert state_key(0) != state_key(1)
+
+
+def test_forward_models_shapes_and_separate_dynamics_gps():
+    from gpfactors.models.imitation_loop import ForwardModels, TransitionData
+
+    rng = np.random.default_rng(0)
+    S, A = rng.standard_normal((40, 10)), rng.standard_normal((40, 4))
+    S1 = S + 0.1 * np.hstack([A, np.tanh(S[:, 4:])])
+    data = TransitionData.empty(10, 4).add(S, A, S1, trial=1)
+    for separate, parts in ((False, 2), (True, 7)):
+        m = ForwardModels.fit(data, 4, None, True, 5, separate_dynamics=separate)
+        assert len(m.forward.parts) == parts
+        mean, var = m.forward.mean_var(np.hstack([S, A])[:3])
+        assert mean.shape == (3, 10) and np.all(var > 0)
+        assert m.backward_state.output_dim == 10 and m.backward_action.output_dim == 4
+        assert m.rollout(S[0], A[:5]).shape == (6, 10)
