@@ -683,18 +683,7 @@ class CGPDM:
     @classmethod
     def load(cls, path) -> "CGPDM":
         """Read a model written by :meth:`save`."""
-        path = Path(path)
-        try:
-            z = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model ({exc})") from None
-        with z:
-            if "meta_json" not in z:
-                raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model (no metadata)")
-            meta = json.loads(str(z["meta_json"]))
-            if meta.get("model_type") != cls.model_type:
-                raise ValueError(f"path: {str(path)!r} holds a {meta.get('model_type')!r} model, not {cls.model_type!r}")
-            arrays = {k: z[k] for k in z.files}
+        meta, arrays = read_saved_model(path, cls.model_type)
         model = cls(**meta["config"])
         data = list(zip(np.split(arrays["train_Y"], np.cumsum(arrays["lengths"])[:-1]),
                         np.split(arrays["train_U"], np.cumsum(arrays["lengths"])[:-1])))
@@ -729,3 +718,20 @@ class CGPDM:
         self.y_scale = float((Ym - self.y_mean).std()) or 1.0
         self.Yn = (Ym - self.y_mean) / self.y_scale
         self.V = self.controls.transform(self.train_U)
+
+
+def read_saved_model(path, model_type: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """The metadata and arrays of a model file written by ``save``; ValueError naming
+    ``path`` when it is not a gpfactors model file or holds another ``model_type``."""
+    path = Path(path)
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model ({exc})") from None
+    with z:
+        if "meta_json" not in z:
+            raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model (no metadata)")
+        meta = json.loads(str(z["meta_json"]))
+        if meta.get("model_type") != model_type:
+            raise ValueError(f"path: {str(path)!r} holds a {meta.get('model_type')!r} model, not {model_type!r}")
+        return meta, {k: z[k] for k in z.files}

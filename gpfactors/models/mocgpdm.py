@@ -58,7 +58,7 @@ import torch
 from torch import nn
 
 from gpfactors.inference import DirichletProcessPrior, GibbsSampler
-from gpfactors.models.cgpdm import CGPDM
+from gpfactors.models.cgpdm import CGPDM, read_saved_model
 from gpfactors.models.controls import ControlReduction
 from gpfactors.models.experts import GPExpertFactor
 from gpfactors.models.gating import GatingPrior, fit_gating_lengthscales
@@ -586,18 +586,7 @@ class MoCGPDM(CGPDM):
     @classmethod
     def load(cls, path) -> "MoCGPDM":
         """Read a model written by :meth:`save` (identical predictions)."""
-        path = Path(path)
-        try:
-            z = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model ({exc})") from None
-        with z:
-            if "meta_json" not in z:
-                raise ValueError(f"path: {str(path)!r} is not a saved gpfactors model (no metadata)")
-            meta = json.loads(str(z["meta_json"]))
-            if meta.get("model_type") != cls.model_type:
-                raise ValueError(f"path: {str(path)!r} holds a {meta.get('model_type')!r} model, not {cls.model_type!r}")
-            arrays = {k: z[k] for k in z.files}
+        meta, arrays = read_saved_model(path, cls.model_type)
         model = cls(**meta["config"])
         cut = np.cumsum(arrays["lengths"])[:-1]
         data = list(zip(np.split(arrays["train_Y"], cut), np.split(arrays["train_U"], cut)))
