@@ -39,6 +39,9 @@ def _extra(parser):
     parser.add_argument("--workers", type=int, nargs="+", default=None,
                         help="worker counts to compare with 1 (default: 2 and the number of cores)")
     parser.add_argument("--repeats", type=int, default=None, help="timing repeats (default 5, quick 3)")
+    parser.add_argument("--trajectories", type=int, default=None,
+                        help="trajectories per throughput run (default 24, quick 4); worker start-up is "
+                             "included, so larger runs show the steady-state speed-up")
 
 
 def single_trajectory(amplitude: str, repeats: int) -> dict:
@@ -105,7 +108,7 @@ def main() -> int:
     settle = settle_cost()
     print_table(single, ["case", "wall_s", "cpu_s", "realtime_factor_wall", "realtime_factor_cpu"])
     print(f"settling the resting cloth (once per process and parameter set): {settle:.3f} s wall")
-    n = 4 if args.quick else 24
+    n = args.trajectories or (4 if args.quick else 24)
     rounds = 1 if args.quick else 3
     rows = []
     for w in [1, *[c for c in counts if c != 1]]:
