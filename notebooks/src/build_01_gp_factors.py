@@ -1,9 +1,6 @@
 """Build notebooks/01_gp_factors.ipynb (without outputs): python notebooks/src/build_01_gp_factors.py"""
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from notebook_builder import write_notebook
 
 CELLS = [
     ("md", """# GP dynamics as GTSAM factors
@@ -132,15 +129,5 @@ plt.show()"""),
 ]
 
 
-def build() -> nbformat.NotebookNode:
-    nb = new_notebook()
-    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nb.metadata["language_info"] = {"name": "python"}
-    return nb
-
-
 if __name__ == "__main__":
-    path = Path(__file__).resolve().parents[1] / "01_gp_factors.ipynb"
-    nbformat.write(build(), path)
-    print(f"wrote {path}")
+    write_notebook(CELLS, "01_gp_factors.ipynb")

@@ -1,9 +1,6 @@
 """Build notebooks/03_nbp.ipynb (without outputs): python notebooks/src/build_03_nbp.py"""
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from notebook_builder import write_notebook
 
 CELLS = [
     ("md", """# Nonparametric belief propagation on a bimodal localization problem
@@ -163,15 +160,5 @@ max-belief estimate that the imitation planner executes."""),
 ]
 
 
-def build() -> nbformat.NotebookNode:
-    nb = new_notebook()
-    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nb.metadata["language_info"] = {"name": "python"}
-    return nb
-
-
 if __name__ == "__main__":
-    path = Path(__file__).resolve().parents[1] / "03_nbp.ipynb"
-    nbformat.write(build(), path)
-    print(f"wrote {path}")
+    write_notebook(CELLS, "03_nbp.ipynb")

@@ -1,9 +1,6 @@
 """Build notebooks/04_cgpdm_cloth.ipynb (without outputs): python notebooks/src/build_04_cgpdm_cloth.py"""
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from notebook_builder import write_notebook
 
 CELLS = [
     ("md", """# CGPDM on the real cloth data
@@ -154,14 +151,5 @@ print("mean sd inside the gap:", sd[10:20].mean().round(4), " outside:", np.r_[s
 ]
 
 
-def build(path: Path) -> None:
-    nb = new_notebook()
-    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nbformat.write(nb, path)
-
-
 if __name__ == "__main__":
-    out = Path(__file__).resolve().parents[1] / "04_cgpdm_cloth.ipynb"
-    build(out)
-    print(f"wrote {out}")
+    write_notebook(CELLS, "04_cgpdm_cloth.ipynb")

@@ -1,9 +1,6 @@
 """Build notebooks/05_mocgpdm.ipynb (without outputs): python notebooks/src/build_05_mocgpdm.py"""
 
-from pathlib import Path
-
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from notebook_builder import write_notebook
 
 CELLS = [
     ("md", """# Mixture of CGPDM experts (MoCGPDM) vs CGPDM
@@ -222,14 +219,5 @@ else:
 ]
 
 
-def main() -> None:
-    nb = new_notebook()
-    nb.cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in CELLS]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    out = Path(__file__).resolve().parents[1] / "05_mocgpdm.ipynb"
-    nbformat.write(nb, out)
-    print(f"wrote {out}")
-
-
 if __name__ == "__main__":
-    main()
+    write_notebook(CELLS, "05_mocgpdm.ipynb")
