@@ -638,12 +638,7 @@ class ExactGPPredictor:
 
     # -- input checks --------------------------------------------------------------------
     def _check_Z(self, Z) -> np.ndarray:
-        Z = np.asarray(Z, dtype=np.float64)
-        if Z.ndim != 2 or Z.shape[1] != self.input_dim:
-            raise ValueError(f"Z: expected shape (S, {self.input_dim}), got {Z.shape}")
-        if not np.isfinite(Z).all():
-            raise ValueError("Z: contains NaN or inf")
-        return Z
+        return check_inputs(Z, self.input_dim)
 
     # -- predictions ---------------------------------------------------------------------
     def mean(self, Z) -> np.ndarray:
@@ -705,3 +700,14 @@ class ExactGPPredictor:
         dlat[clamped] = 0.0
         dvar = dlat[:, None, :] * self.inv_w2[None, :, None]
         return mean, var, dmean, dvar
+
+
+def check_inputs(Z, input_dim: int) -> np.ndarray:
+    """Predictor inputs ``Z: (S, input_dim)`` as float64; ValueError naming ``Z`` on a wrong
+    shape or NaN/inf entries."""
+    Z = np.asarray(Z, dtype=np.float64)
+    if Z.ndim != 2 or Z.shape[1] != input_dim:
+        raise ValueError(f"Z: expected shape (S, {input_dim}), got {Z.shape}")
+    if not np.isfinite(Z).all():
+        raise ValueError("Z: contains NaN or inf")
+    return Z

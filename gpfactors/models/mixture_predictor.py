@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpfactors.models.gp import check_inputs
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
 
@@ -103,12 +104,7 @@ class MixtureGPPredictor:
         return e
 
     def _check_Z(self, Z) -> np.ndarray:
-        Z = np.asarray(Z, dtype=np.float64)
-        if Z.ndim != 2 or Z.shape[1] != self.input_dim:
-            raise ValueError(f"Z: expected shape (S, {self.input_dim}), got {Z.shape}")
-        if not np.isfinite(Z).all():
-            raise ValueError("Z: contains NaN or inf")
-        return Z
+        return check_inputs(Z, self.input_dim)
 
     def gates(self, Z) -> np.ndarray:
         """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
