@@ -680,22 +680,26 @@ class CGPDM:
             np.savez(fh, meta_json=np.array(json.dumps(meta)), **arrays)
         return path
 
+    def _restore_training_data(self, meta: dict, arrays: dict) -> None:
+        """Training data, observation frame and control reduction from a saved file (the
+        saved frame and control reduction are authoritative, not re-detected)."""
+        cut = np.cumsum(arrays["lengths"])[:-1]
+        data = list(zip(np.split(arrays["train_Y"], cut), np.split(arrays["train_U"], cut)))
+        self._prepare(data, arrays["trajectory_indices"].tolist())
+        f = meta["frame"]
+        self.frame = ObservationFrame(f["kind"], None if f["node"] < 0 else f["node"], arrays["frame/varying"],
+                                      arrays["frame/constant"], f["control_columns"])
+        self.controls = ControlReduction(meta["controls"]["input_dim"], arrays["controls/kept"],
+                                         arrays["controls/mean"], arrays["controls/scale"],
+                                         {int(k): v for k, v in meta["controls"]["dropped"].items()})
+        self._prepare_normalised()
+
     @classmethod
     def load(cls, path) -> "CGPDM":
         """Read a model written by :meth:`save`."""
         meta, arrays = read_saved_model(path, cls.model_type)
         model = cls(**meta["config"])
-        data = list(zip(np.split(arrays["train_Y"], np.cumsum(arrays["lengths"])[:-1]),
-                        np.split(arrays["train_U"], np.cumsum(arrays["lengths"])[:-1])))
-        model._prepare(data, arrays["trajectory_indices"].tolist())
-        # the saved frame and control reduction are authoritative (not re-detected)
-        f = meta["frame"]
-        model.frame = ObservationFrame(f["kind"], None if f["node"] < 0 else f["node"], arrays["frame/varying"],
-                                       arrays["frame/constant"], f["control_columns"])
-        model.controls = ControlReduction(meta["controls"]["input_dim"], arrays["controls/kept"],
-                                          arrays["controls/mean"], arrays["controls/scale"],
-                                          {int(k): v for k, v in meta["controls"]["dropped"].items()})
-        model._prepare_normalised()
+        model._restore_training_data(meta, arrays)
         X = arrays["param/X"]
         model.objective = CGPDMObjective(model.Yn, model.V, X, model.prev, model.curr, model.nxt,
                                          linear_term=model.linear_term, noise_floor=model.noise_floor)

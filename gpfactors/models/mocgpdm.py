@@ -59,14 +59,12 @@ from torch import nn
 
 from gpfactors.inference import DirichletProcessPrior, GibbsSampler
 from gpfactors.models.cgpdm import CGPDM, read_saved_model
-from gpfactors.models.controls import ControlReduction
 from gpfactors.models.experts import GPExpertFactor
 from gpfactors.models.gating import GatingPrior, fit_gating_lengthscales
 from gpfactors.models.gp import ExactGPPredictor, multi_output_nll
 from gpfactors.models.kernels import Kernel, LinearKernel, RBFKernel, softplus_inverse
 from gpfactors.models.linalg import NumericalError
 from gpfactors.models.mixture_predictor import MixtureGPPredictor
-from gpfactors.models.observation_frame import ObservationFrame
 from gpfactors.models.pca import PCA
 from gpfactors.models.threads import limited_threads
 
@@ -588,16 +586,7 @@ class MoCGPDM(CGPDM):
         """Read a model written by :meth:`save` (identical predictions)."""
         meta, arrays = read_saved_model(path, cls.model_type)
         model = cls(**meta["config"])
-        cut = np.cumsum(arrays["lengths"])[:-1]
-        data = list(zip(np.split(arrays["train_Y"], cut), np.split(arrays["train_U"], cut)))
-        model._prepare(data, arrays["trajectory_indices"].tolist())
-        f = meta["frame"]
-        model.frame = ObservationFrame(f["kind"], None if f["node"] < 0 else f["node"], arrays["frame/varying"],
-                                       arrays["frame/constant"], f["control_columns"])
-        model.controls = ControlReduction(meta["controls"]["input_dim"], arrays["controls/kept"],
-                                          arrays["controls/mean"], arrays["controls/scale"],
-                                          {int(k): v for k, v in meta["controls"]["dropped"].items()})
-        model._prepare_normalised()
+        model._restore_training_data(meta, arrays)
         model.X = arrays["X"]
         Z, delta = model._dynamics_arrays(model.X)
         model._x_std = np.maximum(model.X.std(0), 1e-3)
