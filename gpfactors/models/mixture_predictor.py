@@ -11,10 +11,27 @@ Gates are computed in the log domain and never divide two vanishing sums (see
 :mod:`gpfactors.models.gating`): far from all training inputs the gate mass collapses
 onto the expert of the nearest training input — the documented fallback. Experts whose
 gate is below ``min_gate`` (default 1e-4) at a queried input are not evaluated there
-and the remaining gates are renormalized (a relative change of the mean below
-``min_gate`` times the spread of the experts' means); so a
-prediction costs the gates (linear in the number of training points) plus a bounded
-number of experts of at most ``N_max`` points each.
+and the remaining gates are renormalized. With ``delta`` the dropped gate mass at z
+(at most ``(K - 1) * min_gate``; :meth:`MixtureGPPredictor.gates` returns it with
+``return_dropped=True``) the truncated mean differs from the exact Eq. 20 by
+
+.. math:: |\mu' - \mu| = \delta\, |\bar\mu_{kept} - \bar\mu_{dropped}|
+          \le \delta \,(\max_j \mu_j - \min_j \mu_j)
+
+per output (the gate-weighted means of the kept and of the dropped experts), and the
+variance by at most ``((1 - delta)^-2 - 1) * var_kept + sum_dropped P_j^2 sigma_j^2``
+(tested); ``min_gate=0`` keeps every expert. So a prediction costs the gates (linear in
+the number of training points) plus a bounded number of experts of at most ``N_max``
+points each.
+
+Speed: where every expert is an :class:`~gpfactors.models.gp.ExactGPPredictor` with an
+RBF(+linear) kernel (the cloth models' experts) the experts are stacked into padded
+arrays (:class:`~gpfactors.models.expert_stack.ExpertStack`, precomputed ``alpha`` and
+inverse Cholesky factors) and ``mean``, ``mean_var`` and ``mean_one`` evaluate all
+selected experts with a few batched numpy calls instead of a dozen calls per expert —
+the same numbers to round-off (tested at 1e-9 against the per-expert path,
+``stacked=False``). ``mean_var_jacobian`` (factor linearization) keeps the per-expert
+path.
 
 :class:`MixtureGPPredictor` implements :class:`gpfactors.factors.protocols.GPPredictor`,
 so a trained mixture exports the same GTSAM factors as one GP.
@@ -22,8 +39,11 @@ so a trained mixture exports the same GTSAM factors as one GP.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from gpfactors.models.expert_stack import ExpertStack, stackable
 from gpfactors.models.gp import check_inputs
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
@@ -61,9 +81,13 @@ class MixtureGPPredictor:
     min_gate : float
         Gates below this are dropped and the rest renormalized (default 1e-4; 0 keeps
         every expert, the exact Eq. 20).
+    stacked : bool
+        Use the stacked fast path where the experts allow it (default True; False: one
+        call per expert, the reference path).
     """
 
-    def __init__(self, experts, gate_inputs, gate_labels, gate_lengthscales, min_gate: float = 1e-4):
+    def __init__(self, experts, gate_inputs, gate_labels, gate_lengthscales, min_gate: float = 1e-4,
+                 stacked: bool = True):
         if not experts:
             raise ValueError("experts: expected at least one expert")
         self.experts = list(experts)
@@ -85,6 +109,8 @@ class MixtureGPPredictor:
         if self.gate_lengthscales.shape != (self.input_dim,) or not (self.gate_lengthscales > 0).all():
             raise ValueError(f"gate_lengthscales: expected ({self.input_dim},) positive values")
         self.min_gate = float(min_gate)
+        if not (math.isfinite(self.min_gate) and 0.0 <= self.min_gate < 1.0):
+            raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate}")
         self.n_experts = K
         # log k(z, x_i) = zs . xs_i - |xs_i|^2 / 2 - |zs|^2 / 2 with zs = z / phi; the last term
         # is shared by every i and cancels in the normalized gates, so it is never computed
@@ -93,6 +119,22 @@ class MixtureGPPredictor:
         self._half_sq = 0.5 * (self._XsT ** 2).sum(0)  # (n,)
         self._onehot = np.zeros((self.gate_inputs.shape[0], K))
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
+        self._stack = None
+        if stacked and stackable(self.experts) and np.bincount(self.gate_labels, minlength=K).min() > 0:
+            # the gate exponents z.(x_i / phi^2) - |x_i / phi|^2 / 2 are linear in the stack's
+            # features [u, u*u, 1] too: one product gives gates and experts' kernel rows
+            stack = ExpertStack(self.experts, center=self.gate_inputs.mean(0))
+            q = self.input_dim
+            # gate columns sorted by expert, so that a gate is the sum of one contiguous run
+            order = np.argsort(self.gate_labels, kind="stable")
+            self._starts = np.searchsorted(self.gate_labels[order], np.arange(K))
+            gate_cols = np.zeros((2 * q + 1, self.gate_inputs.shape[0]))
+            Xi = self.gate_inputs[order] * self._inv ** 2
+            gate_cols[:q] = Xi.T
+            gate_cols[2 * q] = Xi @ stack.center - self._half_sq[order]
+            self._columns = np.ascontiguousarray(np.hstack([gate_cols, stack.columns]))
+            self._stack = stack
+            self._n_gate = self.gate_inputs.shape[0]
 
     def _point_weights(self, Z: np.ndarray) -> np.ndarray:
         """Normalized gate weights of every training input, ``(S, n)`` (log domain, max-shifted)."""
@@ -106,14 +148,53 @@ class MixtureGPPredictor:
     def _check_Z(self, Z) -> np.ndarray:
         return check_inputs(Z, self.input_dim)
 
-    def gates(self, Z) -> np.ndarray:
-        """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
-        below ``min_gate`` and renormalizing."""
-        Z = self._check_Z(Z)
-        P = self._point_weights(Z) @ self._onehot
+    @property
+    def stacked(self) -> bool:
+        """Whether predictions take the stacked fast path."""
+        return self._stack is not None
+
+    def _truncate(self, P: np.ndarray) -> np.ndarray:
+        """Drop gates below ``min_gate`` of normalized ``P: (S, K)`` and renormalize (in place)."""
         P[P < self.min_gate] = 0.0
         P /= P.sum(1, keepdims=True)
         return P
+
+    def _fast(self, Z: np.ndarray, with_var: bool):
+        """The stacked path: gates and Eq. 20 from one feature product (``Z`` checked)."""
+        stack = self._stack
+        n = self.gate_inputs.shape[0]
+        E = stack.features(Z) @ self._columns
+        g = E[:, :n]
+        g -= g.max(1, keepdims=True)
+        np.exp(g, out=g)
+        P = np.add.reduceat(g, self._starts, axis=1)  # gate columns are sorted by expert
+        P /= P.sum(1, keepdims=True)
+        self._truncate(P)
+        K, kzz = stack.kernel_rows(E[:, n:])
+        return stack.mixture(K, kzz, P, with_var=with_var)
+
+    def _fast_one(self, z: np.ndarray, with_var: bool):
+        """:meth:`_fast` for one point ``z: (q,)`` -> ``mean, var: (D,)``."""
+        stack = self._stack
+        n = self._n_gate
+        E = stack.features_one(z) @ self._columns
+        g = E[:n]
+        g -= g.max()
+        np.exp(g, out=g)
+        p = np.add.reduceat(g, self._starts)  # gate columns are sorted by expert
+        p[p < self.min_gate * p.sum()] = 0.0
+        p *= 1.0 / p.sum()
+        return stack.mixture_one(E[n:], p, with_var=with_var)
+
+    def gates(self, Z, return_dropped: bool = False):
+        """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
+        below ``min_gate`` and renormalizing; with ``return_dropped`` also the dropped
+        (pre-renormalization) gate mass per row, ``(S,)``."""
+        Z = self._check_Z(Z)
+        P = self._point_weights(Z) @ self._onehot
+        dropped = np.where(P < self.min_gate, P, 0.0).sum(1)
+        self._truncate(P)
+        return (P, dropped) if return_dropped else P
 
     def _gates_and_grad(self, Z):
         w = self._point_weights(Z)  # (S, n)
@@ -140,6 +221,11 @@ class MixtureGPPredictor:
     def mean_var(self, Z) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 20 at ``Z: (S, q)`` -> ``mean: (S, D)``, ``var: (S, D)``."""
         Z = self._check_Z(Z)
+        if self._stack is not None:
+            if Z.shape[0] == 1:
+                m, v = self._fast_one(Z[0], True)
+                return m[None], v[None]
+            return self._fast(Z, True)
         P = self.gates(Z)
         mean = np.zeros((Z.shape[0], self.output_dim))
         var = np.zeros_like(mean)
@@ -154,6 +240,8 @@ class MixtureGPPredictor:
     def mean(self, Z) -> np.ndarray:
         """Mixture mean, ``Z: (S, q)`` -> ``(S, D)``."""
         Z = self._check_Z(Z)
+        if self._stack is not None:
+            return self._fast(Z, False)[0]
         P = self.gates(Z)
         mean = np.zeros((Z.shape[0], self.output_dim))
         for j in np.flatnonzero(P.max(0) > 0):
@@ -163,6 +251,8 @@ class MixtureGPPredictor:
 
     def mean_one(self, z: np.ndarray) -> np.ndarray:
         """Mixture mean at one point ``z: (q,)`` -> ``(D,)`` (no input checks; rollouts)."""
+        if self._stack is not None:
+            return self._fast_one(z, False)[0]
         e = (z * self._inv) @ self._XsT
         e -= self._half_sq
         e -= e.max()
