@@ -9,7 +9,7 @@ over label tuples ``L = (l_1, ..., l_k)``:
 
 with ``prod_j M_j`` terms, far too many to enumerate for NBP-sized messages. Every
 method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L)``
-(importance sampling draws x directly):
+(the mixture-proposal importance sampler draws x directly):
 
 ``"exact"``
     Exact draws. Two mixtures: all ``M_1 M_2`` weights. Three mixtures that each share
@@ -24,8 +24,14 @@ method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L
     Sudderth et al. (2003): alternate ``x ~ N(mu_L, S_L)`` and, given x, all labels at
     once, ``p(l_j | x) ~ w_jl N(x; mu_jl, S_jl)``.
 ``"importance"``
-    Mixture importance sampling: propose from ``(1/k) sum_j p_j``, weight by
-    ``prod_j p_j / q``, resample.
+    Three or more shared-covariance inputs (kernel density estimates): importance
+    sampling over label tuples. The first two labels are proposed exactly from all
+    ``M_0 M_1`` pair weights times a Gaussian summary of the other inputs, each further
+    label from its exact conditional given the labels before it (x integrated out); the
+    weight ``prod_j Z_j / g`` (conditional normalizers over the Gaussian summary) is
+    smooth, so the effective sample size stays near the proposal count. O(M^2 + n M)
+    instead of O(M^3). Other inputs: mixture importance sampling, propose from
+    ``(1/k) sum_j p_j``, weight by ``prod_j p_j / q``, resample.
 ``"multiscale"``
     Multiscale Gibbs sampling after Ihler, Sudderth, Freeman & Willsky (NIPS 2003): a
     KD-tree over each mixture's components, each node summarised by the moment-matched
@@ -34,10 +40,11 @@ method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L
     Gibbs sweeps over the leaves (the original components).
 
 ``product(mixtures, n_samples, rng, method=DEFAULT_PRODUCT_METHOD)`` is the one entry
-point; the default ``"auto"`` is ``"exact"`` where that is cheap (one or two mixtures,
-or three kernel density estimates up to ``exact_limit`` label tuples: at M = 1000 in
-4-D the matrix-product sampler is both the most accurate and among the fastest, see
-``benchmarks/nbp_products.py``) and ``"multiscale"`` otherwise.
+point; the default ``"auto"`` (``auto_method``) is ``"exact"`` where that is cheap (one
+or two mixtures; three kernel density estimates up to ``EXACT_LIMIT`` = 3e7 label
+tuples, about M = 310 each), ``"importance"`` for three or more kernel density
+estimates beyond that (at M = 1000 in 4-D as accurate as exact sampling and ~8x
+faster, see ``benchmarks/nbp_products.py``), and ``"multiscale"`` otherwise.
 """
 
 from __future__ import annotations
@@ -449,6 +456,166 @@ def _multiscale(mixtures, infos, n, rng, sweeps, full_level_nodes) -> np.ndarray
 
 
 # ---- importance -------------------------------------------------------------------------
+def _quad(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``x_i' a x_i`` for ``x: (N, d)``, ``a: (d, d)``: ``(N,)``."""
+    return np.einsum("ni,ni->n", x @ a, x)
+
+
+def _rest_gaussian(infos: Sequence[_Info]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean ``(d,)`` and covariance ``(d, d)`` of the product of the inputs' moment-matched Gaussians."""
+    prec = np.zeros((infos[0].d, infos[0].d))
+    eta = np.zeros(infos[0].d)
+    for f in infos:
+        w = np.exp(f.log_w - logsumexp(f.log_w))
+        mean = w @ f.mu
+        xc = f.mu - mean
+        cov = f.cov + (xc * w[:, None]).T @ xc
+        p = np.linalg.inv(0.5 * (cov + cov.T))
+        prec += p
+        eta += p @ mean
+    cov = np.linalg.inv(prec)
+    return cov @ eta, 0.5 * (cov + cov.T)
+
+
+# Row blocks of about 2^18 multiply-adds: OpenBLAS runs such products on one thread (thin
+# products threaded over two busy cores measured ~6x slower here), and the block's exp and
+# cumsum then work in cache.
+_BLOCK_FLOPS = 1 << 18
+
+
+def _row_block(n_cols: int, inner: int) -> int:
+    return max(1, _BLOCK_FLOPS // max(1, n_cols * inner))
+
+
+def _conditional_cdf(f: _Info, mu_prev: np.ndarray, cov_prev: np.ndarray):
+    """Label j's conditionals ``w_l N(mu_l; mu_prev_i, S + cov_prev)``, one row per proposal i.
+
+    ``mu_prev: (N, d)``, shared ``cov_prev: (d, d)``. Returns ``cdf: (N, M)``, row i the
+    normalized cumulative conditional of row i plus i (so the flattened array increases
+    and one ``searchsorted`` draws in many rows, see ``_draw_from_cdf``), and
+    ``log_z: (N,)``, each row's log normalizer (up to one shared constant).
+    """
+    chol = np.linalg.cholesky(f.cov + cov_prev)
+    w = np.linalg.inv(chol)
+    zm, zo = f.mu @ w.T, mu_prev @ w.T
+    left = np.hstack([zo, np.ones((len(zo), 1))])
+    right_t = np.ascontiguousarray(np.hstack([zm, (f.log_w - 0.5 * (zm**2).sum(1))[:, None]]).T)
+    n_rows = len(zo)
+    cdf = np.empty((n_rows, f.n))
+    log_z = np.empty(n_rows)
+    step = _row_block(f.n, left.shape[1])
+    for a in range(0, n_rows, step):
+        b = min(a + step, n_rows)
+        blk = cdf[a:b]
+        np.matmul(left[a:b], right_t, out=blk)
+        top = blk.max(1)
+        blk -= top[:, None]
+        np.exp(blk, out=blk)
+        np.cumsum(blk, axis=1, out=blk)
+        tot = blk[:, -1].copy()
+        blk *= (1.0 / tot)[:, None]
+        blk += np.arange(a, b, dtype=np.float64)[:, None]
+        log_z[a:b] = np.log(tot) + top
+    return cdf, log_z - 0.5 * (zo**2).sum(1)
+
+
+def _draw_from_cdf(cdf: np.ndarray, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One column index per entry of ``rows`` from the row-offset cdf of ``_conditional_cdf``."""
+    width = cdf.shape[1]
+    flat = np.searchsorted(cdf.ravel(), rows + rng.random(len(rows)), side="right")
+    return np.clip(flat - rows * width, 0, width - 1)
+
+
+def _systematic_sorted(cdf: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` sorted systematic draws from the unnormalized cumulative weights ``cdf: (N,)``."""
+    u = (rng.random() + np.arange(n)) * (cdf[-1] / n)
+    return np.minimum(np.searchsorted(cdf, u, side="right"), len(cdf) - 1)
+
+
+def _pair_cdf(left: np.ndarray, right: np.ndarray, bound: float) -> np.ndarray:
+    """Flattened cumulative ``exp(left @ right.T - shift)``: ``(N0 * N1,)``.
+
+    ``shift`` is ``bound``, an upper bound of the entries (so exp cannot overflow, and no
+    pass for the maximum is needed); where the true maximum is so far below it that the
+    sum underflows, the exact maximum is used instead.
+    """
+    n0, n1 = len(left), len(right)
+    right_t = np.ascontiguousarray(right.T)
+    out = np.empty((n0, n1))
+    step = _row_block(n1, left.shape[1])
+
+    def fill(shift: float) -> float:
+        total = 0.0
+        for a in range(0, n0, step):
+            blk = out[a:a + step]
+            np.matmul(left[a:a + step], right_t, out=blk)
+            blk -= shift
+            np.exp(blk, out=blk)
+            flat = blk.reshape(-1)
+            np.cumsum(flat, out=flat)
+            flat += total
+            total = float(flat[-1])
+        return total
+
+    if not fill(bound) > 1e-250:
+        top = max(float((left[a:a + step] @ right_t).max()) for a in range(0, n0, step))
+        if not fill(top) > 0:
+            raise FloatingPointError("pair weights of the product underflowed")
+    return out.reshape(-1)
+
+
+def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, oversample: int) -> np.ndarray:
+    """Label tuples ``(n, k)`` for k >= 3 shared-covariance inputs by importance sampling.
+
+    Proposal: the labels ``(l_0, l_1)`` of the first two inputs drawn exactly (all
+    ``M_0 M_1`` pair weights) from their pair product times a Gaussian summary of the
+    rest, ``g(mu_01) = N(mu_01; m, C + S_01)`` (m, C: the product of the other inputs'
+    moment-matched Gaussians); then every further label ``l_j`` from its exact
+    conditional given the labels before it, x integrated out (Rao-Blackwellized). The
+    weight of a proposal is ``prod_j Z_j / g(mu_01)``, ``Z_j`` the normalizer of label
+    j's conditional, so the resampled tuples target the exact product. Proposals are
+    drawn and resampled systematically in the order of the pair index (stratified).
+    Cost O(M_0 M_1 + N sum_j M_j) for N = ``oversample * n`` proposals.
+    """
+    f0, f1 = infos[0], infos[1]
+    prec01 = f0.prec + f1.prec
+    c01 = np.linalg.inv(prec01)
+    c01 = 0.5 * (c01 + c01.T)
+    k_pair = np.linalg.inv(f0.cov + f1.cov)
+    a0, a1 = f0.eta @ c01, f1.eta @ c01  # mu_01 = a0[l0] + a1[l1]
+    m, c = _rest_gaussian(infos[2:])
+    t_inv = np.linalg.inv(c + c01)
+    # log q(l0, l1) = log w0 + log w1 + log N(mu0; mu1, S0 + S1) + log N(mu_01; m, C + S_01) + const
+    u0 = f0.log_w - 0.5 * _quad(f0.mu, k_pair) - 0.5 * _quad(a0 - m, t_inv)
+    u1 = f1.log_w - 0.5 * _quad(f1.mu, k_pair) - 0.5 * _quad(a1, t_inv) + a1 @ (t_inv @ m)
+    left = np.hstack([f0.mu @ k_pair, -(a0 @ t_inv), u0[:, None], np.ones((f0.n, 1))])
+    right = np.hstack([f1.mu, a1, np.ones((f1.n, 1)), u1[:, None]])
+    # every entry is log w0 + log w1 minus two non-negative quadratic forms
+    n_prop = oversample * n
+    flat = _systematic_sorted(_pair_cdf(left, right, float(f0.log_w.max() + f1.log_w.max())), n_prop, rng)
+    l0, l1 = np.divmod(flat, f1.n)
+    labels = [l0, l1]
+    mu01 = a0[l0] + a1[l1]
+    log_w = 0.5 * _quad(mu01 - m, t_inv)
+    eta, prec = f0.eta[l0] + f1.eta[l1], prec01
+    for j in range(2, len(infos)):
+        f = infos[j]
+        cov_prev = np.linalg.inv(prec)
+        cov_prev = 0.5 * (cov_prev + cov_prev.T)
+        cdf, log_z = _conditional_cdf(f, eta @ cov_prev, cov_prev)
+        log_w += log_z
+        if j == len(infos) - 1:
+            break
+        lj = _draw_from_cdf(cdf, np.arange(n_prop), rng)
+        labels.append(lj)
+        eta, prec = eta + f.eta[lj], prec + f.prec
+    if not np.all(np.isfinite(log_w)):
+        raise FloatingPointError("importance weights of the product underflowed")
+    idx = _systematic_sorted(np.cumsum(np.exp(log_w - log_w.max())), n, rng)
+    out = np.stack([lab[idx] for lab in labels] + [_draw_from_cdf(cdf, idx, rng)], axis=1)
+    return out[rng.permutation(n)]
+
+
 def _importance(mixtures, n, rng, oversample) -> ProductResult:
     k = len(mixtures)
     n_prop = oversample * n
@@ -465,9 +632,38 @@ def _importance(mixtures, n, rng, oversample) -> ProductResult:
 
 
 # ---- entry point ------------------------------------------------------------------------
+EXACT_LIMIT = 30_000_000
+
+
+def auto_method(mixtures: Sequence[GaussianMixture], exact_limit: int = EXACT_LIMIT,
+                max_components: int = 2_000_000) -> str:
+    """The method ``product(..., method="auto")`` uses for ``mixtures`` (k inputs, sizes M_j).
+
+    - ``"exact"`` for one or two inputs (all ``M_0 M_1`` pair weights; up to
+      ``max(max_components, 4e6)`` pairs), and for three shared-covariance inputs with
+      ``M_0 M_1 M_2 <= exact_limit`` label tuples (the O(M^3) matrix-product sampler;
+      ``EXACT_LIMIT`` = 3e7, about M = 310 each, where it takes ~20 ms here);
+    - ``"importance"`` for three or more shared-covariance inputs beyond that (the
+      pair-product proposal: O(M^2 + n M) instead of O(M^3), as accurate as exact
+      sampling at M = 1000 and about 8x faster, see ``benchmarks/nbp_products.py``);
+    - ``"multiscale"`` otherwise (per-component covariances, too many tuples).
+    """
+    mixtures = _check_mixtures(mixtures)
+    k = len(mixtures)
+    tuples = float(np.prod([m.n_components for m in mixtures], dtype=np.float64))
+    shared = all(m.shared for m in mixtures)
+    if k <= 2 and tuples <= max(max_components, 4_000_000):
+        return "exact"
+    if k == 3 and shared and tuples <= exact_limit:
+        return "exact"
+    if k >= 3 and shared:
+        return "importance"
+    return "multiscale"
+
+
 def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: str = DEFAULT_PRODUCT_METHOD, *,
-            sweeps: int | None = None, oversample: int = 4, full_level_nodes: int = 64,
-            exact_limit: int = 2_000_000_000, max_components: int = 2_000_000) -> ProductResult:
+            sweeps: int | None = None, oversample: int | None = None, full_level_nodes: int = 64,
+            exact_limit: int = EXACT_LIMIT, max_components: int = 2_000_000) -> ProductResult:
     """Draw ``n_samples`` from the (normalized) product of ``mixtures``.
 
     Parameters
@@ -475,20 +671,23 @@ def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: st
     mixtures : sequence of k GaussianMixture, all of dimension d.
     n_samples : number of draws n.
     rng : numpy Generator or int seed.
-    method : one of ``PRODUCT_METHODS`` (see the module docstring). ``"auto"``:
-        ``"exact"`` for one or two inputs, or three shared-covariance inputs with at most
-        ``exact_limit`` label tuples (the O(M^3) matrix-product sampler); else
-        ``"multiscale"``.
+    method : one of ``PRODUCT_METHODS`` (see the module docstring). ``"auto"`` is
+        ``auto_method(mixtures, exact_limit, max_components)``: ``"exact"`` for one or
+        two inputs, or three shared-covariance inputs with at most ``exact_limit`` label
+        tuples (the O(M^3) matrix-product sampler); ``"importance"`` for three or more
+        shared-covariance inputs beyond that; else ``"multiscale"``.
     sweeps : Gibbs sweeps (default 20 for the Gibbs samplers, 2 leaf sweeps for
         multiscale).
-    oversample : proposals per output draw for ``"importance"``.
+    oversample : proposals per output draw for ``"importance"`` (default 2 with the
+        pair proposal of shared-covariance inputs, 4 with the mixture proposal).
     full_level_nodes : multiscale runs Gibbs over all nodes of a level while it has at
         most this many nodes, and only descends to children below that.
     max_components : enumeration limit of ``"exact"`` in the general case.
 
     Returns
     -------
-    ProductResult with ``samples: (n, d)``, ``mixture`` (n components), ``labels: (n, k)``.
+    ProductResult with ``samples: (n, d)``, ``mixture`` (n components), ``labels: (n, k)``
+    (None for the mixture-proposal importance sampler).
     """
     mixtures = _check_mixtures(mixtures)
     n = _check_count(n_samples, "n_samples")
@@ -497,18 +696,18 @@ def product(mixtures: Sequence[GaussianMixture], n_samples: int, rng, method: st
         raise ValueError(f"method must be one of {PRODUCT_METHODS}, got {method!r}")
     k = len(mixtures)
     if method == "auto":
-        sizes = [m.n_components for m in mixtures]
-        if k <= 2 and np.prod(sizes, dtype=np.float64) <= max(max_components, 4_000_000):
-            method = "exact"
-        elif k == 3 and all(m.shared for m in mixtures) and np.prod(sizes, dtype=np.float64) <= exact_limit:
-            method = "exact"
-        else:
-            method = "multiscale"
+        method = auto_method(mixtures, exact_limit=exact_limit, max_components=max_components)
         if method == "exact" and k <= 2:
             max_components = max(max_components, 4_000_000)
-    if method == "importance":
-        return _importance(mixtures, n, rng, _check_count(oversample, "oversample"))
     infos = [_Info(m) for m in mixtures]
+    if method == "importance":
+        if k >= 3 and all(f.shared for f in infos):
+            try:
+                labels = _importance_pairs(infos, n, rng, _check_count(oversample or 2, "oversample"))
+                return _result(infos, labels, rng, "importance")
+            except FloatingPointError:
+                pass
+        return _importance(mixtures, n, rng, _check_count(oversample or 4, "oversample"))
     if method == "exact":
         try:
             labels = _exact_labels(mixtures, infos, n, rng, max_components)

@@ -5,7 +5,7 @@ import pytest
 from scipy.stats import ks_2samp
 
 from gpfactors.inference import PRODUCT_METHODS, GaussianMixture, exact_product, product
-from gpfactors.inference.products import MixtureTree
+from gpfactors.inference.products import EXACT_LIMIT, MixtureTree, auto_method
 
 N_DRAWS = 3000
 
@@ -111,3 +111,62 @@ def test_same_seed_same_draws_and_bad_input():
         product(mixtures, 0, 0)
     with pytest.raises(ValueError, match="max_components"):
         exact_product(mixtures, max_components=100)
+
+
+def test_auto_picks_what_its_docstring_says():
+    """exact: 1-2 inputs, or 3 KDEs up to EXACT_LIMIT tuples; importance: >= 3 KDEs beyond; else multiscale."""
+    rng = np.random.default_rng(4)
+
+    def kde(m):
+        return GaussianMixture(rng.normal(size=(m, 2)), 0.1 * np.eye(2))
+
+    shared, general = three_mixtures(shared=True), three_mixtures(shared=False)
+    assert EXACT_LIMIT == 30_000_000
+    assert auto_method(shared[:1]) == auto_method(shared[:2]) == auto_method(general[:2]) == "exact"
+    assert auto_method(shared) == "exact"                          # 12 * 15 * 18 tuples
+    assert auto_method(shared, exact_limit=12 * 15 * 18 - 1) == "importance"
+    assert auto_method([kde(300)] * 3) == "exact"                  # 2.7e7 <= 3e7
+    assert auto_method([kde(320)] * 3) == "importance"             # 3.3e7 > 3e7
+    assert auto_method(shared + [kde(10)]) == "importance"         # four KDEs
+    assert auto_method(general) == "multiscale"                    # per-component covariances
+    assert product(shared, 10, 0).method == "exact"
+    assert product(shared, 10, 0, exact_limit=100).method == "importance"
+    assert product([kde(320)] * 3, 10, 0).method == "importance"
+
+
+@pytest.mark.parametrize("extra", [False, True])
+def test_default_for_large_products_matches_exact(extra):
+    """``auto`` beyond the exact limit (pair-proposal importance sampling): moments and a
+    two-sample test against the enumerated product of three (and four) 2-D KDE-like mixtures."""
+    mixtures = three_mixtures(shared=True)
+    if extra:
+        rng = np.random.default_rng(5)
+        mixtures.append(GaussianMixture(rng.normal(size=(10, 2)) * 0.8, np.diag([0.6, 0.5]), weights=rng.random(10) + 0.2))
+    exact = exact_product(mixtures)
+    res = product(mixtures, N_DRAWS, np.random.default_rng(11), exact_limit=100)
+    assert res.method == "importance" and res.labels.shape == (N_DRAWS, len(mixtures))
+    x = res.samples
+    mean, cov = exact.mean(), exact.covariance()
+    se = np.sqrt(np.diag(cov) / N_DRAWS)
+    assert np.all(np.abs(x.mean(0) - mean) < 4 * se), (x.mean(0), mean)
+    d = np.diag(cov)
+    cov_se = np.sqrt((np.outer(d, d) + cov**2) / N_DRAWS)
+    assert np.all(np.abs(np.cov(x.T) - cov) < 4 * cov_se), (np.cov(x.T), cov)
+    assert two_sample_pvalue(x, exact.sample(N_DRAWS, np.random.default_rng(12))) > 1e-2
+    # the label tuples follow the exact label marginal of the first input
+    p0 = exact.weights.reshape([m.n_components for m in mixtures]).sum(tuple(range(1, len(mixtures))))
+    freq = np.bincount(res.labels[:, 0], minlength=12) / N_DRAWS
+    assert np.all(np.abs(freq - p0) < 4 * np.sqrt(p0 * (1 - p0) / N_DRAWS) + 2e-3)
+
+
+def test_importance_pair_proposal_survives_far_apart_inputs():
+    """Inputs hundreds of kernel widths apart: every pair weight underflows against the
+    a-priori bound, the sampler rescales and still draws the (Gaussian-like) exact product."""
+    far = [GaussianMixture(m.means + 40.0 * j, m.shared_covariance * 0.05, weights=m.weights)
+           for j, m in enumerate(three_mixtures(shared=True))]
+    exact = exact_product(far)
+    x = product(far, 2000, np.random.default_rng(13), method="importance").samples
+    assert np.all(np.isfinite(x))
+    se = np.sqrt(np.diag(exact.covariance()) / 2000)
+    assert np.all(np.abs(x.mean(0) - exact.mean()) < 5 * se)
+    np.testing.assert_allclose(np.cov(x.T), exact.covariance(), rtol=0.15, atol=5e-4)
