@@ -6,11 +6,12 @@ trials) and one real DeepMimic mocap clip: the balance duration of kinematic rep
 and among the constrained trials), its RMS joint error to the demonstration, the wall
 time of the whole loop and the median time of one inference (``--inference``, default
 MAP; ``--nbp-timing`` also times one NBP inference on each loop's final model).
+``--runs squat:0,one-leg:1`` runs only those (motion, seed) pairs (no mocap row).
 
 Target (against Fig. 4): full balance within 20 bootstrap + 20 constrained trials for
 both motions and every seed.
 
-    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp]
+    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp] [--runs M:S,...]
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def extra(parser):
     parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
     parser.add_argument("--clip", default="punch", help="DeepMimic clip for the mocap row ('' to skip)")
     parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each seed-0 loop")
-    parser.add_argument("--particles", type=int, default=200)
+    parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--runs", default="", help="comma-separated motion:seed pairs to run instead of the default set")
 
 
 def run_one(motion, demos, seed, args, n_boot, n_con):
@@ -48,6 +50,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con):
         "first_full": res.first_full_balance_trial,
         "first_full_constrained": full_con[0].index if full_con else None,
         "rms_first_full": round(full[0].rms_joint_error, 4) if full else None,
+        "rms_first_full_constrained": round(full_con[0].rms_joint_error, 4) if full_con else None,
+        "full_bootstrap": f"{len(full) - len(full_con)}/{n_boot}",
         "full_constrained": f"{len(full_con)}/{len(con)}",
         "best_boot": max(t.balance_duration for t in res.trials if t.phase == "bootstrap"),
         "final_rms": round(next(t.rms_joint_error for t in res.trials if t.index == res.final_trial), 4),
@@ -55,7 +59,7 @@ def run_one(motion, demos, seed, args, n_boot, n_con):
         "inference_s": round(float(np.median([t.inference_seconds for t in con])), 2) if con else None,
         "durations": [t.balance_duration for t in res.trials],
     }
-    if args.nbp_timing and res.state is not None and seed == 0:
+    if args.nbp_timing and res.state is not None and args.inference != "nbp":
         st = res.state
         st.config = replace(st.config, inference="nbp", particles=args.particles)
         _, secs, _ = infer_actions(st, np.random.default_rng(0))
@@ -74,6 +78,8 @@ def main():
     jobs = [(m, s) for m in ("squat", "one-leg") for s in range(n_seeds)]
     if args.clip:
         jobs.append((args.clip, 0))
+    if args.runs:
+        jobs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",")]
     for motion, seed in jobs:
         demos, _ = load_demonstrations(motion, seed)
         row, _ = run_one(motion, demos, seed, args, n_boot, n_con)
@@ -81,16 +87,20 @@ def main():
         print({k: v for k, v in row.items() if k != "durations"}, flush=True)
     total = time.perf_counter() - t0
     cols = ["motion", "seed", "T", "replay", "first_full", "first_full_constrained", "rms_first_full",
-            "full_constrained", "best_boot", "final_rms", "wall_s", "inference_s"]
+            "rms_first_full_constrained", "full_bootstrap", "full_constrained", "best_boot", "final_rms", "wall_s",
+            "inference_s"]
     if args.nbp_timing:
         cols.append("nbp_inference_s")
     print_table(rows, cols)
     demo_rows = [r for r in rows if r["motion"] in ("squat", "one-leg")]
     target = all(r["first_full"] is not None and r["first_full"] <= n_boot + n_con for r in demo_rows)
+    target_con = all(r["first_full_constrained"] is not None for r in demo_rows)
     print(f"target (full balance within {n_boot}+{n_con} trials, squat and one-leg, every seed): "
-          f"{'met' if target else 'NOT met'}; whole benchmark {total:.0f} s")
+          f"{'met' if target else 'NOT met'}; by a constrained trial for every seed: "
+          f"{'yes' if target_con else 'no'}; whole benchmark {total:.0f} s")
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
-                           "inference": args.inference, "target_met": target, "total_seconds": total})
+                           "inference": args.inference, "particles": args.particles, "target_met": target,
+                           "target_met_by_constrained_trials": target_con, "total_seconds": total})
 
 
 if __name__ == "__main__":

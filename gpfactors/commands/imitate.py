@@ -32,7 +32,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the demonstrations, exploration and inference")
     parser.add_argument("--trials", type=int, default=20, help="constrained trials (default: %(default)s)")
     parser.add_argument("--bootstrap", type=int, default=20, help="bootstrap trials (default: %(default)s)")
-    parser.add_argument("--particles", type=int, default=200, help="NBP particles per message (default: %(default)s)")
+    parser.add_argument("--particles", type=int, default=100, help="NBP particles per message (default: %(default)s)")
     parser.add_argument("--inference", choices=("map", "nbp"), default="map",
                         help="inference in the constrained trials (default: %(default)s)")
     parser.add_argument("--stride", type=int, default=3, help="control steps per DBN slice (default: %(default)s)")

@@ -78,9 +78,20 @@ class ImitationConfig:
     particles, nbp_iterations : NBP particles per message and iterations.
     inference : "map" (default: ``gpfactors.inference.optimize`` on the DBN, the mode of the
         joint posterior) or "nbp" (the paper's nonparametric BP; each action's belief mode).
-        On this humanoid MAP is what finds balanced motions (BENCHMARKS.md, imitation):
-        NBP's messages against the arrows of the 10-D state are too noisy at affordable
-        particle counts and it is ~10x slower.
+        On this humanoid MAP is what finds balanced motions soonest (BENCHMARKS.md,
+        imitation): NBP's marginal beliefs do move towards balance (with the forward
+        lambda-messages, ``nbp_action_message="forward"``), but each a_t is steered
+        against the state beliefs of the unsteered neighbours, while MAP plans the whole
+        sequence through the GP mean; NBP is also 3-8x slower per inference.
+    nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
+        "forward" (the forward GP's lambda-message, linearised per s_t draw:
+        ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
+        ``P(a_t | s_t, s_{t+1})``, the paper's backward GP; BENCHMARKS.md, imitation: its
+        messages are 2-80x broader than the human evidence and do not steer).
+    nbp_tempering : NBP only: those messages to a_t raised to this power (the NBP
+        analogue of ``planning_variance_scale``: the balance evidence weighed against
+        the human kinematics).
+    nbp_state_draws : NBP only: draws of s_t per forward message to a_t.
     planning_variance_scale : MAP only: the forward model's predictive variance is
         multiplied by this (0.01: the dynamics factors become near-equality constraints, so
         the balance evidence moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
@@ -102,14 +113,17 @@ class ImitationConfig:
     bootstrap_trials: int = 20
     constrained_trials: int = 20
     stride: int = 3
-    particles: int = 200
-    nbp_iterations: int = 2
+    particles: int = 100
+    nbp_iterations: int = 1
     inference: str = "map"
     max_points: int = 300
     reoptimize_every: int = 5
     gp_iterations: int = 60
     exploration_scale: float = 1.0
     planning_variance_scale: float = 0.01
+    nbp_action_message: str = "forward"
+    nbp_tempering: float = 4.0
+    nbp_state_draws: int = 16
     average_sensors: bool = False
     separate_dynamics_gps: bool = False
     sensor_noise: float = 1.0
@@ -127,6 +141,10 @@ class ImitationConfig:
                 raise ValueError(f"{name}: expected a non-negative integer, got {v!r}")
         if self.bootstrap_trials < 1 and self.constrained_trials > 0:
             raise ValueError("bootstrap_trials: the constrained trials need at least one bootstrap trial")
+        if self.nbp_action_message not in ("forward", "backward"):
+            raise ValueError(f"nbp_action_message: expected 'forward' or 'backward', got {self.nbp_action_message!r}")
+        if not (np.isfinite(self.nbp_tempering) and self.nbp_tempering > 0):
+            raise ValueError(f"nbp_tempering: expected > 0, got {self.nbp_tempering}")
         if self.inference not in ("nbp", "map"):
             raise ValueError(f"inference: expected 'nbp' or 'map', got {self.inference!r}")
         if not self.exploration_scale > 0:
@@ -463,7 +481,9 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
     dbn = build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
                                 backward_state=models.backward_state, backward_action=models.backward_action,
                                 start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
-                                balance=True, initial_actions=prev, initial_states=init_states)
+                                balance=True, initial_actions=prev, initial_states=init_states,
+                                action_message=cfg.nbp_action_message, message_tempering=cfg.nbp_tempering,
+                                state_draws=cfg.nbp_state_draws)
     t0 = time.perf_counter()
     if cfg.inference == "map":
         values = optimize(dbn.graph, dbn.initial, max_iterations=50)
@@ -553,6 +573,7 @@ class ImitationResult:
             "seed": self.seed,
             "wall_seconds": self.wall_seconds,
             "median_inference_seconds": float(np.median(inf)) if inf else None,
+            "inference": self.state.config.inference if self.state is not None else None,
         }
 
 

@@ -82,6 +82,12 @@ def test_graph_structure_small_T():
         build_imitation_graph(space, m, balance=True)
     with pytest.raises(ValueError, match="human_motion"):
         build_imitation_graph(space, m[:, :5])
+    with pytest.raises(ValueError, match="action_message"):
+        build_imitation_graph(space, m, forward=forward, action_message="sideways")
+    # the forward lambda-messages make a_t a sample target even without the action GP
+    fwd = build_imitation_graph(space, m, forward=forward, action_message="forward")
+    dyn = [fwd.graph.at(i) for i in range(fwd.graph.size()) if isinstance(fwd.graph.at(i), ImitationDynamicsFactor)]
+    assert all(action_key(t) in f.sample_targets for t, f in enumerate(dyn))
 
 
 def test_kinematic_posterior_matches_gtsam_map_and_marginals():
@@ -167,3 +173,62 @@ def test_concat_predictor_jacobian_and_factor_linearization():
             num = (f.residual(bp)[0][0] - f.residual(bm)[0][0]) / (2 * eps)
             np.testing.assert_allclose(A[:, col], num, atol=1e-5)
             col += 1
+
+
+class _LinearDynamics:
+    """A forward model ``s_{t+1} = [a_t; B (a_t - a_bal)] + N(0, var (1 + 0.01 tanh(s_t[0])^2))``:
+    linear in a_t, so the action beliefs are Gaussian and gtsam's MAP is their mean (to
+    ~1e-3); the variance's tiny dependence on s_t keeps the factor nonlinear, so NBP
+    samples its messages (``sample_action_forward``) instead of linearising them."""
+
+    def __init__(self, B, a_bal, var):
+        self.B, self.a_bal, self.var = B, a_bal, var
+        self.input_dim, self.output_dim = n + d, n
+
+    def mean_var(self, Z):
+        a = Z[:, n:]
+        mean = np.hstack([a, (a - self.a_bal) @ self.B.T])
+        scale = 1.0 + 0.01 * np.tanh(Z[:, :1]) ** 2
+        return mean, self.var * np.broadcast_to(scale, mean.shape).copy()
+
+    def mean_var_jacobian(self, Z):
+        mean, var = self.mean_var(Z)
+        dmean = np.zeros((Z.shape[0], n, n + d))
+        dmean[:, :d, n:] = np.eye(d)
+        dmean[:, d:, n:] = self.B
+        th = np.tanh(Z[:, 0])
+        dvar = np.zeros_like(dmean)
+        dvar[:, :, 0] = (self.var * 0.02 * th * (1 - th**2))[:, None]
+        return mean, var, dmean, dvar
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nbp_balance_evidence_moves_the_action_beliefs_to_the_exact_posterior(seed):
+    """The forward lambda-messages to a_t carry the balance evidence on d_{t+1}: with it the
+    NBP action beliefs move from the human-only posterior to the exact (linear-Gaussian)
+    posterior, by several belief sd."""
+    from gpfactors.inference import nbp, optimize
+
+    space, m = _space(seed=seed, T=4)
+    prior_mean, _ = kinematic_posterior(space, m)
+    a_bal = prior_mean.mean(0) + 0.4          # the balanced action, away from the human's
+    B = np.zeros((DYNAMICS_DIM, d))
+    B[:d, :d] = 3.0 * np.eye(d)
+    fwd = _LinearDynamics(B, a_bal, 0.01)
+    kw = dict(forward=fwd, start_joints=m[0], start_dynamics=np.zeros(6), action_message="forward")
+    free = build_imitation_graph(space, m, balance=False, **kw)
+    held = build_imitation_graph(space, m, balance=True, **kw)
+    exact = optimize(held.graph, held.initial, max_iterations=50)
+    b_free = nbp(free.graph, free.initial, n_particles=150, iterations=1, seed=seed, ordering=free.ordering)
+    b_held = nbp(held.graph, held.initial, n_particles=150, iterations=1, seed=seed, ordering=held.ordering)
+    for t, k in enumerate(held.actions):
+        before, after, want = b_free[k].mean(), b_held[k].mean(), exact.atVector(k)
+        sd = np.sqrt(np.diag(b_free[k].covariance()))
+        # without balance evidence the beliefs are the human-only posterior
+        np.testing.assert_allclose(before, prior_mean[t], atol=0.5 * sd.max())
+        shift = want - before
+        assert np.max(np.abs(shift) / sd) > 2.0           # the exact answer is far away
+        frac = (after - before) @ shift / (shift @ shift)
+        assert 0.6 < frac < 1.4, (t, frac)                  # NBP gets there (Monte Carlo, loopy)
+        mode_frac = (b_held[k].mode() - before) @ shift / (shift @ shift)
+        assert 0.5 < mode_frac < 1.5, (t, mode_frac)        # and so does the executed argmax

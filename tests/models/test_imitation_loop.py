@@ -88,6 +88,10 @@ def test_helpers_and_bad_config(demos):
         ImitationConfig(stride=0).validate()
     with pytest.raises(ValueError, match="bootstrap_trials"):
         ImitationConfig(bootstrap_trials=0).validate()
+    with pytest.raises(ValueError, match="nbp_action_message"):
+        ImitationConfig(nbp_action_message="sideways").validate()
+    with pytest.raises(ValueError, match="nbp_tempering"):
+        ImitationConfig(nbp_tempering=0.0).validate()
     state = imitation_init(demos, ImitationConfig(**TINY), seed=0)
     tg = slice_targets(state.space, state.prior_mean, state.start_pose, 3)
     assert tg.shape == (24, 21)
