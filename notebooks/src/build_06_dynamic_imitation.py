@@ -81,6 +81,36 @@ factor and a balance prior, plus the start state's kinematics and sensors."""),
                             backward_action=state.models.backward_action, start_joints=state.start_joints,
                             start_dynamics=state.start_state[4:], balance=True)
 print(dbn.factor_counts, "->", dbn.graph.size(), "factors over", len(dbn.actions) + len(dbn.states), "variables")"""),
+    ("md", """### NBP: does the balance evidence move the action beliefs?
+
+The paper's inference is NBP (Sec. V). With the forward GP's lambda-messages to `a_t`
+(`action_message="forward"`), the balance evidence on `d_{t+1}` reaches `B(a_t)`; with the
+paper's backward action GP `P(a_t | s_t, s_{t+1})` (`"backward"`) its messages are much
+broader than the human-kinematics evidence and the beliefs barely move. Shift of each
+belief's argmax with vs without the balance evidence, in units of the belief sd:"""),
+    ("code", """from gpfactors.inference import nbp
+
+P = 30 if CI else 100
+shifts = {}
+for message in ("forward", "backward"):
+    modes = {}
+    for balance in (False, True):
+        g = build_imitation_graph(state.space, state.slice_motion, config.noise, forward=state.models.forward,
+                                  backward_state=state.models.backward_state,
+                                  backward_action=state.models.backward_action, start_joints=state.start_joints,
+                                  start_dynamics=state.start_state[4:], balance=balance, action_message=message,
+                                  message_tempering=config.nbp_tempering)
+        b = nbp(g.graph, g.initial, n_particles=P, iterations=1, seed=0, ordering=g.ordering)
+        modes[balance] = (np.stack([b[k].mode() for k in g.actions]),
+                          np.stack([np.sqrt(np.diag(b[k].covariance())) for k in g.actions]))
+    shifts[message] = np.max(np.abs(modes[True][0] - modes[False][0]) / modes[False][1], axis=1)
+    print(f"{message:8s} messages: argmax shift per slice (belief sd): median {np.median(shifts[message]):.2f}, "
+          f"max {shifts[message].max():.2f}")
+fig, ax = plt.subplots(figsize=(7, 2.8))
+for message, c in (("forward", "tab:blue"), ("backward", "tab:gray")):
+    ax.plot(shifts[message], "o-", color=c, label=f"{message} lambda-messages")
+ax.set_xlabel("slice t"); ax.set_ylabel("argmax shift (sd)"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+plt.show()"""),
     ("md", """## 4. Figs. 4 and 5: balance duration and balance log-likelihood per trial
 
 Bootstrap trials red, constrained trials blue."""),
