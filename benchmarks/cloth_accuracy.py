@@ -1,6 +1,7 @@
 """Held-out accuracy (Eq. 21 eps_mean, 95% intervals) per setting and on a mixed set, CGPDM vs MoCGPDM vs baselines (the cloth paper's Fig. 2).
 
     python benchmarks/cloth_accuracy.py [--quick] [--json PATH] [--sizes 5,10,20] [--setups ...]
+                                        [--models cgpdm,mocgpdm,baselines]
 
 Setups: every setting folder of ../shared/data/cloth (large swings at 60 and 120
 degrees, small swings at 30, 60, 90 and 120 degrees), and ``mixed`` — the paper's
@@ -12,6 +13,9 @@ controls) on held-out trajectories 41-50 of the setting (mixed: 41-45 of each of
 four components, 20 trajectories). Models: CGPDM (default schedule), MoCGPDM (default
 settings, 8 loops at most), and the baselines "linear_latent" and "repeat_last" fitted on
 the same training trajectories. Errors in %, data frame. Single-threaded BLAS/torch.
+
+``--models`` runs a subset (e.g. the slow CGPDM trainings of one grid in one process and
+MoCGPDM in another; rows of runs with the same data split combine by (setup, n)).
 """
 
 from __future__ import annotations
@@ -61,7 +65,9 @@ def main() -> int:
     args = parse_args("cloth_accuracy", __doc__.splitlines()[0], extra=lambda p: (
         p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
         p.add_argument("--setups", default=None, help="comma-separated setups (setting folders and/or 'mixed')"),
-        p.add_argument("--loops", type=int, default=8, help="MoCGPDM loops at most (default: %(default)s)")))
+        p.add_argument("--loops", type=int, default=8, help="MoCGPDM loops at most (default: %(default)s)"),
+        p.add_argument("--models", default="cgpdm,mocgpdm,baselines",
+                       help="comma-separated subset of cgpdm, mocgpdm, baselines (default: %(default)s)")))
     root = find_cloth_data()
     if root is None:
         print("benchmarks/cloth_accuracy.py: real cloth data not found; skipped")
@@ -80,29 +86,39 @@ def main() -> int:
             for n in sizes:
                 train, test = split(root, setup, n, n_test)
                 res = {"setup": setup, "n_train": n, "n_test": len(test), "models": {}}
-                t0 = time.perf_counter()
-                cg = CGPDM(latent_dim=5)
-                if args.quick:
-                    cg.fit(train, adam_steps=50, lbfgs_steps=20)
-                else:
-                    cg.fit(train)
-                res["cgpdm_train_s"] = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                moe = MoCGPDM(seed=0)
-                rep = moe.fit(train, loops=2 if args.quick else args.loops, adam_steps=30 if args.quick else 100)
-                res["mocgpdm_train_s"] = time.perf_counter() - t0
-                res["mocgpdm_loops"] = rep.loops
-                res["mocgpdm_experts"] = list(moe.n_experts)
-                models = {"cgpdm": cg, "mocgpdm": moe}
-                models.update(fit_baselines(cg.training_trajectories(), latent_dim=5))
+                wanted = set(args.models.split(","))
+                unknown = wanted - {"cgpdm", "mocgpdm", "baselines"}
+                if unknown:
+                    raise SystemExit(f"--models: unknown {sorted(unknown)}")
+                models = {}
+                if "cgpdm" in wanted:
+                    t0 = time.perf_counter()
+                    cg = CGPDM(latent_dim=5)
+                    if args.quick:
+                        cg.fit(train, adam_steps=50, lbfgs_steps=20)
+                    else:
+                        cg.fit(train)
+                    res["cgpdm_train_s"] = time.perf_counter() - t0
+                    models["cgpdm"] = cg
+                if "mocgpdm" in wanted:
+                    t0 = time.perf_counter()
+                    moe = MoCGPDM(seed=0)
+                    rep = moe.fit(train, loops=2 if args.quick else args.loops, adam_steps=30 if args.quick else 100)
+                    res["mocgpdm_train_s"] = time.perf_counter() - t0
+                    res["mocgpdm_loops"] = rep.loops
+                    res["mocgpdm_experts"] = list(moe.n_experts)
+                    models["mocgpdm"] = moe
+                if "baselines" in wanted:
+                    models.update(fit_baselines(train, latent_dim=5))
                 for name, m in models.items():
                     res["models"][name] = summary(evaluate_model(m, test, name=name))
                 results.append(res)
                 row = {"setup": setup, "n": n}
                 for name in ("cgpdm", "mocgpdm", "linear_latent", "repeat_last"):
-                    s = res["models"][name]
-                    row[name] = f"{s['eps_mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
-                row["cg_s"], row["moe_s"] = res["cgpdm_train_s"], res["mocgpdm_train_s"]
+                    if name in res["models"]:
+                        s = res["models"][name]
+                        row[name] = f"{s['eps_mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
+                row["cg_s"], row["moe_s"] = res.get("cgpdm_train_s", ""), res.get("mocgpdm_train_s", "")
                 rows.append(row)
                 print_table([row])
                 sys.stdout.flush()

@@ -12,11 +12,21 @@ N = 102 n training points), for each n:
 - ``moe_gibbs_s``: one Gibbs sweep of both MoCGPDM mixtures (every mapping point and
   every trajectory moved once), ``moe_gating_s``: one gating optimization (Eq. 19);
   ``moe_loop_s``: one whole loop of Sec. 3.3 = steps_per_loop steps + sweep + gating;
-- ``cgpdm_predict_ms`` / ``moe_predict_ms``: one prediction step (latent dynamics mean
-  + mapping mean to all outputs, the path a rollout takes), averaged over the 100
-  steps of training trajectory 0;
+- ``cgpdm_predict_ms`` / ``moe_predict_ms``: one mean-only prediction step (latent
+  dynamics mean + mapping mean to all outputs, ``mean_one``, the path a rollout takes),
+  averaged over the 100 steps of training trajectory 0;
 - ``*_predict_var_ms``: the same step with predictive variances too (``mean_var`` of
-  both predictors at one point, the path the GTSAM factors take).
+  both predictors at one point: the predictive distribution Eq. 20 combines, the path
+  the GTSAM factors take) — the headline comparison;
+- ``*_cpu_ms``: the same in this process's CPU time; ``*_speedup``: CGPDM / MoCGPDM.
+  Both models are timed interleaved (model after model in each of 5 repeats, medians),
+  so the ratios come from the same moments of a shared box's load (``load_avg_1min``).
+
+CGPDM predicts from precomputed ``alpha = K^{-1} Y`` (mean, O(N D)) and ``L^{-1}``
+(variance ``||L^{-1} k_*||^2``, O(N^2)); no factorization happens in a step. MoCGPDM
+uses the stacked expert path of :mod:`gpfactors.models.expert_stack` (gates O(N q),
+variances O(sum over evaluated experts of N_j^2)). ``--predict-only`` skips the
+training-side columns.
 
 Single-threaded BLAS and torch for both models (the box is a shared 2-core machine).
 The prediction-step timings use the models at initialization (the time does not depend
@@ -25,6 +35,7 @@ on the trained values). Writes JSON and, with matplotlib, a plot beside it.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -51,30 +62,45 @@ def _rollout_inputs(model):
     return Z, model.X[1:T - 1]
 
 
-def prediction_step_seconds(model, repeats: int = 2) -> float:
-    """Median time of one latent step + the mapping of the state to all D outputs, averaged
-    over the steps of one training trajectory."""
+def _step_loops(model):
+    """Two loops over the steps of training trajectory 0: the mean-only rollout step
+    (``mean_one`` of both predictors) and the step with variances (``mean_var`` of both)."""
     Z, X = _rollout_inputs(model)
-    dyn, mapping = model.dynamics.mean_one, model.mapping.mean_one
+    dyn, mapping = model.dynamics, model.mapping
 
-    def loop():
-        for _ in range(repeats):
-            for z, x in zip(Z, X):
-                dyn(z)
-                mapping(x)
-    return median_time(loop, repeats=3) / (repeats * len(Z))
+    def mean_loop():
+        for z, x in zip(Z, X):
+            dyn.mean_one(z)
+            mapping.mean_one(x)
+
+    def var_loop():
+        for z, x in zip(Z, X):
+            dyn.mean_var(z[None])
+            mapping.mean_var(x[None])
+    return len(Z), mean_loop, var_loop
 
 
-def prediction_var_seconds(model, repeats: int = 1) -> float:
-    """The same with means AND variances of both predictors (``mean_var``, the factor path)."""
-    Z, X = _rollout_inputs(model)
-
-    def loop():
-        for _ in range(repeats):
-            for z, x in zip(Z, X):
-                model.dynamics.mean_var(z[None])
-                model.mapping.mean_var(x[None])
-    return median_time(loop, repeats=3) / (repeats * len(Z))
+def prediction_times(models: dict, repeats: int = 5) -> dict:
+    """Per-step milliseconds of the mean-only step and the predict+var step of every model
+    in ``models`` (name -> model), measured INTERLEAVED (model after model within each
+    repeat, so load changes hit all alike): ``{name: {"predict_ms", "predict_var_ms",
+    "predict_cpu_ms", "predict_var_cpu_ms"}}`` — medians over ``repeats`` of wall time
+    and of this process's CPU time (the latter is less sensitive to other jobs on the box)."""
+    loops = {name: _step_loops(m) for name, m in models.items()}
+    samples = {name: {k: [] for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms")}
+               for name in models}
+    for name, (_, mean_loop, var_loop) in loops.items():  # warm-up
+        mean_loop()
+        var_loop()
+    for _ in range(repeats):
+        for name, (steps, mean_loop, var_loop) in loops.items():
+            for key, fn in (("predict", mean_loop), ("predict_var", var_loop)):
+                w0, c0 = time.perf_counter(), time.process_time()
+                fn()
+                w1, c1 = time.perf_counter(), time.process_time()
+                samples[name][f"{key}_ms"].append(1e3 * (w1 - w0) / steps)
+                samples[name][f"{key}_cpu_ms"].append(1e3 * (c1 - c0) / steps)
+    return {name: {k: float(np.median(v)) for k, v in d.items()} for name, d in samples.items()}
 
 
 def cgpdm_step_seconds(model: CGPDM, repeats: int) -> float:
@@ -103,7 +129,9 @@ def main() -> int:
     args = parse_args("cloth_scaling", __doc__.splitlines()[0], extra=lambda p: (
         p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
         p.add_argument("--max-cgpdm-points", type=int, default=4080,
-                       help="skip CGPDM above this many points (time)")))
+                       help="skip CGPDM above this many points (time)"),
+        p.add_argument("--predict-only", action="store_true",
+                       help="time only the prediction steps (skip the training-step, Gibbs and gating columns)")))
     root = find_cloth_data()
     if root is None:
         print("benchmarks/cloth_scaling.py: real cloth data not found; skipped")
@@ -123,27 +151,33 @@ def main() -> int:
             moe.fit(train, loops=0, adam_steps=0, gating_steps=40)  # gates pre-trained (Sec. 3.3)
             moe._prev_t, moe._curr_t, moe._nxt_t = (torch.as_tensor(a) for a in (moe.prev, moe.curr, moe.nxt))
             row["map_experts"], row["dyn_experts"] = moe.n_experts
-            row["moe_step_ms"] = 1e3 * moe_step_seconds(moe, repeats=5)
-            X = moe.X.copy()
-            t0 = time.perf_counter()
-            moe._gibbs(X, moe._blocks, 1, rng)
-            row["moe_gibbs_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            moe._fit_gates(X, MoCGPDMReport(), 40, rng)
-            row["moe_gating_s"] = time.perf_counter() - t0
-            row["moe_loop_s"] = STEPS_PER_LOOP * row["moe_step_ms"] / 1e3 + row["moe_gibbs_s"] + row["moe_gating_s"]
+            if not args.predict_only:
+                row["moe_step_ms"] = 1e3 * moe_step_seconds(moe, repeats=5)
+                X = moe.X.copy()
+                t0 = time.perf_counter()
+                moe._gibbs(X, moe._blocks, 1, rng)
+                row["moe_gibbs_s"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                moe._fit_gates(X, MoCGPDMReport(), 40, rng)
+                row["moe_gating_s"] = time.perf_counter() - t0
+                row["moe_loop_s"] = STEPS_PER_LOOP * row["moe_step_ms"] / 1e3 + row["moe_gibbs_s"] + row["moe_gating_s"]
             moe._build_predictors()
-            row["moe_predict_ms"] = 1e3 * prediction_step_seconds(moe)
-            row["moe_predict_var_ms"] = 1e3 * prediction_var_seconds(moe)
+            models = {"moe": moe}
             if N <= args.max_cgpdm_points:
                 cg = CGPDM(latent_dim=5)
                 cg.fit(train, adam_steps=0, lbfgs_steps=0)
-                row["cgpdm_step_ms"] = 1e3 * cgpdm_step_seconds(cg, repeats=3 if N <= 2040 else 1)
-                row["cgpdm_predict_ms"] = 1e3 * prediction_step_seconds(cg)
-                row["cgpdm_predict_var_ms"] = 1e3 * prediction_var_seconds(cg)
-                row["predict_var_speedup"] = row["cgpdm_predict_var_ms"] / row["moe_predict_var_ms"]
-                row["step_speedup"] = row["cgpdm_step_ms"] / row["moe_step_ms"]
-                row["predict_speedup"] = row["cgpdm_predict_ms"] / row["moe_predict_ms"]
+                if not args.predict_only:
+                    row["cgpdm_step_ms"] = 1e3 * cgpdm_step_seconds(cg, repeats=3 if N <= 2040 else 1)
+                    row["step_speedup"] = row["cgpdm_step_ms"] / row["moe_step_ms"]
+                models["cgpdm"] = cg
+            times = prediction_times(models)
+            for name, t in times.items():
+                for k, v in t.items():
+                    row[f"{name}_{k}"] = v
+            if "cgpdm" in times:
+                for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms"):
+                    row[f"{k[:-3]}_speedup"] = times["cgpdm"][k] / times["moe"][k]
+            row["load_avg_1min"] = os.getloadavg()[0]
             rows.append(row)
             print_table([row])
             sys.stdout.flush()
@@ -160,12 +194,15 @@ def main() -> int:
         Ns = [r["N"] for r in rows]
         for key, label in (("cgpdm_step_ms", "CGPDM"), ("moe_step_ms", "MoCGPDM")):
             pts = [(r["N"], r[key]) for r in rows if key in r]
-            ax[0].plot(*zip(*pts), "o-", label=label)
+            if pts:
+                ax[0].plot(*zip(*pts), "o-", label=label)
         ax[0].set(xlabel="training points N", ylabel="ms per optimization step", title="training step", yscale="log")
-        for key, label in (("cgpdm_predict_ms", "CGPDM"), ("moe_predict_ms", "MoCGPDM")):
+        for key, label in (("cgpdm_predict_var_ms", "CGPDM, mean + variance"), ("moe_predict_var_ms", "MoCGPDM, mean + variance"),
+                           ("cgpdm_predict_ms", "CGPDM, mean only"), ("moe_predict_ms", "MoCGPDM, mean only")):
             pts = [(r["N"], r[key]) for r in rows if key in r]
-            ax[1].plot(*zip(*pts), "o-", label=label)
-        ax[1].set(xlabel="training points N", ylabel="ms per prediction step", title="prediction step")
+            if pts:
+                ax[1].plot(*zip(*pts), "o-" if "variance" in label else "s--", label=label)
+        ax[1].set(xlabel="training points N", ylabel="ms per prediction step", title="prediction step", yscale="log")
         for a in ax:
             a.legend()
             a.grid(alpha=0.3)

@@ -206,7 +206,15 @@ class MoCGPDM(CGPDM):
     ----------
     max_map_points, max_dyn_points : int
         ``N_max`` of the mapping and of the dynamics experts (the dynamics cap must hold
-        one trajectory's ``T - 2`` triples).
+        one trajectory's ``T - 2`` triples). Default 150 and 510: five trajectories of 102
+        steps per dynamics expert. Measured (BENCHMARKS.md, cloth_accuracy): with 300
+        (three trajectories) a dynamics expert generalizes poorly to new large swings —
+        on the 120-degree swings with 10 training trajectories the experts alone scored
+        4.7-9.9% and a one-trajectory expert 17.7%, the mixture 5.7% against CGPDM's 4.2%;
+        with 510 the mixture scores 4.5%. The price is prediction time: the dynamics
+        gates stay broad (trajectories overlap in the dynamics inputs), so every
+        dynamics expert is evaluated and a predict+var step costs about
+        ``N * N_max`` instead of ``N^2`` (pass 300 for the faster mixture).
     alpha_map, alpha_dyn : float
         Dirichlet-process concentrations (0: never open a new expert).
     map_experts, dyn_experts : int or None
@@ -223,7 +231,7 @@ class MoCGPDM(CGPDM):
     model_type = "mocgpdm"
 
     def __init__(self, latent_dim: int = 5, frame: str = "auto", neighbours: int = 3, linear_term: bool = True,
-                 noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
+                 noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 510,
                  alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
                  dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed"):
         super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,

@@ -51,6 +51,34 @@ def test_predictions_are_equation_20_of_the_experts(trained):
 
 
 @pytest.mark.slow
+def test_stacked_fast_path_equals_per_expert_path_on_the_real_model(trained, cloth_data_dir):
+    """The trained model's predictors take the stacked path; rollouts, predictive means
+    and variances equal the per-expert path (stacked=False) within 1e-9."""
+    import copy
+
+    from gpfactors.models.mixture_predictor import MixtureGPPredictor
+
+    model = trained[0]
+    assert model.mapping.stacked and model.dynamics.stacked
+    slow = copy.copy(model)
+    for name in ("mapping", "dynamics"):
+        m = getattr(model, name)
+        setattr(slow, name, MixtureGPPredictor(m.experts, m.gate_inputs, m.gate_labels, m.gate_lengthscales,
+                                               min_gate=m.min_gate, stacked=False))
+    tr = load_cloth_dataset(cloth_data_dir / SETTING, trajectories=[44])[0]
+    np.testing.assert_allclose(model.predict_trajectory(tr.states[:2], tr.controls),
+                               slow.predict_trajectory(tr.states[:2], tr.controls), rtol=0, atol=1e-9)
+    rng = np.random.default_rng(1)
+    for name, inputs in (("dynamics", model.Z), ("mapping", model.X)):
+        Q = inputs[rng.choice(len(inputs), 5, replace=False)] + 0.05 * rng.normal(size=(5, inputs.shape[1]))
+        for rows in (Q, Q[:1]):
+            m_f, v_f = getattr(model, name).mean_var(rows)
+            m_s, v_s = getattr(slow, name).mean_var(rows)
+            np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.slow
 def test_no_nan_in_any_rollout_on_the_real_data(trained, cloth_data_dir):
     model = trained[0]
     # held-out trajectories of the training setting, and of the other settings (far from
