@@ -84,9 +84,12 @@ else:
 
 One optimization step = loss + gradient of the whole objective (CGPDM: Eq. 8 with one
 N x N Cholesky per GP; MoCGPDM: Eq. 18 over experts of at most N_max points). One
-prediction step = latent dynamics mean + mapping to all 192 outputs, averaged along a
-training trajectory. Both at initialization (the times do not depend on the trained
-values). Single-threaded."""),
+prediction step = latent dynamics + mapping to all 192 outputs, averaged along a
+training trajectory: mean only (the rollout path) and with predictive variances (the
+predictive distribution Eq. 20 combines; CGPDM O(N^2) from a precomputed inverse
+Cholesky factor, the mixture O(sum of N_max^2) over the experts it evaluates, stacked
+into padded arrays). Both at initialization (the times do not depend on the trained
+values). Single-threaded; `benchmarks/cloth_scaling.py` has the full figure."""),
     ("code", """def step_time(fn, repeats=3):
     fn()
     ts = []
@@ -103,7 +106,11 @@ def predict_time(model):
         for z, x in zip(Z, X):
             model.dynamics.mean_one(z)
             model.mapping.mean_one(x)
-    return step_time(run) / len(Z)
+    def run_var():
+        for z, x in zip(Z, X):
+            model.dynamics.mean_var(z[None])
+            model.mapping.mean_var(x[None])
+    return step_time(run) / len(Z), step_time(run_var) / len(Z)
 
 
 if HAVE_DATA:
@@ -127,14 +134,16 @@ if HAVE_DATA:
                         p.grad = None
                 mo._expert_loss(mo.X_param, Yt, Vt).backward()
             fig1.append((int(sum(cg.lengths)), 1e3 * step_time(cg_step), 1e3 * step_time(mo_step),
-                         1e3 * predict_time(cg), 1e3 * predict_time(mo)))
-            print("N = %5d  step: CGPDM %8.1f ms  MoCGPDM %7.1f ms   predict: CGPDM %.3f ms  MoCGPDM %.3f ms" % fig1[-1])
-    N, cs, ms, cp, mp = map(np.array, zip(*fig1))
+                         *(1e3 * t for t in predict_time(cg)), *(1e3 * t for t in predict_time(mo))))
+            print("N = %5d  step: CGPDM %8.1f ms  MoCGPDM %7.1f ms   predict (mean / +var): CGPDM %.3f / %.3f ms  "
+                  "MoCGPDM %.3f / %.3f ms" % fig1[-1])
+    N, cs, ms, cp, cpv, mp, mpv = map(np.array, zip(*fig1))
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
     ax[0].plot(N, cs, "o-", label="CGPDM"); ax[0].plot(N, ms, "s-", label="MoCGPDM")
     ax[0].set(xlabel="training points N", ylabel="ms", title="one optimization step", yscale="log")
-    ax[1].plot(N, cp, "o-", label="CGPDM"); ax[1].plot(N, mp, "s-", label="MoCGPDM")
-    ax[1].set(xlabel="training points N", ylabel="ms", title="one prediction step")
+    ax[1].plot(N, cpv, "o-", label="CGPDM, mean + variance"); ax[1].plot(N, mpv, "s-", label="MoCGPDM, mean + variance")
+    ax[1].plot(N, cp, "o--", label="CGPDM, mean only"); ax[1].plot(N, mp, "s--", label="MoCGPDM, mean only")
+    ax[1].set(xlabel="training points N", ylabel="ms", title="one prediction step", yscale="log")
     for a in ax:
         a.legend(); a.grid(alpha=0.3)
     plt.tight_layout(); plt.show()
