@@ -129,11 +129,29 @@ class GPDynamicsFactor(BatchedFactor):
     def residual(self, batch, jacobians=False):
         return self._residual_rows(batch, self._rows, jacobians)
 
-    def _residual_rows(self, batch, rows, jacobians):
+    def proposal_residual(self, batch):
+        """Residual ``r: (S, D)`` and *proposal* Jacobians (one ``(S, D, dim_k)`` per key).
+
+        The Jacobians leave out the input dependence of the variance,
+        ``dr/dz ~ -dmean / sd``: exact wherever ``r = 0`` (the ``dvar`` term is
+        proportional to ``r``), and they skip the variance derivative (the predictor's
+        ``mean_var_mean_jacobian`` where it has one). For Gauss-Newton proposals whose
+        draws are importance-corrected (NBP messages), never for MAP.
+        """
+        return self._residual_rows(batch, self._rows, True, variance_jacobian=False)
+
+    def _residual_rows(self, batch, rows, jacobians, variance_jacobian=True):
         Z = self.gp_inputs(batch, rows["control"])
         S, D = Z.shape[0], self.residual_dim
-        if jacobians:
+        dvar = None
+        if jacobians and variance_jacobian:
             mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)
+        elif jacobians:
+            fast = getattr(self.predictor, "mean_var_mean_jacobian", None)
+            if fast is not None:
+                mean, var, dmean = fast(Z)
+            else:
+                mean, var, dmean, _ = self.predictor.mean_var_jacobian(Z)
         else:
             mean, var = self.predictor.mean_var(Z)
         check_prediction(type(self).__name__, mean, var, (S, D))
@@ -145,7 +163,10 @@ class GPDynamicsFactor(BatchedFactor):
         if not jacobians:
             return r, None
         # dr/dz = -(dmean + 0.5 r dvar / sd) / sd, shape (S, D, q)
-        dz = -(dmean + (0.5 * r * inv_sd)[:, :, None] * dvar) * inv_sd[:, :, None]
+        if dvar is None:
+            dz = -dmean * inv_sd[:, :, None]
+        else:
+            dz = -(dmean + (0.5 * r * inv_sd)[:, :, None] * dvar) * inv_sd[:, :, None]
         diag = diagonal_blocks(inv_sd)
         blocks = [diag]
         for sl in self._slices:

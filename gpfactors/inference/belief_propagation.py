@@ -77,6 +77,13 @@ class NBPDiagnostics(NamedTuple):
     tree : whether the graph (without unary factors) is a forest.
     messages : factor-to-variable messages computed.
     seconds : wall-clock time per iteration.
+    ess : per message ``(factor index, key)``, the effective sample size
+        ``1 / sum_s w_s^2`` of its latest value's normalized component weights (out of
+        ``n_particles``; equal weights give n). A message whose ESS is a few percent of
+        n is weight-degenerate: its shape rests on a handful of draws.
+    fallbacks : how many times a factor message drew one of its other keys from that
+        key's fallback density (no other message and no evidence had reached it yet;
+        see ``nbp``).
     """
 
     iterations: int
@@ -86,6 +93,12 @@ class NBPDiagnostics(NamedTuple):
     tree: bool
     messages: int
     seconds: tuple[float, ...]
+    ess: Mapping[tuple[int, int], float] = {}
+    fallbacks: int = 0
+
+    def min_ess(self) -> float:
+        """The smallest message ESS (inf when no message was computed)."""
+        return min(self.ess.values(), default=float("inf"))
 
 
 class Beliefs(Mapping):
@@ -169,8 +182,10 @@ class NBPState:
 
     def __init__(self, graph, initial, n_particles, evidence, ordering, schedule, damping, tol,
                  product_method, message_mode, bandwidth, prior_scale, null_precision, max_newton,
-                 belief_particles):
+                 belief_particles, max_step=3.0):
         self.n = n_particles
+        self.max_step = max_step
+        self.prior_scale = prior_scale
         self.belief_particles = belief_particles
         self.evidence_oversample = 4
         self.damping = damping
@@ -210,7 +225,11 @@ class NBPState:
             self.neighbours.setdefault(v, [])
         self.edges: list[tuple[int, int]] = [(i, v) for i, view in self.views.items() for v in view.free]
         self.messages: dict[tuple[int, int], GaussianMixture | None] = {e: None for e in self.edges}
-        self.version = {v: 0 for v in self.variables}
+        self.edge_version = {e: 0 for e in self.edges}
+        self.sent: set[tuple[int, int]] = set()
+        self.ess: dict[tuple[int, int], float] = {}
+        self.fallbacks = 0
+        self._fallback_cache: dict[int, GaussianMixture] = {}
         self.beliefs: dict[int, GaussianMixture] = {}
         self._outgoing_cache: dict = {}
         self._evidence_cache: dict[int, GaussianMixture | None] = {}
@@ -263,12 +282,14 @@ class NBPState:
                 self._evidence_cache[v] = mix
         return self._evidence_cache[v]
 
-    def product_at(self, v: int, exclude: int | None, rng) -> GaussianMixture | None:
-        """Product of v's incoming messages (except from ``exclude``) times its evidence.
+    def product_at(self, v: int, exclude: int | None, rng, n: int | None = None) -> GaussianMixture | None:
+        """Product of v's incoming messages (except from ``exclude``) times its evidence,
+        ``n`` components (default ``self.n``).
 
         Linear evidence updates each component of the product exactly (Kalman);
         nonlinear evidence enters the product as one more mixture (``evidence_only``).
         """
+        n = self.n if n is None else n
         msgs = [self.messages[(g, v)] for g in self.neighbours[v] if g != exclude and self.messages[(g, v)] is not None]
         linear_views = self.unary[v]
         if self.nonlinear_evidence(v):
@@ -279,14 +300,53 @@ class NBPState:
         if len(msgs) == 1:
             mix = msgs[0]
         else:
-            mix = product(msgs, self.n, rng, method=self.product_method).mixture
+            mix = product(msgs, n, rng, method=self.product_method).mixture
         return apply_evidence(mix, linear_views, v, rng, max_iter=self.max_newton)
 
+    def belief_at(self, v: int, rng) -> GaussianMixture | None:
+        """v's belief: all its messages times its evidence, ``belief_particles`` components.
+
+        With exactly two messages and linear (or no) evidence, the belief is drawn as the
+        product of v's (cached) message to one of the factors -- the other message with
+        the evidence already applied exactly, n components -- and that factor's message:
+        the same density as applying the evidence to the product of the two messages, but
+        no Kalman update of ``belief_particles`` components and usually no new draw.
+        """
+        present = [g for g in self.neighbours[v] if self.messages[(g, v)] is not None]
+        if len(present) == 2 and not self.nonlinear_evidence(v):
+            g = present[1]
+            out = self.outgoing(v, g, rng)
+            return product([out, self.messages[(g, v)]], self.belief_particles, rng,
+                           method=self.product_method).mixture
+        return self.product_at(v, None, rng, n=self.belief_particles)
+
     def outgoing(self, v: int, factor: int, rng) -> GaussianMixture | None:
-        key = (v, factor, self.version[v])
-        if key not in self._outgoing_cache:
-            self._outgoing_cache[key] = self.product_at(v, factor, rng)
-        return self._outgoing_cache[key]
+        """v's message to ``factor`` (its other messages times its evidence), drawn once per
+        set of input messages: kept until one of the messages it uses changes."""
+        sig = (self.n, tuple(self.edge_version[(g, v)] for g in self.neighbours[v] if g != factor))
+        hit = self._outgoing_cache.get((v, factor))
+        if hit is None or hit[0] != sig:
+            hit = (sig, self.product_at(v, factor, rng))
+            self._outgoing_cache[(v, factor)] = hit
+        return hit[1]
+
+    def awaiting(self, u: int, factor: int) -> bool:
+        """True while some other factor of u has not computed its message to u yet."""
+        return any((g, u) not in self.sent for g in self.neighbours[u] if g != factor)
+
+    def fallback(self, u: int) -> GaussianMixture:
+        """Stand-in for a variable-to-factor message that carries nothing yet.
+
+        A key with no evidence whose other factors have not sent a message (the first
+        forward sweep of a loopy DBN reaches an action before any factor has spoken
+        about it) is drawn from its weak reference prior ``N(initial[u], prior_scale^2 I)``
+        -- the same prior that makes unconstrained directions proper elsewhere -- rather
+        than leaving the factor's message empty. Counted in ``diagnostics.fallbacks``.
+        """
+        if u not in self._fallback_cache:
+            self._fallback_cache[u] = GaussianMixture.gaussian(self.point[u], self.prior_scale**2 * np.eye(self.dims[u]))
+        self.fallbacks += 1
+        return self._fallback_cache[u]
 
     def compute_message(self, factor: int, v: int, rng) -> GaussianMixture | None:
         view = self.views[factor]
@@ -294,7 +354,9 @@ class NBPState:
             (u,) = [k for k in view.free if k != v]
             src = self.outgoing(u, factor, rng)
             if src is None:
-                return None
+                if not self.awaiting(u, factor):
+                    return None  # u is uninformative (a free leaf): so is the message
+                src = self.fallback(u)
             if src.n_components <= self.n:
                 target_src = self.outgoing(v, factor, rng) or self.beliefs.get(v)
                 ref = self.prior_prec[v] if target_src is None else _precision_of(target_src, self.prior_prec[v])
@@ -307,7 +369,9 @@ class NBPState:
                 continue
             src = self.outgoing(u, factor, rng)
             if src is None:
-                return None  # nothing known about u yet: the message carries no information
+                if not self.awaiting(u, factor):
+                    return None  # u is uninformative (a free leaf): so is the message
+                src = self.fallback(u)  # nothing known about u *yet*: its weak reference prior
             others[u] = src.sample(self.n, rng, balanced=True)
         start_src = self.outgoing(v, factor, rng) or self.beliefs.get(v)
         if start_src is not None:
@@ -318,11 +382,12 @@ class NBPState:
             ref = self.prior_prec[v]
         msg = factor_message(view, v, others, start, rng, mode=self.message_mode, ref_prec=ref,
                              null_precision=self.null_precision, bandwidth=self.bandwidth,
-                             max_iter=self.max_newton)
+                             max_iter=self.max_newton, max_step=self.max_step)
         self.message_count += 1
         return self._damped(factor, v, msg, rng)
 
     def _damped(self, factor: int, v: int, msg: GaussianMixture, rng) -> GaussianMixture:
+        self.ess[(factor, v)] = float(msg.effective_sample_size())
         if not msg.shared:
             msg = msg.shared_kernel()
         old = self.messages[(factor, v)]
@@ -333,7 +398,8 @@ class NBPState:
     def set_message(self, factor: int, v: int, msg) -> float:
         old = self.messages[(factor, v)]
         self.messages[(factor, v)] = msg
-        self.version[v] += 1
+        self.edge_version[(factor, v)] += 1
+        self.sent.add((factor, v))
         if msg is None:
             return 0.0 if old is None else 1.0
         return 1.0 if old is None else gaussian_hellinger(old, msg)
@@ -343,13 +409,7 @@ class NBPState:
 
     def refresh_beliefs(self, rng) -> float:
         change = 0.0
-        new = {}
-        n, self.n = self.n, self.belief_particles
-        try:
-            for v in self.variables:
-                new[v] = self.product_at(v, None, rng)
-        finally:
-            self.n = n
+        new = {v: self.belief_at(v, rng) for v in self.variables}
         for v in self.variables:
             b = new[v]
             if b is None:
@@ -357,7 +417,6 @@ class NBPState:
             old = self.beliefs.get(v)
             change = max(change, np.inf if old is None else gaussian_hellinger(old, b))
         self.beliefs = new
-        self._outgoing_cache = {}
         return change
 
 
@@ -473,7 +532,7 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
              ordering: Sequence[int] | None = None, schedule: str = "auto", damping: float = 0.0,
              tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "auto",
              bandwidth="silverman", prior_scale: float = 1.0, null_precision: float = 1e-2,
-             max_newton: int = 3, belief_particles: int | None = None) -> NBPState:
+             max_newton: int = 3, belief_particles: int | None = None, max_step: float | None = 3.0) -> NBPState:
     """Validate the inputs and build the NBP state (see ``nbp`` for the arguments)."""
     if not isinstance(graph, gtsam.NonlinearFactorGraph):
         raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
@@ -495,6 +554,8 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
         raise ValueError(f"message_mode must be one of {MESSAGE_MODES}, got {message_mode!r}")
     if not (np.isfinite(prior_scale) and prior_scale > 0):
         raise ValueError(f"prior_scale must be positive, got {prior_scale}")
+    if max_step is not None and not (np.isfinite(max_step) and max_step > 0):
+        raise ValueError(f"max_step must be positive or None, got {max_step}")
     ev = {}
     for k, val in (evidence or {}).items():
         arr = np.atleast_1d(np.asarray(val, dtype=np.float64))
@@ -505,7 +566,7 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
         ev[int(k)] = arr
     return NBPState(graph, initial, int(n_particles), ev, ordering, schedule, float(damping), float(tol),
                     product_method, message_mode, bandwidth, float(prior_scale), float(null_precision),
-                    int(max_newton), int(belief_particles))
+                    int(max_newton), int(belief_particles), None if max_step is None else float(max_step))
 
 
 class StepInfo(NamedTuple):
@@ -565,7 +626,8 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None,
         damping: float = 0.0, tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD,
         message_mode: str = "auto", bandwidth="silverman", prior_scale: float = 1.0,
-        null_precision: float = 1e-2, max_newton: int = 3, belief_particles: int | None = None) -> Beliefs:
+        null_precision: float = 1e-2, max_newton: int = 3, belief_particles: int | None = None,
+        max_step: float | None = 3.0) -> Beliefs:
     """Nonparametric belief propagation: marginal beliefs of every unobserved key.
 
     Parameters
@@ -601,9 +663,17 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         the linearization proposal).
     bandwidth : kernel bandwidth rule for sampled messages (``"silverman"``,
         ``"scott"``, ``"loo"`` or a float).
-    prior_scale : std of the weak reference prior used only for directions no factor
-        constrains (scaled by ``null_precision``).
+    prior_scale : std of the weak reference prior ``N(initial[k], prior_scale^2 I)``, used
+        for directions no factor constrains (scaled by ``null_precision``) and as the
+        *fallback* draw of a key whose message to a factor carries nothing yet (no
+        evidence, and some other factor of the key has not sent its first message: the
+        first forward sweep of a loopy DBN), so that factor still sends a message;
+        counted in ``diagnostics.fallbacks``. A key with no evidence and no other
+        factor at all stays uninformative (its factors' messages are empty).
     max_newton : Gauss-Newton iterations per linearization.
+    max_step : bound on each nonlinear Gauss-Newton step of a message proposal, in
+        standard deviations of the target's current spread (its message to the factor,
+        else its belief, else the reference prior); ``None``: unbounded.
     belief_particles : components of each final belief (default ``4 * n_particles``:
         beliefs are drawn once per iteration, so a finer belief is cheap and lowers
         the Monte-Carlo error of its moments and mode).
@@ -619,7 +689,7 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
     state = nbp_init(graph, initial, n_particles, evidence=evidence, ordering=ordering, schedule=schedule,
                      damping=damping, tol=tol, product_method=product_method, message_mode=message_mode,
                      bandwidth=bandwidth, prior_scale=prior_scale, null_precision=null_precision,
-                     max_newton=max_newton, belief_particles=belief_particles)
+                     max_newton=max_newton, belief_particles=belief_particles, max_step=max_step)
     for _ in range(int(iterations)):
         state, _info = nbp_step(state, rng)
         if state.converged:
@@ -630,5 +700,5 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
 def state_beliefs(state: NBPState) -> Beliefs:
     """The ``Beliefs`` (with diagnostics) of an NBP state."""
     diag = NBPDiagnostics(state.iterations, tuple(state.changes), state.converged, state.schedule, state.tree,
-                          state.message_count, tuple(state.seconds))
+                          state.message_count, tuple(state.seconds), dict(state.ess), state.fallbacks)
     return Beliefs(state.beliefs, diag, state.evidence)

@@ -132,14 +132,19 @@ class FactorView:
             out[k] = np.broadcast_to(v, (s, v.shape[0]))
         return out
 
-    def residual(self, batch: Mapping[int, np.ndarray], jacobians: bool = False):
+    def residual(self, batch: Mapping[int, np.ndarray], jacobians: bool = False, proposal: bool = False):
         """Whitened residual ``r: (S, m)`` and, if asked, ``{free key: (S, m, dim)}``.
 
-        ``batch`` maps every free key to ``(S, dim)``.
+        ``batch`` maps every free key to ``(S, dim)``. ``proposal=True`` (with
+        ``jacobians``) lets a factor that has ``proposal_residual`` (a GP factor) return
+        cheaper approximate Jacobians, for importance-corrected proposals only.
         """
         full = self._full_batch(batch)
         if self.batched:
-            r, jac = self.factor.residual(full, jacobians=jacobians)
+            if jacobians and proposal and hasattr(self.factor, "proposal_residual"):
+                r, jac = self.factor.proposal_residual(full)
+            else:
+                r, jac = self.factor.residual(full, jacobians=jacobians)
             if not jacobians:
                 return np.asarray(r), None
             blocks = dict(zip(self.factor.key_list, jac))
@@ -252,7 +257,7 @@ def _energy(views, target, x, others) -> np.ndarray:
     return e
 
 
-def _gn_terms(views, target, x, others):
+def _gn_terms(views, target, x, others, proposal=False):
     s, d = x.shape
     H = np.zeros((s, d, d))
     g = np.zeros((s, d))
@@ -260,23 +265,33 @@ def _gn_terms(views, target, x, others):
     for v in views:
         batch = {k: others[k] for k in v.free if k != target}
         batch[target] = x
-        r, jac = v.residual(batch, jacobians=True)
-        J = jac[target]
-        H += np.einsum("smi,smj->sij", J, J)
-        g += np.einsum("smi,sm->si", J, r)
+        r, jac = v.residual(batch, jacobians=True, proposal=proposal)
+        JT = np.swapaxes(jac[target], 1, 2)  # (S, d, m)
+        H += JT @ jac[target]
+        g += (JT @ r[:, :, None])[:, :, 0]
         e += 0.5 * np.einsum("sm,sm->s", r, r)
     return e, g, H
 
 
 def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
             prior_mean: np.ndarray | None = None, prior_prec: np.ndarray | None = None,
-            ridge: np.ndarray | None = None, max_iter: int = 8, tol: float = 1e-7):
+            ridge: np.ndarray | None = None, max_iter: int = 8, tol: float = 1e-7, *,
+            proposal: bool = False, max_step: float | None = None, step_metric: np.ndarray | None = None,
+            start_terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Per-particle Gauss-Newton on ``E(x) = sum_views error(x, u_s) [+ prior]``.
 
     ``start: (S, d)``; ``others`` maps the views' other free keys to ``(S, dim)``.
     ``prior_mean: (S, d)`` with ``prior_prec: (d, d)`` or ``(S, d, d)`` adds
     ``0.5 (x - m)^T P (x - m)``. ``ridge: (d, d)`` is a weak precision around ``start``
     that keeps directions the factors leave free at their starting value.
+    ``proposal=True`` uses the factors' cheaper proposal Jacobians where they have them
+    (``FactorView.residual``): for importance-corrected proposals only.
+    ``max_step`` bounds every nonlinear Gauss-Newton step (a step-clipped trust region):
+    a step longer than ``max_step`` in the metric ``step_metric: (d, d)`` (default the
+    identity), ``sqrt(dx' M dx)``, is scaled down to that length before the line search.
+    The exact one-step solve of a quadratic objective is never clipped.
+    ``start_terms = (E, g, H)``: the factors' energy ``(S,)``, gradient ``(S, d)`` and
+    Gauss-Newton Hessian ``(S, d, d)`` at ``start`` when the caller has them already.
 
     Returns ``x*: (S, d)``, ``E(x*): (S,)`` (factor energy only), the Gauss-Newton
     Hessian ``H: (S, d, d)`` of the whole objective at ``x*``, and the prior term at x*.
@@ -285,6 +300,9 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
     s, d = x.shape
     linear = all(v.linear_in(target) for v in views)
     anchor = x.copy()
+    if max_step is not None and not (np.isfinite(max_step) and max_step > 0):
+        raise ValueError(f"max_step must be positive (or None), got {max_step}")
+    metric = np.eye(d) if step_metric is None else np.asarray(step_metric, dtype=np.float64)
 
     def objective(xx, e):
         tot = e.copy()
@@ -297,8 +315,8 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
             tot += 0.5 * np.einsum("si,ij,sj->s", da, ridge, da)
         return tot
 
-    def full_terms(xx):
-        e, g, H = _gn_terms(views, target, xx, others)
+    def full_terms(xx, terms=None):
+        e, g, H = _gn_terms(views, target, xx, others, proposal) if terms is None else terms
         factor_terms[:] = [e, g, H]
         if prior_prec is not None:
             dx = xx - prior_mean
@@ -314,7 +332,7 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         return e, g, H
 
     factor_terms: list = []
-    e, g, H = full_terms(x)
+    e, g, H = full_terms(x, start_terms)
     if linear:
         # quadratic objective: one Newton step is exact; E(x*) = E(x) + g_E' dx + dx' H_E dx / 2
         step = -np.linalg.solve(H, g[..., None])[..., 0]
@@ -325,8 +343,12 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
     # Gauss-Newton; the energy at a trial point comes with its next linearization, and
     # only particles whose objective went up are backtracked (halved steps)
     f = objective(x, e)
+    newton = -np.linalg.solve(H, g[..., None])[..., 0]
     for it in range(max_iter):
-        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        step = newton
+        if max_step is not None:
+            length = np.sqrt(np.maximum(np.einsum("si,ij,sj->s", step, metric, step), 0.0))
+            step *= np.minimum(1.0, max_step / np.maximum(length, 1e-300))[:, None]
         x_new = x + step
         e_new, g_new, H_new = full_terms(x_new)
         f_new = objective(x_new, e_new)
@@ -361,7 +383,7 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
                 tb[worse] *= 0.25
                 xb = np.where(worse[:, None], x[idx] + tb[:, None] * step[idx], xb)
                 fb = sub_objective(xb, _energy(views, target, xb, sub))
-            eb, gb, Hb = _gn_terms(views, target, xb, sub)
+            eb, gb, Hb = _gn_terms(views, target, xb, sub, proposal)
             if pp is not None:
                 dxb = xb - pm
                 gb = gb + (dxb @ pp if pp.ndim == 2 else np.einsum("sij,sj->si", pp, dxb))
@@ -378,10 +400,13 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         g = np.where(ok[:, None], g_new, g)
         H = np.where(ok[:, None, None], H_new, H)
         f = np.where(ok, f_new, f)
-        # converged when 95% of the particles' accepted steps are small against their local
-        # posterior spread (0.1 sd: below the Monte-Carlo resolution of a message)
+        # converged when, for 95% of the particles, the *next* Gauss-Newton step (known from
+        # the linearization just computed) is small against their local posterior spread
+        # (0.1 sd: below the Monte-Carlo resolution of a message); particles whose step was
+        # rejected count as settled
+        newton = -np.linalg.solve(H, g[..., None])[..., 0]
         sd = np.sqrt(np.maximum(np.diagonal(np.linalg.inv(H), axis1=-2, axis2=-1), 0.0))
-        rel = np.max(np.abs(t[:, None] * step) / np.maximum(sd, 1e-300), axis=1)
+        rel = np.max(np.abs(newton) / np.maximum(sd, 1e-300), axis=1)
         rel = np.where(ok, rel, 0.0)
         if not np.any(ok) or np.quantile(rel, 0.95) < 0.1:
             break
@@ -429,7 +454,12 @@ def _ridge_where_needed(H: np.ndarray, ref_prec: np.ndarray, null_precision: flo
     """``H + null_precision * ref_prec`` for particles whose H leaves a direction (almost) free."""
     Lr = np.linalg.cholesky(ref_prec)
     Li = np.linalg.inv(Lr)
-    rel = np.einsum("ij,sjk,lk->sil", Li, H, Li)
+    rel = Li @ H @ Li.T
+    try:  # the common case, every particle well constrained: one batched Cholesky
+        np.linalg.cholesky(rel - null_precision * np.eye(H.shape[-1]))
+        return H
+    except np.linalg.LinAlgError:
+        pass
     lam = np.linalg.eigvalsh(rel)[:, 0]
     weak = lam < null_precision
     if np.any(weak):
@@ -441,7 +471,8 @@ def _ridge_where_needed(H: np.ndarray, ref_prec: np.ndarray, null_precision: flo
 # ---- factor-to-variable messages --------------------------------------------------------
 def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
                    rng: np.random.Generator, *, mode: str = "auto", ref_prec: np.ndarray,
-                   null_precision: float = 1e-2, bandwidth="silverman", max_iter: int = 8) -> GaussianMixture:
+                   null_precision: float = 1e-2, bandwidth="silverman", max_iter: int = 8,
+                   max_step: float | None = 3.0) -> GaussianMixture:
     """Monte-Carlo message from ``view`` to ``target`` given draws of its other free keys.
 
     ``others`` maps each other free key to ``(S, dim)`` draws from its variable-to-
@@ -449,6 +480,12 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     its current belief). ``ref_prec: (d, d)`` is the target's reference precision
     (its current belief's), scaling the weak ridge ``null_precision * ref_prec`` that
     makes directions the factor leaves free proper. Returns a mixture of S components.
+
+    The Gauss-Newton proposals of (b) use the factor's cheap proposal Jacobians (a GP
+    factor leaves out the variance derivative: the weights correct any proposal), and
+    each nonlinear step is bounded to ``max_step`` standard deviations of ``ref_prec``
+    (``None``: unbounded), so a draw whose linearization is nearly flat in some
+    direction cannot jump far outside where the target's other information lies.
     """
     s = start.shape[0]
     if target in view.sample_targets and (mode == "sample" or (mode == "auto" and not view.linear)):
@@ -460,13 +497,22 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     if not view.linear_in(target):
         # where another key has the target's dimension (dynamics: x_t vs x_{t+1}), its draw
         # is often a far better Gauss-Newton start than an unpaired draw of the target
+        # (one stacked linearization of all candidates, reused as Gauss-Newton's first)
         alts = [others[k] for k in others if others[k].shape == start.shape]
         if alts:
-            cand = [start, *alts]
-            energies = np.stack([_energy([view], target, c, others) for c in cand])
-            best = np.argmin(np.where(np.isfinite(energies), energies, np.inf), axis=0)
-            start = np.stack(cand)[best, np.arange(s)]
-    x, e, H, _ = laplace([view], target, others, start, ridge=ridge, max_iter=max_iter)
+            c = len(alts) + 1
+            stacked = {k: np.tile(v, (c, 1)) for k, v in others.items()}
+            e_c, g_c, H_c = _gn_terms([view], target, np.concatenate([start, *alts]), stacked, True)
+            best = np.argmin(np.where(np.isfinite(e_c), e_c, np.inf).reshape(c, s), axis=0)
+            pick = best * s + np.arange(s)
+            start = np.concatenate([start, *alts])[pick]
+            start_terms = (e_c[pick], g_c[pick], H_c[pick])
+        else:
+            start_terms = None
+    else:
+        start_terms = None
+    x, e, H, _ = laplace([view], target, others, start, ridge=ridge, max_iter=max_iter, proposal=True,
+                         max_step=max_step, step_metric=ref_prec, start_terms=start_terms)
     H = _ridge_where_needed(H, ref_prec, null_precision)
     cov = np.linalg.inv(H)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))

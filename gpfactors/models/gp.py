@@ -512,7 +512,8 @@ class ExactGPPredictor:
         Absolute jitter the Cholesky of ``K`` needed (0.0 normally).
 
     Methods (``Z: (S, q)``): :meth:`mean`, :meth:`mean_var`, :meth:`mean_jacobian`,
-    :meth:`mean_var_jacobian`, and :meth:`mean_one` for one point ``z: (q,)``.
+    :meth:`mean_var_jacobian`, :meth:`mean_var_mean_jacobian` (no variance derivative),
+    and :meth:`mean_one` for one point ``z: (q,)``.
     Inputs are checked (shape, finiteness) except in :meth:`mean_one`.
     """
 
@@ -677,6 +678,26 @@ class ExactGPPredictor:
         mean = K @ self.alpha
         mean += self.mean_offset
         return mean, self._prepared.mean_grad(Z, cache)
+
+    def mean_var_mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean, var: (S, D)``, ``dmean: (S, D, q)``: no variance derivative.
+
+        One kernel cross-matrix serves the mean, its Jacobian and the variance (one
+        triangular product, no copy): about 60% of :meth:`mean_var_jacobian`'s cost. For
+        Gauss-Newton *proposals* (importance-corrected messages), where ``d var / dz``
+        may be left out.
+        """
+        Z = self._check_Z(Z)
+        prep = self._prepared
+        K, cache = prep.cross(Z)
+        mean = K @ self.alpha
+        mean += self.mean_offset
+        dmean = prep.mean_grad(Z, cache)  # before the triangular product overwrites K
+        VT = _trmm_lower(self.L_inv, K.T, trans=False)
+        V = VT.T
+        lat = prep.diag(Z) - np.einsum("ij,ij->i", V, V)
+        var, _ = self._variance(lat)
+        return mean, var, dmean
 
     def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean, var: (S, D)``, ``dmean, dvar: (S, D, q)`` (analytic).
