@@ -108,3 +108,47 @@ class TestSecondOrderWithTrainedGP(FactorContract):
 
         return GPDynamicsFactor.second_order(trained_predictor(2 * D + U_DIM, D), X(0), X(1), X(2),
                                              control=np.array([0.3, -0.2]))
+
+
+@pytest.mark.parametrize("which", ["analytic", "trained"])
+def test_proposal_jacobians_leave_out_only_the_variance_term(which):
+    """``proposal_residual``: the same r, Jacobians ``-dmean / sd`` (no ``dvar`` term): equal to
+    the exact ones where r = 0, different elsewhere. The trained GP uses its
+    ``mean_var_mean_jacobian``, the analytic predictor the generic fallback."""
+    from trained_gp import trained_predictor
+
+    predictor = AnalyticPredictor(D + 2, D, seed=4) if which == "analytic" else trained_predictor(D + 2, D)
+    f = GPDynamicsFactor(predictor, X(1), [X(0), U(0)], input_dims=[D, 2], base=X(0))
+    rng = np.random.default_rng(3)
+    batch = {X(0): rng.normal(size=(6, D)), U(0): rng.normal(size=(6, 2)), X(1): rng.normal(size=(6, D))}
+    r, exact = f.residual(batch, jacobians=True)
+    rp, prop = f.proposal_residual(batch)
+    np.testing.assert_array_equal(rp, r)
+    mean, var, dmean, _ = predictor.mean_var_jacobian(f.gp_inputs(batch))
+    np.testing.assert_allclose(prop[2], -dmean[:, :, D:] / np.sqrt(var)[:, :, None], rtol=1e-10, atol=1e-13)
+    assert np.abs(prop[2] - exact[2]).max() > 1e-6  # r != 0: the variance term matters
+    at_mean = {**batch, X(1): batch[X(0)] + mean}  # r = 0: the dvar term vanishes
+    r0, exact0 = f.residual(at_mean, jacobians=True)
+    _, prop0 = f.proposal_residual(at_mean)
+    assert np.abs(r0).max() < 1e-12
+    for a, b in zip(exact0, prop0):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+
+
+def test_exact_gp_mean_var_mean_jacobian_matches_the_full_jacobian():
+    from trained_gp import trained_predictor
+
+    from gpfactors.models.gp import ExactGPPredictor
+    from gpfactors.models.kernels import NumpyRBF
+
+    rng = np.random.default_rng(0)
+    X_tr = rng.uniform(-2, 2, size=(50, 3))
+    rbf = ExactGPPredictor.from_data(NumpyRBF(np.array([0.8, 1.2, 1.0]), variance=0.5), X_tr,
+                                     np.sin(X_tr[:, :2]), noise_var=1e-2, output_scales=np.ones(2))
+    for gp in (rbf, trained_predictor(3, 2)):
+        Z = rng.normal(size=(300, 3))  # >= the in-place triangular-product threshold
+        m, v, dm, _ = gp.mean_var_jacobian(Z)
+        m2, v2, dm2 = gp.mean_var_mean_jacobian(Z)
+        np.testing.assert_allclose(m2, m, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(v2, v, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(dm2, dm, rtol=1e-12, atol=1e-14)

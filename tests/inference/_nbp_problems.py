@@ -40,6 +40,75 @@ class RangeMeasurement(BatchedFactor):
         return r, [(diff / np.maximum(dist, 1e-12) / self.sigma)[:, None, :]]
 
 
+class NearlyLinearPull(BatchedFactor):
+    """Unary ``r = (x - c) / sigma + a sin(x)`` on a d-D key: one minimum near ``c``, so a
+    Gauss-Newton step from far away is about ``c - x`` long (nonlinear through the sine)."""
+
+    def __init__(self, key: int, c, sigma: float, a: float = 0.05):
+        self.c = np.asarray(c, dtype=np.float64)
+        super().__init__([key], [self.c.shape[0]], self.c.shape[0])
+        self.key, self.sigma, self.a = key, float(sigma), float(a)
+
+    def residual(self, batch, jacobians=False):
+        x = batch[self.key]
+        r = (x - self.c) / self.sigma + self.a * np.sin(x)
+        if not jacobians:
+            return r, None
+        S, d = x.shape
+        J = np.zeros((S, d, d))
+        J[:, np.arange(d), np.arange(d)] = 1.0 / self.sigma + self.a * np.cos(x)
+        return r, [J]
+
+
+class LinearTransition(BatchedFactor):
+    """Three-key linear DBN step ``r = (s_next - s - B a) / sigma``: a state ``s`` (d), an
+    action ``a`` (k) and the next state; ``B: (d, k)``."""
+
+    def __init__(self, s: int, a: int, s_next: int, B, sigma: float):
+        self.B = np.asarray(B, dtype=np.float64)
+        d, k = self.B.shape
+        super().__init__([s_next, s, a], [d, d, k], d)
+        self.s, self.a, self.s_next, self.sigma = s, a, s_next, float(sigma)
+
+    def residual(self, batch, jacobians=False):
+        r = (batch[self.s_next] - batch[self.s] - batch[self.a] @ self.B.T) / self.sigma
+        if not jacobians:
+            return r, None
+        S, d = r.shape
+        eye = np.broadcast_to(np.eye(d) / self.sigma, (S, d, d))
+        return r, [eye, -eye, np.broadcast_to(-self.B / self.sigma, (S, *self.B.shape))]
+
+
+def linear_dbn(T: int = 4, seed: int = 2):
+    """Loopy linear-Gaussian DBN: 2-D states ``x_t`` (prior on x0, noisy position priors on
+    the others), 1-D actions ``a_t`` with NO unary factor, ``x_{t+1} = x_t + B a_t + noise``
+    (``LinearTransition``) and action smoothness ``a_{t+1} - a_t ~ N(0, 0.5^2)``.
+
+    In time-major order the first forward sweep reaches each action before any factor
+    has sent it a message. Returns graph, initial and the keys.
+    """
+    from gtsam.symbol_shorthand import A as Act
+
+    rng = np.random.default_rng(seed)
+    B = np.array([[1.0], [0.5]])
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorVector(X(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.3)))
+    x, a = np.zeros(2), 0.4
+    for t in range(T):
+        initial.insert(X(t), np.zeros(2))
+        if t > 0:
+            graph.add(gtsam.PriorFactorVector(X(t), x + rng.normal(size=2) * 0.3, gtsam.noiseModel.Isotropic.Sigma(2, 0.3)))
+        if t + 1 < T:
+            initial.insert(Act(t), np.zeros(1))
+            graph.add(LinearTransition(X(t), Act(t), X(t + 1), B, 0.2))
+            if t + 2 < T:
+                graph.add(gtsam.BetweenFactorVector(Act(t), Act(t + 1), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
+            x = x + B[:, 0] * a + rng.normal(size=2) * 0.2
+            a = a + rng.normal() * 0.5
+    keys = [X(t) for t in range(T)] + [Act(t) for t in range(T - 1)]
+    return graph, initial, keys
+
+
 def linear_chain(T: int = 20, d: int = 2, seed: int = 1):
     """Prior on x0, correlated BetweenFactorVector steps, noisy position priors every 3rd step."""
     rng = np.random.default_rng(seed)

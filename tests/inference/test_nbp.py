@@ -10,10 +10,11 @@ from gtsam.symbol_shorthand import A, X
 
 from gpfactors.factors import LinearGaussianFactor, SmoothnessFactor
 from gpfactors.inference import GaussianMixture, nbp, nbp_init, nbp_step
+from gpfactors.inference.belief_propagation import state_beliefs as state_beliefs_of
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _nbp_problems import (RangeMeasurement, bimodal_pair, exact_marginals, grid_kl,  # noqa: E402
-                           linear_chain, loopy_cycle)
+from _nbp_problems import (LinearTransition, NearlyLinearPull, RangeMeasurement, bimodal_pair,  # noqa: E402
+                           exact_marginals, grid_kl, linear_chain, linear_dbn, loopy_cycle)
 
 MEAN_TOL = 0.1  # belief mean error in posterior standard deviations
 VAR_TOL = 0.15  # relative error of each marginal variance
@@ -275,3 +276,86 @@ def test_dbn_with_gp_dynamics_and_balance_prior():
     # (known limitation: with a few hundred particles the three-key GP factor's Monte-Carlo
     # messages to the actions are weight-degenerate, so the action beliefs move far less than
     # the MAP actions do; not asserted here)
+
+
+# ---- robustness: bounded Gauss-Newton steps, fallback draws, ESS diagnostics ----------------
+def test_bounded_gauss_newton_step_respects_the_metric_and_still_converges():
+    from gpfactors.inference.messages import FactorView, laplace
+
+    c = np.array([8.0, -6.0])
+    view = FactorView(NearlyLinearPull(X(0), c, sigma=0.5), 0, {X(0): 2}, {}, {X(0): np.zeros(2)})
+    assert not view.linear_in(X(0))
+    start = np.random.default_rng(0).normal(size=(50, 2)) * 0.1
+    metric = np.diag([4.0, 1.0])  # sds 0.5 and 1
+    free, *_ = laplace([view], X(0), {}, start, max_iter=1)
+    assert np.abs(free - c).max() < 0.5  # one unbounded step lands near the minimum ...
+    one, *_ = laplace([view], X(0), {}, start, max_iter=1, max_step=1.0, step_metric=metric)
+    dx = one - start
+    length = np.sqrt(np.einsum("si,ij,sj->s", dx, metric, dx))
+    assert length.max() <= 1.0 + 1e-9 and length.min() > 0.999  # ... a bounded one moves 1 sd
+    # along the Gauss-Newton direction
+    cosine = np.einsum("si,si->s", dx, free - start) / np.linalg.norm(dx, axis=1) / np.linalg.norm(free - start, axis=1)
+    assert cosine.min() > 0.99
+    exact, *_ = laplace([view], X(0), {}, start, max_iter=30)
+    bounded, *_ = laplace([view], X(0), {}, start, max_iter=30, max_step=1.0, step_metric=metric)
+    # both stop once the next step is below 0.1 sd (sd ~ sigma = 0.5): the same minimum
+    assert np.abs(bounded - exact).max() < 0.02
+    with pytest.raises(ValueError, match="max_step"):
+        nbp(*linear_chain(T=3)[:2], n_particles=10, max_step=0.0)
+
+
+@pytest.mark.slow
+def test_keys_awaiting_their_first_message_get_fallback_draws():
+    """Actions without unary factors: the first forward sweep reaches a_t before any factor
+    has spoken about it. The three-key transition still sends its forward messages (a_t drawn
+    from its reference prior; before the fallback those messages stayed empty until a later
+    iteration), and the loopy run settles on gtsam's means."""
+    graph, initial, keys = linear_dbn(T=4)
+    state = nbp_init(graph, initial, 300, schedule="forward-backward", message_mode="laplace")
+    assert not state.tree
+    state, _ = nbp_step(state, np.random.default_rng(0))
+    assert state.fallbacks > 0
+    forward = [(f, view.free[0]) for f, view in state.views.items() if len(view.free) == 3]
+    assert forward and all(state.messages[e] is not None for e in forward)
+    # the fallback only starts the loop: the run settles on gtsam's means (loopy Gaussian BP
+    # has exact means at its fixed point, not exact variances, so only means are compared)
+    exact = exact_marginals(graph, initial, keys)
+    beliefs = nbp(graph, initial, n_particles=1000, iterations=5, seed=0, tol=0.0, message_mode="laplace")
+    assert beliefs.diagnostics.fallbacks > 0
+    for k, (mean, cov) in exact.items():
+        z = np.abs(beliefs[k].mean() - mean) / np.sqrt(np.diag(cov))
+        assert z.max() < MEAN_TOL, (gtsam.DefaultKeyFormatter(k), z)
+
+
+def test_free_leaf_stays_uninformative_on_a_tree():
+    """A key with no evidence and no other factor is not given the fallback prior: on a tree
+    its factor's message stays empty and the answer stays exact."""
+    graph, initial, keys = linear_chain(T=6, d=2)
+    graph.add(gtsam.BetweenFactorVector(keys[-1], X(50), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.5)))
+    initial.insert(X(50), np.zeros(2))
+    exact = exact_marginals(graph, initial, keys)  # x50 itself has an improper marginal
+    beliefs = nbp(graph, initial, n_particles=200, seed=0)
+    assert beliefs.diagnostics.fallbacks == 0
+    for k, (mean, cov) in exact.items():
+        np.testing.assert_allclose(beliefs[k].mean(), mean, atol=1e-6)
+
+
+def test_message_effective_sample_sizes_are_reported():
+    n = 300
+    graph, initial, _ = linear_chain(T=8, d=2)
+    for mode in ("laplace", "auto"):
+        state = nbp_init(graph, initial, n, message_mode=mode)
+        state, _ = nbp_step(state, np.random.default_rng(1))
+        d = state_beliefs_of(state).diagnostics
+        assert set(d.ess) == {e for e in state.edges if state.messages[e] is not None}
+        ess = np.array(list(d.ess.values()))
+        assert np.all((ess >= 1.0) & (ess <= n + 1e-9)) and d.min_ess() == ess.min()
+    # a two-key linear step fixes the target exactly per draw (equal weights, ESS = n); the
+    # three-key transition's messages to the 1-D action are overdetermined per draw: the
+    # weights vary with how well each (x_t, x_{t+1}) pair fits, so the ESS drops
+    graph, initial, keys = linear_dbn(T=4)
+    d = nbp(graph, initial, n_particles=n, iterations=1, seed=0, message_mode="laplace").diagnostics
+    actions = {e: v for e, v in d.ess.items() if gtsam.Symbol(e[1]).chr() == ord("a")}
+    from_transitions = [v for (f, k), v in actions.items() if isinstance(graph.at(f), LinearTransition)]
+    assert from_transitions and max(from_transitions) < 0.9 * n
+    assert d.min_ess() == min(d.ess.values()) >= 1.0
