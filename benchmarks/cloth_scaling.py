@@ -125,13 +125,55 @@ def moe_step_seconds(model: MoCGPDM, repeats: int) -> float:
     return median_time(once, repeats=repeats)
 
 
+def plot(rows: list, png: Path) -> None:
+    """Training-step panel (when measured) and prediction-step panel, log scale, to ``png``."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    training = any("moe_step_ms" in r for r in rows)
+    fig, axes = plt.subplots(1, 2 if training else 1, figsize=(10 if training else 5.5, 4), squeeze=False)
+    ax = list(axes[0])
+    if training:
+        for key, label in (("cgpdm_step_ms", "CGPDM"), ("moe_step_ms", "MoCGPDM")):
+            pts = [(r["N"], r[key]) for r in rows if key in r]
+            if pts:
+                ax[0].plot(*zip(*pts), "o-", label=label)
+        ax[0].set(xlabel="training points N", ylabel="ms per optimization step", title="training step", yscale="log")
+    a = ax[-1]
+    for key, label in (("cgpdm_predict_var_ms", "CGPDM, mean + variance"), ("moe_predict_var_ms", "MoCGPDM, mean + variance"),
+                       ("cgpdm_predict_ms", "CGPDM, mean only"), ("moe_predict_ms", "MoCGPDM, mean only")):
+        pts = [(r["N"], r[key]) for r in rows if key in r]
+        if pts:
+            a.plot(*zip(*pts), "o-" if "variance" in label else "s--", label=label)
+    a.set(xlabel="training points N", ylabel="ms per prediction step (wall)", title="prediction step", yscale="log")
+    for x in ax:
+        x.legend()
+        x.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    print(f"wrote {png}")
+
+
 def main() -> int:
     args = parse_args("cloth_scaling", __doc__.splitlines()[0], extra=lambda p: (
         p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
         p.add_argument("--max-cgpdm-points", type=int, default=4080,
                        help="skip CGPDM above this many points (time)"),
+        p.add_argument("--max-dyn-points", type=int, default=None,
+                       help="MoCGPDM's dynamics N_max (default: the model's default)"),
+        p.add_argument("--replot", action="store_true", help="only redraw the plot from the JSON at --json"),
         p.add_argument("--predict-only", action="store_true",
                        help="time only the prediction steps (skip the training-step, Gibbs and gating columns)")))
+    if args.replot:
+        import json
+
+        plot(json.loads(Path(args.json).read_text())["rows"], Path(args.json).with_suffix(".png"))
+        return 0
     root = find_cloth_data()
     if root is None:
         print("benchmarks/cloth_scaling.py: real cloth data not found; skipped")
@@ -147,7 +189,7 @@ def main() -> int:
             N = 102 * n
             row = {"trajectories": n, "N": N}
             rng = np.random.default_rng(0)
-            moe = MoCGPDM(seed=0)
+            moe = MoCGPDM(seed=0, **({} if args.max_dyn_points is None else {"max_dyn_points": args.max_dyn_points}))
             moe.fit(train, loops=0, adam_steps=0, gating_steps=40)  # gates pre-trained (Sec. 3.3)
             moe._prev_t, moe._curr_t, moe._nxt_t = (torch.as_tensor(a) for a in (moe.prev, moe.curr, moe.nxt))
             row["map_experts"], row["dyn_experts"] = moe.n_experts
@@ -183,36 +225,10 @@ def main() -> int:
             sys.stdout.flush()
     print()
     print_table(rows)
-    write_json(args.json, {"setting": SETTING, "steps_per_loop": STEPS_PER_LOOP, "rows": rows})
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-        Ns = [r["N"] for r in rows]
-        for key, label in (("cgpdm_step_ms", "CGPDM"), ("moe_step_ms", "MoCGPDM")):
-            pts = [(r["N"], r[key]) for r in rows if key in r]
-            if pts:
-                ax[0].plot(*zip(*pts), "o-", label=label)
-        ax[0].set(xlabel="training points N", ylabel="ms per optimization step", title="training step", yscale="log")
-        for key, label in (("cgpdm_predict_var_ms", "CGPDM, mean + variance"), ("moe_predict_var_ms", "MoCGPDM, mean + variance"),
-                           ("cgpdm_predict_ms", "CGPDM, mean only"), ("moe_predict_ms", "MoCGPDM, mean only")):
-            pts = [(r["N"], r[key]) for r in rows if key in r]
-            if pts:
-                ax[1].plot(*zip(*pts), "o-" if "variance" in label else "s--", label=label)
-        ax[1].set(xlabel="training points N", ylabel="ms per prediction step", title="prediction step", yscale="log")
-        for a in ax:
-            a.legend()
-            a.grid(alpha=0.3)
-        fig.tight_layout()
-        png = Path(args.json).with_suffix(".png")
-        fig.savefig(png, dpi=120)
-        print(f"wrote {png}")
-        del Ns
-    except ImportError:
-        pass
+    write_json(args.json, {"setting": SETTING, "steps_per_loop": STEPS_PER_LOOP, "rows": rows,
+                           "max_dyn_points": MoCGPDM(**({} if args.max_dyn_points is None else
+                                                       {"max_dyn_points": args.max_dyn_points})).max_dyn_points})
+    plot(rows, Path(args.json).with_suffix(".png"))
     return 0
 
 
