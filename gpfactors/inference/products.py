@@ -490,39 +490,55 @@ def _row_block(n_cols: int, inner: int) -> int:
 def _conditional_cdf(f: _Info, mu_prev: np.ndarray, cov_prev: np.ndarray):
     """Label j's conditionals ``w_l N(mu_l; mu_prev_i, S + cov_prev)``, one row per proposal i.
 
-    ``mu_prev: (N, d)``, shared ``cov_prev: (d, d)``. Returns ``cdf: (N, M)``, row i the
-    normalized cumulative conditional of row i plus i (so the flattened array increases
-    and one ``searchsorted`` draws in many rows, see ``_draw_from_cdf``), and
-    ``log_z: (N,)``, each row's log normalizer (up to one shared constant).
+    ``mu_prev: (N, d)``, shared ``cov_prev: (d, d)``. Returns ``cdf: (N, M)``, the
+    cumulative sum over the flattened rows, so each row's cumulative conditional plus the
+    totals of the rows before it (one ``searchsorted`` then draws in many rows, see
+    ``_draw_from_cdf``), and ``log_z: (N,)``, each row's log normalizer (up to one shared
+    constant). Row i is shifted by the bound ``max log w + |z_i|^2 / 2`` of its entries
+    (no pass for the maximum); where every row underflows, by its exact maximum.
     """
     chol = np.linalg.cholesky(f.cov + cov_prev)
     w = np.linalg.inv(chol)
     zm, zo = f.mu @ w.T, mu_prev @ w.T
-    left = np.hstack([zo, np.ones((len(zo), 1))])
-    right_t = np.ascontiguousarray(np.hstack([zm, (f.log_w - 0.5 * (zm**2).sum(1))[:, None]]).T)
     n_rows = len(zo)
+    half_sq = 0.5 * (zo**2).sum(1)
+    right_t = np.ascontiguousarray(np.hstack([zm, (f.log_w - 0.5 * (zm**2).sum(1))[:, None], np.ones((f.n, 1))]).T)
     cdf = np.empty((n_rows, f.n))
-    log_z = np.empty(n_rows)
-    step = _row_block(f.n, left.shape[1])
-    for a in range(0, n_rows, step):
-        b = min(a + step, n_rows)
-        blk = cdf[a:b]
-        np.matmul(left[a:b], right_t, out=blk)
-        top = blk.max(1)
-        blk -= top[:, None]
-        np.exp(blk, out=blk)
-        np.cumsum(blk, axis=1, out=blk)
-        tot = blk[:, -1].copy()
-        blk *= (1.0 / tot)[:, None]
-        blk += np.arange(a, b, dtype=np.float64)[:, None]
-        log_z[a:b] = np.log(tot) + top
-    return cdf, log_z - 0.5 * (zo**2).sum(1)
+    step = _row_block(f.n, right_t.shape[0])
+
+    def fill(shift: np.ndarray) -> np.ndarray:
+        left = np.hstack([zo, np.ones((n_rows, 1)), -shift[:, None]])
+        ends = np.empty(n_rows)
+        total = 0.0
+        for a in range(0, n_rows, step):
+            b = min(a + step, n_rows)
+            flat = cdf[a:b].reshape(-1)
+            np.matmul(left[a:b], right_t, out=cdf[a:b])
+            np.exp(flat, out=flat)
+            np.cumsum(flat, out=flat)
+            flat += total
+            ends[a:b] = cdf[a:b, -1]
+            total = float(flat[-1])
+        return np.diff(ends, prepend=0.0)
+
+    shift = half_sq + float(f.log_w.max())
+    totals = fill(shift)
+    if not totals.max() > 1e-200:
+        shift = np.concatenate([(np.hstack([zo[a:a + step], np.ones((len(zo[a:a + step]), 1)),
+                                            np.zeros((len(zo[a:a + step]), 1))]) @ right_t).max(1)
+                                for a in range(0, n_rows, step)])
+        totals = fill(shift)
+    with np.errstate(divide="ignore"):
+        return cdf, np.log(totals) + shift - half_sq
 
 
 def _draw_from_cdf(cdf: np.ndarray, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One column index per entry of ``rows`` from the row-offset cdf of ``_conditional_cdf``."""
+    """One column index per entry of ``rows`` from the flattened cumulative rows of ``_conditional_cdf``."""
     width = cdf.shape[1]
-    flat = np.searchsorted(cdf.ravel(), rows + rng.random(len(rows)), side="right")
+    flat_cdf = cdf.reshape(-1)
+    start = np.where(rows > 0, flat_cdf[np.maximum(rows * width - 1, 0)], 0.0)
+    stop = cdf[rows, -1]
+    flat = np.searchsorted(flat_cdf, start + rng.random(len(rows)) * (stop - start), side="right")
     return np.clip(flat - rows * width, 0, width - 1)
 
 
@@ -532,72 +548,143 @@ def _systematic_sorted(cdf: np.ndarray, n: int, rng: np.random.Generator) -> np.
     return np.minimum(np.searchsorted(cdf, u, side="right"), len(cdf) - 1)
 
 
-def _pair_cdf(left: np.ndarray, right: np.ndarray, bound: float) -> np.ndarray:
-    """Flattened cumulative ``exp(left @ right.T - shift)``: ``(N0 * N1,)``.
+def _pair_cdfs(prop: "_PairProposal") -> tuple[np.ndarray, np.ndarray | None]:
+    """Flattened cumulative pair weights ``(M0 * M1,)``: of the pair product alone, and of the
+    pair product times the Gaussian summary (None where that underflows everywhere).
 
-    ``shift`` is ``bound``, an upper bound of the entries (so exp cannot overflow, and no
-    pass for the maximum is needed); where the true maximum is so far below it that the
-    sum underflows, the exact maximum is used instead.
+    The pair part is shifted by an upper bound of its entries (no pass for the maximum),
+    or by its exact maximum where the bound is so loose that the sum underflows.
     """
-    n0, n1 = len(left), len(right)
-    right_t = np.ascontiguousarray(right.T)
-    out = np.empty((n0, n1))
-    step = _row_block(n1, left.shape[1])
+    n0, n1 = len(prop.left_p), len(prop.right_p)
+    rp_t = np.ascontiguousarray(prop.right_p.T)
+    rg_t = np.ascontiguousarray(prop.right_g.T)
+    out_p = np.empty((n0, n1))
+    out_g = np.empty((n0, n1))
+    step = _row_block(n1, prop.left_p.shape[1] + prop.left_g.shape[1])
 
-    def fill(shift: float) -> float:
-        total = 0.0
+    def fill(shift: float) -> tuple[float, float]:
+        tot_p = tot_g = 0.0
         for a in range(0, n0, step):
-            blk = out[a:a + step]
-            np.matmul(left[a:a + step], right_t, out=blk)
-            blk -= shift
-            np.exp(blk, out=blk)
-            flat = blk.reshape(-1)
-            np.cumsum(flat, out=flat)
-            flat += total
-            total = float(flat[-1])
-        return total
+            bp, bg = out_p[a:a + step], out_g[a:a + step]
+            np.matmul(prop.left_p[a:a + step], rp_t, out=bp)
+            bp -= shift
+            np.exp(bp, out=bp)
+            np.matmul(prop.left_g[a:a + step], rg_t, out=bg)
+            np.exp(bg, out=bg)
+            bg *= bp
+            for blk, tot in ((bp, tot_p), (bg, tot_g)):
+                flat = blk.reshape(-1)
+                np.cumsum(flat, out=flat)
+                flat += tot
+            tot_p, tot_g = float(bp[-1, -1]), float(bg[-1, -1])
+        return tot_p, tot_g
 
-    if not fill(bound) > 1e-250:
-        top = max(float((left[a:a + step] @ right_t).max()) for a in range(0, n0, step))
-        if not fill(top) > 0:
+    prop.shift = prop.bound
+    tot_p, tot_g = fill(prop.shift)
+    if not tot_p > 1e-250:
+        prop.shift = max(float((prop.left_p[a:a + step] @ rp_t).max()) for a in range(0, n0, step))
+        tot_p, tot_g = fill(prop.shift)
+        if not tot_p > 0:
             raise FloatingPointError("pair weights of the product underflowed")
-    return out.reshape(-1)
+    return out_p.reshape(-1), (out_g.reshape(-1) if tot_g > 1e-280 else None)
 
 
-def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, oversample: int) -> np.ndarray:
+class _PairProposal:
+    """Pair weights of (f0, f1) and a Gaussian summary of the rest, as row-times-column factors.
+
+    ``log P(l0, l1) = left_p[l0] . right_p[l1] = log w0 + log w1 + log N(mu0; mu1, S0 + S1)``
+    (+ const) -- at most ``bound``; ``log G(l0, l1) = left_g[l0] . right_g[l1] =
+    log N(mu_01; m, inflation C + S_01)`` (+ const, at most 0), ``mu_01 = a0[l0] + a1[l1]``
+    the pair component's mean, (m, C) the product of the rest's moment-matched Gaussians.
+    """
+
+    def __init__(self, f0: _Info, f1: _Info, rest: Sequence[_Info], inflation: float):
+        self.prec01 = f0.prec + f1.prec
+        c01 = np.linalg.inv(self.prec01)
+        c01 = 0.5 * (c01 + c01.T)
+        k_pair = np.linalg.inv(f0.cov + f1.cov)
+        self.a0, self.a1 = f0.eta @ c01, f1.eta @ c01
+        m, c = _rest_gaussian(rest)
+        t_inv = np.linalg.inv(inflation * c + c01)
+        ones0, ones1 = np.ones((f0.n, 1)), np.ones((f1.n, 1))
+        self.left_p = np.hstack([f0.mu @ k_pair, (f0.log_w - 0.5 * _quad(f0.mu, k_pair))[:, None], ones0])
+        self.right_p = np.hstack([f1.mu, ones1, (f1.log_w - 0.5 * _quad(f1.mu, k_pair))[:, None]])
+        self.left_g = np.hstack([-(self.a0 @ t_inv), -0.5 * _quad(self.a0 - m, t_inv)[:, None], ones0])
+        self.right_g = np.hstack([self.a1, ones1, (self.a1 @ (t_inv @ m) - 0.5 * _quad(self.a1, t_inv))[:, None]])
+        self.bound = float(f0.log_w.max() + f1.log_w.max())
+        self.shift = self.bound
+
+    def reorder(self, p0: np.ndarray, p1: np.ndarray) -> None:
+        """Index the pair's components in the orders ``p0``, ``p1`` from now on."""
+        self.left_p, self.left_g, self.a0 = self.left_p[p0], self.left_g[p0], self.a0[p0]
+        self.right_p, self.right_g, self.a1 = self.right_p[p1], self.right_g[p1], self.a1[p1]
+
+    def log_pair(self, l0: np.ndarray, l1: np.ndarray) -> np.ndarray:
+        return np.einsum("ni,ni->n", self.left_p[l0], self.right_p[l1]) - self.shift
+
+    def log_summary(self, l0: np.ndarray, l1: np.ndarray) -> np.ndarray:
+        return np.einsum("ni,ni->n", self.left_g[l0], self.right_g[l1])
+
+
+def _morton_order(x: np.ndarray) -> np.ndarray:
+    """Permutation sorting the rows of ``x: (N, d)`` along a Z-order (Morton) curve.
+
+    Each coordinate (the first 31 at most) is quantized to ``62 // d`` bits over its range
+    and the bits are interleaved, so rows close in the order are close in space.
+    """
+    x = x[:, :31]
+    d = x.shape[1]
+    bits = max(1, 62 // d)
+    lo, hi = x.min(0), x.max(0)
+    q = ((x - lo) / np.where(hi > lo, hi - lo, 1.0) * ((1 << bits) - 1)).astype(np.int64)
+    code = np.zeros(len(x), dtype=np.int64)
+    for b in range(bits - 1, -1, -1):
+        for j in range(d):
+            code = (code << 1) | ((q[:, j] >> b) & 1)
+    return np.argsort(code, kind="stable")
+
+
+def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, oversample: int,
+                      defensive: float = 0.25, inflation: float = 1.5) -> np.ndarray:
     """Label tuples ``(n, k)`` for k >= 3 shared-covariance inputs by importance sampling.
 
-    Proposal: the labels ``(l_0, l_1)`` of the first two inputs drawn exactly (all
-    ``M_0 M_1`` pair weights) from their pair product times a Gaussian summary of the
-    rest, ``g(mu_01) = N(mu_01; m, C + S_01)`` (m, C: the product of the other inputs'
-    moment-matched Gaussians); then every further label ``l_j`` from its exact
+    Proposal for the labels ``(l_0, l_1)`` of the first two inputs, drawn exactly from all
+    ``M_0 M_1`` pair weights: the defensive mixture ``(1 - a) P G / Z_G + a P / Z_P`` of
+    the pair product P times a Gaussian summary of the rest, ``G(mu_01) = N(mu_01; m,
+    c C + S_01)`` (m, C: the product of the other inputs' moment-matched Gaussians, c =
+    ``inflation``), and the pair product alone (``a = defensive``: where the summary
+    misses a mode the product keeps -- a multimodal rest -- the pair part still proposes
+    it, and the weights stay bounded). Every further label is drawn from its exact
     conditional given the labels before it, x integrated out (Rao-Blackwellized). The
-    weight of a proposal is ``prod_j Z_j / g(mu_01)``, ``Z_j`` the normalizer of label
-    j's conditional, so the resampled tuples target the exact product. Proposals are
-    drawn and resampled systematically in the order of the pair index (stratified).
-    Cost O(M_0 M_1 + N sum_j M_j) for N = ``oversample * n`` proposals.
+    weight of a proposal is ``P prod_j Z_j / q``, ``Z_j`` the normalizer of label j's
+    conditional, so the resampled tuples target the exact product. Proposals are drawn
+    and resampled systematically in the order of the pair index (stratified). Cost
+    O(M_0 M_1 + N sum_j M_j) for N = ``oversample * n`` proposals.
     """
     f0, f1 = infos[0], infos[1]
-    prec01 = f0.prec + f1.prec
-    c01 = np.linalg.inv(prec01)
-    c01 = 0.5 * (c01 + c01.T)
-    k_pair = np.linalg.inv(f0.cov + f1.cov)
-    a0, a1 = f0.eta @ c01, f1.eta @ c01  # mu_01 = a0[l0] + a1[l1]
-    m, c = _rest_gaussian(infos[2:])
-    t_inv = np.linalg.inv(c + c01)
-    # log q(l0, l1) = log w0 + log w1 + log N(mu0; mu1, S0 + S1) + log N(mu_01; m, C + S_01) + const
-    u0 = f0.log_w - 0.5 * _quad(f0.mu, k_pair) - 0.5 * _quad(a0 - m, t_inv)
-    u1 = f1.log_w - 0.5 * _quad(f1.mu, k_pair) - 0.5 * _quad(a1, t_inv) + a1 @ (t_inv @ m)
-    left = np.hstack([f0.mu @ k_pair, -(a0 @ t_inv), u0[:, None], np.ones((f0.n, 1))])
-    right = np.hstack([f1.mu, a1, np.ones((f1.n, 1)), u1[:, None]])
-    # every entry is log w0 + log w1 minus two non-negative quadratic forms
+    prop = _PairProposal(f0, f1, infos[2:], inflation)
+    # components in space-filling order: systematic draws over the flattened pair index
+    # are then stratified in space as well as over labels
+    p0, p1 = _morton_order(f0.mu), _morton_order(f1.mu)
+    prop.reorder(p0, p1)
+    cdf_p, cdf_g = _pair_cdfs(prop)
     n_prop = oversample * n
-    flat = _systematic_sorted(_pair_cdf(left, right, float(f0.log_w.max() + f1.log_w.max())), n_prop, rng)
-    l0, l1 = np.divmod(flat, f1.n)
+    if cdf_g is None:
+        defensive = 1.0
+    n_def = int(np.ceil(defensive * n_prop))
+    flat = _systematic_sorted(cdf_p, n_def, rng)
+    if n_def < n_prop:
+        flat = np.sort(np.concatenate([flat, _systematic_sorted(cdf_g, n_prop - n_def, rng)]))
+    r0, r1 = np.divmod(flat, f1.n)  # in the reordered indexing
+    log_p = prop.log_pair(r0, r1)
+    log_q = np.log(defensive) + log_p - np.log(cdf_p[-1])
+    if defensive < 1.0:
+        log_q = np.logaddexp(log_q, np.log1p(-defensive) + log_p + prop.log_summary(r0, r1) - np.log(cdf_g[-1]))
+    log_w = log_p - log_q
+    pair_means = prop.a0[r0] + prop.a1[r1]
+    l0, l1 = p0[r0], p1[r1]
     labels = [l0, l1]
-    mu01 = a0[l0] + a1[l1]
-    log_w = 0.5 * _quad(mu01 - m, t_inv)
-    eta, prec = f0.eta[l0] + f1.eta[l1], prec01
+    eta, prec = f0.eta[l0] + f1.eta[l1], prop.prec01
     for j in range(2, len(infos)):
         f = infos[j]
         cov_prev = np.linalg.inv(prec)
@@ -609,9 +696,12 @@ def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, 
         lj = _draw_from_cdf(cdf, np.arange(n_prop), rng)
         labels.append(lj)
         eta, prec = eta + f.eta[lj], prec + f.prec
-    if not np.all(np.isfinite(log_w)):
+    if not np.any(np.isfinite(log_w)) or np.any(np.isnan(log_w)) or np.any(log_w == np.inf):
         raise FloatingPointError("importance weights of the product underflowed")
-    idx = _systematic_sorted(np.cumsum(np.exp(log_w - log_w.max())), n, rng)
+    # resample along a space-filling curve of the pair means: the rounding of systematic
+    # resampling then cancels between neighbours in space, not between random labels
+    order = _morton_order(pair_means)
+    idx = order[_systematic_sorted(np.cumsum(np.exp(log_w[order] - log_w.max())), n, rng)]
     out = np.stack([lab[idx] for lab in labels] + [_draw_from_cdf(cdf, idx, rng)], axis=1)
     return out[rng.permutation(n)]
 
