@@ -340,75 +340,72 @@ def laplace(views: Sequence[FactorView], target: int, others: Mapping[int, np.nd
         e_star = e_fac + np.einsum("si,si->s", g_fac, step) + 0.5 * np.einsum("si,sij,sj->s", step, H_fac, step)
         x = x + step
         return x, np.maximum(e_star, 0.0), H, objective(x, np.zeros(s))
-    # Gauss-Newton; the energy at a trial point comes with its next linearization, and
-    # only particles whose objective went up are backtracked (halved steps)
+    # Gauss-Newton, each particle until its own next step is small: the energy at a trial
+    # point comes with its next linearization; only particles whose objective went up are
+    # backtracked (energies only, then one linearization at the accepted points)
+    def sub_terms(idx, xx, energy_only=False):
+        sub = {k: v[idx] for k, v in others.items()}
+        if energy_only:
+            ee, gg, HH = _energy(views, target, xx, sub), None, None
+        else:
+            ee, gg, HH = _gn_terms(views, target, xx, sub, proposal)
+        tot = ee.copy()
+        if prior_prec is not None:
+            pp = prior_prec if prior_prec.ndim == 2 else prior_prec[idx]
+            dx = xx - prior_mean[idx]
+            if pp.ndim == 2:
+                tot += 0.5 * np.einsum("si,ij,sj->s", dx, pp, dx)
+                if gg is not None:
+                    gg, HH = gg + dx @ pp, HH + pp
+            else:
+                tot += 0.5 * np.einsum("si,sij,sj->s", dx, pp, dx)
+                if gg is not None:
+                    gg, HH = gg + np.einsum("sij,sj->si", pp, dx), HH + pp
+        if ridge is not None:
+            da = xx - anchor[idx]
+            tot += 0.5 * np.einsum("si,ij,sj->s", da, ridge, da)
+            if gg is not None:
+                gg, HH = gg + da @ ridge, HH + ridge
+        return ee, gg, HH, tot
+
+    e, g, H = np.array(e), np.array(g), np.array(H)
     f = objective(x, e)
     newton = -np.linalg.solve(H, g[..., None])[..., 0]
+    active = np.arange(s)
     for it in range(max_iter):
-        step = newton
+        step = newton[active]
         if max_step is not None:
             length = np.sqrt(np.maximum(np.einsum("si,ij,sj->s", step, metric, step), 0.0))
-            step *= np.minimum(1.0, max_step / np.maximum(length, 1e-300))[:, None]
-        x_new = x + step
-        e_new, g_new, H_new = full_terms(x_new)
-        f_new = objective(x_new, e_new)
-        t = np.ones(s)
-        bad = ~(f_new <= f + 1e-12 * np.abs(f))
+            step = step * np.minimum(1.0, max_step / np.maximum(length, 1e-300))[:, None]
+        x0, f0 = x[active], f[active]
+        x_new = x0 + step
+        e_new, g_new, H_new, f_new = sub_terms(active, x_new)
+        bad = ~(f_new <= f0 + 1e-12 * np.abs(f0))
         if np.any(bad):
-            # backtrack the particles whose objective went up: energies only, then one
-            # linearization at the accepted points
-            idx = np.flatnonzero(bad)
-            sub = {k: v[idx] for k, v in others.items()}
-            pm = None if prior_mean is None else prior_mean[idx]
-            pp = None if prior_prec is None else (prior_prec if prior_prec.ndim == 2 else prior_prec[idx])
-
-            def sub_objective(xb, eb):
-                tot = eb.copy()
-                if pp is not None:
-                    db = xb - pm
-                    tot += 0.5 * (np.einsum("si,ij,sj->s", db, pp, db) if pp.ndim == 2
-                                  else np.einsum("si,sij,sj->s", db, pp, db))
-                if ridge is not None:
-                    da = xb - anchor[idx]
-                    tot += 0.5 * np.einsum("si,ij,sj->s", da, ridge, da)
-                return tot
-
-            tb = np.ones(len(idx))
-            xb = x_new[idx]
-            fb = f_new[idx]
+            rows = np.flatnonzero(bad)
+            idx = active[rows]
+            tb = np.ones(len(rows))
+            xb, fb = x_new[rows], f_new[rows]
             for _ in range(3):
-                worse = ~(fb <= f[idx] + 1e-12 * np.abs(f[idx]))
+                worse = ~(fb <= f0[rows] + 1e-12 * np.abs(f0[rows]))
                 if not np.any(worse):
                     break
                 tb[worse] *= 0.25
-                xb = np.where(worse[:, None], x[idx] + tb[:, None] * step[idx], xb)
-                fb = sub_objective(xb, _energy(views, target, xb, sub))
-            eb, gb, Hb = _gn_terms(views, target, xb, sub, proposal)
-            if pp is not None:
-                dxb = xb - pm
-                gb = gb + (dxb @ pp if pp.ndim == 2 else np.einsum("sij,sj->si", pp, dxb))
-                Hb = Hb + pp
-            if ridge is not None:
-                gb = gb + (xb - anchor[idx]) @ ridge
-                Hb = Hb + ridge
-            x_new[idx], e_new[idx], g_new[idx], H_new[idx] = xb, eb, gb, Hb
-            t[idx] = tb
-            f_new = objective(x_new, e_new)
-        ok = f_new <= f + 1e-12 * np.abs(f)
-        x = np.where(ok[:, None], x_new, x)
-        e = np.where(ok, e_new, e)
-        g = np.where(ok[:, None], g_new, g)
-        H = np.where(ok[:, None, None], H_new, H)
-        f = np.where(ok, f_new, f)
-        # converged when, for 95% of the particles, the *next* Gauss-Newton step (known from
-        # the linearization just computed) is small against their local posterior spread
-        # (0.1 sd: below the Monte-Carlo resolution of a message); particles whose step was
-        # rejected count as settled
-        newton = -np.linalg.solve(H, g[..., None])[..., 0]
-        sd = np.sqrt(np.maximum(np.diagonal(np.linalg.inv(H), axis1=-2, axis2=-1), 0.0))
-        rel = np.max(np.abs(newton) / np.maximum(sd, 1e-300), axis=1)
-        rel = np.where(ok, rel, 0.0)
-        if not np.any(ok) or np.quantile(rel, 0.95) < 0.1:
+                xb = np.where(worse[:, None], x0[rows] + tb[:, None] * step[rows], xb)
+                fb = sub_terms(idx, xb, energy_only=True)[3]
+            eb, gb, Hb, fb = sub_terms(idx, xb)
+            x_new[rows], e_new[rows], g_new[rows], H_new[rows], f_new[rows] = xb, eb, gb, Hb, fb
+        ok = f_new <= f0 + 1e-12 * np.abs(f0)
+        acc = active[ok]
+        x[acc], e[acc], g[acc], H[acc], f[acc] = x_new[ok], e_new[ok], g_new[ok], H_new[ok], f_new[ok]
+        # a particle is done when its *next* Gauss-Newton step (known from the linearization
+        # just computed) is below 0.1 of its local posterior sd (below the Monte-Carlo
+        # resolution of a message), or when its step was rejected
+        newton[acc] = -np.linalg.solve(H[acc], g[acc][..., None])[..., 0]
+        sd = np.sqrt(np.maximum(np.diagonal(np.linalg.inv(H[acc]), axis1=-2, axis2=-1), 0.0))
+        rel = np.max(np.abs(newton[acc]) / np.maximum(sd, 1e-300), axis=1)
+        active = acc[rel >= 0.1]
+        if active.size == 0:
             break
     prior_term = objective(x, np.zeros(s))
     return x, e, H, prior_term

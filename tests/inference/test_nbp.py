@@ -296,10 +296,15 @@ def test_bounded_gauss_newton_step_respects_the_metric_and_still_converges():
     # along the Gauss-Newton direction
     cosine = np.einsum("si,si->s", dx, free - start) / np.linalg.norm(dx, axis=1) / np.linalg.norm(free - start, axis=1)
     assert cosine.min() > 0.99
-    exact, *_ = laplace([view], X(0), {}, start, max_iter=30)
     bounded, *_ = laplace([view], X(0), {}, start, max_iter=30, max_step=1.0, step_metric=metric)
-    # both stop once the next step is below 0.1 sd (sd ~ sigma = 0.5): the same minimum
-    assert np.abs(bounded - exact).max() < 0.02
+    # the minimum, per coordinate (the residual is separable): Newton to machine precision
+    sigma, a = 0.5, 0.05
+    x_min = c.copy()
+    for _ in range(50):
+        x_min -= ((x_min - c) / sigma + a * np.sin(x_min)) / (1.0 / sigma + a * np.cos(x_min))
+    sd = 1.0 / np.abs(1.0 / sigma + a * np.cos(x_min))
+    # Gauss-Newton stops once a particle's next step is below 0.1 of its sd
+    assert np.all(np.abs(bounded - x_min) < 0.1 * sd)
     with pytest.raises(ValueError, match="max_step"):
         nbp(*linear_chain(T=3)[:2], n_particles=10, max_step=0.0)
 
