@@ -26,12 +26,14 @@ method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L
 ``"importance"``
     Three or more shared-covariance inputs (kernel density estimates): importance
     sampling over label tuples. The first two labels are proposed exactly from all
-    ``M_0 M_1`` pair weights times a Gaussian summary of the other inputs, each further
-    label from its exact conditional given the labels before it (x integrated out); the
-    weight ``prod_j Z_j / g`` (conditional normalizers over the Gaussian summary) is
-    smooth, so the effective sample size stays near the proposal count. O(M^2 + n M)
-    instead of O(M^3). Other inputs: mixture importance sampling, propose from
-    ``(1/k) sum_j p_j``, weight by ``prod_j p_j / q``, resample.
+    ``M_0 M_1`` pair weights, times a Gaussian summary of the other inputs (mixed with a
+    pair-only share, chosen on a pilot, so a mode the summary misses is still proposed);
+    each further label from its exact conditional given the labels before it (x
+    integrated out). The weights are smooth (effective sample size ~0.9 of the 2n
+    proposals on the benchmark), proposals and resampling are systematic along Z-order
+    curves of the means (stratified in space). O(M^2 + n M) instead of O(M^3). Other
+    inputs: mixture importance sampling, propose from ``(1/k) sum_j p_j``, weight by
+    ``prod_j p_j / q``, resample.
 ``"multiscale"``
     Multiscale Gibbs sampling after Ihler, Sudderth, Freeman & Willsky (NIPS 2003): a
     KD-tree over each mixture's components, each node summarised by the moment-matched
@@ -644,21 +646,60 @@ def _morton_order(x: np.ndarray) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+_DEFENSIVE_GRID = (0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95)
+
+
+def _pilot_defensive(prop: "_PairProposal", cdf_p, cdf_g, infos: Sequence[_Info], p0, p1, n_pilot: int,
+                     rng: np.random.Generator) -> float:
+    """The pair-only share ``a`` of the proposal with the largest estimated effective sample size.
+
+    A pilot of ``n_pilot`` pairs, half from each part, gives the exact target weights of
+    three inputs (pair weight times the third label's normalizer); for each ``a`` in
+    ``_DEFENSIVE_GRID`` the ESS of ``a P / Z_P + (1 - a) P G / Z_G`` is estimated by
+    importance sampling from the half-half mixture.
+    """
+    f0, f1, f2 = infos
+    half = max(1, n_pilot // 2)
+    flat = np.concatenate([_systematic_sorted(cdf_p, half, rng), _systematic_sorted(cdf_g, half, rng)])
+    r0, r1 = np.divmod(flat, f1.n)
+    log_pair = prop.log_pair(r0, r1)
+    log_qp = log_pair - np.log(cdf_p[-1])
+    log_qg = log_pair + prop.log_summary(r0, r1) - np.log(cdf_g[-1])
+    cov01 = np.linalg.inv(prop.prec01)
+    cov01 = 0.5 * (cov01 + cov01.T)
+    _, log_z = _conditional_cdf(f2, (f0.eta[p0[r0]] + f1.eta[p1[r1]]) @ cov01, cov01)
+    log_t = log_pair + log_z
+    if not np.any(np.isfinite(log_t)):
+        return 0.5
+    log_half = np.logaddexp(log_qp, log_qg) - np.log(2.0)
+    first = logsumexp(log_t - log_half)
+    best, best_ess = 0.25, -np.inf
+    for a in _DEFENSIVE_GRID:
+        log_qa = np.logaddexp(np.log(a) + log_qp, np.log1p(-a) + log_qg)
+        log_ess = 2.0 * first - logsumexp(2.0 * log_t - log_qa - log_half)
+        if log_ess > best_ess:
+            best, best_ess = a, log_ess
+    return best
+
+
 def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, oversample: int,
-                      defensive: float = 0.25, inflation: float = 1.5) -> np.ndarray:
+                      defensive: float | None = None, inflation: float = 1.5) -> np.ndarray:
     """Label tuples ``(n, k)`` for k >= 3 shared-covariance inputs by importance sampling.
 
     Proposal for the labels ``(l_0, l_1)`` of the first two inputs, drawn exactly from all
     ``M_0 M_1`` pair weights: the defensive mixture ``(1 - a) P G / Z_G + a P / Z_P`` of
     the pair product P times a Gaussian summary of the rest, ``G(mu_01) = N(mu_01; m,
     c C + S_01)`` (m, C: the product of the other inputs' moment-matched Gaussians, c =
-    ``inflation``), and the pair product alone (``a = defensive``: where the summary
-    misses a mode the product keeps -- a multimodal rest -- the pair part still proposes
-    it, and the weights stay bounded). Every further label is drawn from its exact
+    ``inflation``), and the pair product alone (share ``a = defensive``: where the
+    summary misses a mode the product keeps -- a multimodal rest -- the pair part still
+    proposes it, and the weights stay bounded). ``defensive=None``: for three inputs the
+    share of largest estimated effective sample size on a pilot (``_pilot_defensive``),
+    else 0.25. Every further label is drawn from its exact
     conditional given the labels before it, x integrated out (Rao-Blackwellized). The
     weight of a proposal is ``P prod_j Z_j / q``, ``Z_j`` the normalizer of label j's
     conditional, so the resampled tuples target the exact product. Proposals are drawn
-    and resampled systematically in the order of the pair index (stratified). Cost
+    and resampled systematically along Z-order curves of the component and pair means
+    (stratified in space; the draws are not independent, like systematic resampling). Cost
     O(M_0 M_1 + N sum_j M_j) for N = ``oversample * n`` proposals.
     """
     f0, f1 = infos[0], infos[1]
@@ -671,6 +712,9 @@ def _importance_pairs(infos: Sequence[_Info], n: int, rng: np.random.Generator, 
     n_prop = oversample * n
     if cdf_g is None:
         defensive = 1.0
+    elif defensive is None:
+        defensive = 0.25 if len(infos) != 3 else _pilot_defensive(
+            prop, cdf_p, cdf_g, infos, p0, p1, min(256, max(32, n_prop // 8)), rng)
     n_def = int(np.ceil(defensive * n_prop))
     flat = _systematic_sorted(cdf_p, n_def, rng)
     if n_def < n_prop:

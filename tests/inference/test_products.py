@@ -170,3 +170,21 @@ def test_importance_pair_proposal_survives_far_apart_inputs():
     se = np.sqrt(np.diag(exact.covariance()) / 2000)
     assert np.all(np.abs(x.mean(0) - exact.mean()) < 5 * se)
     np.testing.assert_allclose(np.cov(x.T), exact.covariance(), rtol=0.15, atol=5e-4)
+
+
+def test_importance_keeps_a_mode_the_gaussian_summary_misses():
+    """4-D KDEs with 2%, 50% and 98% of their components in the right-hand mode: the
+    product splits about evenly, but the Gaussian summary of the 2% (or 98%) input
+    nearly excludes one mode. The defensive pair-only share keeps it, in every input order
+    (without it the right-hand share came out 0.499 and 0.509 here, off by 3-4 se)."""
+    rng = np.random.default_rng(21)
+    mixtures = []
+    for frac in (0.02, 0.5, 0.98):
+        right = np.arange(150) < max(1, round(frac * 150))
+        mixtures.append(GaussianMixture.kde(np.where(right[:, None], 2.0, -2.0) + rng.normal(size=(150, 4)) * 0.7))
+    reference = product(mixtures, 20_000, np.random.default_rng(0), method="exact").samples
+    share = (reference.mean(1) > 0).mean()
+    assert 0.45 < share < 0.6
+    for order in ([0, 1, 2], [2, 1, 0], [1, 2, 0]):
+        x = product([mixtures[j] for j in order], 4000, np.random.default_rng(3), method="importance").samples
+        assert abs((x.mean(1) > 0).mean() - share) < 0.015, order
