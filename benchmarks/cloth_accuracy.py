@@ -66,6 +66,8 @@ def main() -> int:
         p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
         p.add_argument("--setups", default=None, help="comma-separated setups (setting folders and/or 'mixed')"),
         p.add_argument("--loops", type=int, default=8, help="MoCGPDM loops at most (default: %(default)s)"),
+        p.add_argument("--max-dyn-points", type=int, default=None,
+                       help="MoCGPDM's dynamics N_max (default: the model's default)"),
         p.add_argument("--models", default="cgpdm,mocgpdm,baselines",
                        help="comma-separated subset of cgpdm, mocgpdm, baselines (default: %(default)s)")))
     root = find_cloth_data()
@@ -102,11 +104,13 @@ def main() -> int:
                     models["cgpdm"] = cg
                 if "mocgpdm" in wanted:
                     t0 = time.perf_counter()
-                    moe = MoCGPDM(seed=0)
+                    moe = MoCGPDM(seed=0, **({} if args.max_dyn_points is None else
+                                             {"max_dyn_points": args.max_dyn_points}))
                     rep = moe.fit(train, loops=2 if args.quick else args.loops, adam_steps=30 if args.quick else 100)
                     res["mocgpdm_train_s"] = time.perf_counter() - t0
                     res["mocgpdm_loops"] = rep.loops
                     res["mocgpdm_experts"] = list(moe.n_experts)
+                    res["mocgpdm_max_dyn_points"] = moe.max_dyn_points
                     models["mocgpdm"] = moe
                 if "baselines" in wanted:
                     models.update(fit_baselines(train, latent_dim=5))

@@ -206,15 +206,17 @@ class MoCGPDM(CGPDM):
     ----------
     max_map_points, max_dyn_points : int
         ``N_max`` of the mapping and of the dynamics experts (the dynamics cap must hold
-        one trajectory's ``T - 2`` triples). Default 150 and 510: five trajectories of 102
-        steps per dynamics expert. Measured (BENCHMARKS.md, cloth_accuracy): with 300
-        (three trajectories) a dynamics expert generalizes poorly to new large swings —
-        on the 120-degree swings with 10 training trajectories the experts alone scored
-        4.7-9.9% and a one-trajectory expert 17.7%, the mixture 5.7% against CGPDM's 4.2%;
-        with 510 the mixture scores 4.5%. The price is prediction time: the dynamics
-        gates stay broad (trajectories overlap in the dynamics inputs), so every
-        dynamics expert is evaluated and a predict+var step costs about
-        ``N * N_max`` instead of ``N^2`` (pass 300 for the faster mixture).
+        one trajectory's ``T - 2`` triples). Default 150 and 300 (three trajectories of 102
+        steps per dynamics expert). The dynamics cap trades accuracy for speed (measured,
+        BENCHMARKS.md cloth_accuracy / cloth_scaling): a dynamics expert of three
+        trajectories generalizes poorly to new 120-degree large swings (10 training
+        trajectories: the experts alone 4.7-9.9%, the mixture 5.7% against CGPDM's 4.2%);
+        with 510 (five trajectories) the mixture scores 4.5%, within CGPDM's interval. But
+        the dynamics gates stay broad (whole trajectories overlap in the dynamics inputs),
+        so every dynamics expert is evaluated: a predict+var step costs about
+        ``N * N_max`` (CGPDM ``N^2``) and a training step ``N * N_max^2``; at N = 1530, 510
+        makes the training step 4.5x instead of ~9x faster than CGPDM's and the
+        predict+var step ~20% slower than with 300.
     alpha_map, alpha_dyn : float
         Dirichlet-process concentrations (0: never open a new expert).
     map_experts, dyn_experts : int or None
@@ -231,7 +233,7 @@ class MoCGPDM(CGPDM):
     model_type = "mocgpdm"
 
     def __init__(self, latent_dim: int = 5, frame: str = "auto", neighbours: int = 3, linear_term: bool = True,
-                 noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 510,
+                 noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
                  alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
                  dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed"):
         super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,
