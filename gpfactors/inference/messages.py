@@ -583,6 +583,8 @@ def apply_evidence(mixture: GaussianMixture, views: Sequence[FactorView], target
     """
     if not views:
         return mixture
+    if mixture.shared and divide is None and all(v.linear and v.free == [target] for v in views):
+        return _kalman_shared(mixture, views, target)
     mu = mixture.means
     n, d = mu.shape
     cov0 = mixture.covariances
@@ -612,6 +614,26 @@ def apply_evidence(mixture: GaussianMixture, views: Sequence[FactorView], target
     w = np.exp(log_w - logsumexp(log_w))
     h = bandwidth_factor(y, w, "silverman")
     return _as_mixture(y, (h * h) * cov, log_w)
+
+
+def _kalman_shared(mixture: GaussianMixture, views: Sequence[FactorView], target: int) -> GaussianMixture:
+    """``apply_evidence`` for linear unary evidence on a shared-kernel mixture: one Kalman
+    gain for every component (shared posterior covariance), closed-form weights."""
+    blocks = [v.affine() for v in views]
+    A = np.vstack([b[0][target] for b in blocks])  # (m, d)
+    c = np.concatenate([b[1] for b in blocks])  # (m,)
+    S = mixture.shared_covariance
+    P0 = np.linalg.inv(S)
+    P = P0 + A.T @ A
+    cov = np.linalg.inv(P)
+    cov = 0.5 * (cov + cov.T)
+    mu = mixture.means
+    x = mu - (mu @ A.T + c) @ (A @ cov)  # x* = mu - cov A' (A mu + c)
+    r = x @ A.T + c
+    dx = x - mu
+    log_z = (-0.5 * np.einsum("sm,sm->s", r, r) - 0.5 * np.einsum("si,ij,sj->s", dx, P0, dx)
+             - 0.5 * np.linalg.slogdet(S)[1] - 0.5 * _logdet(P[None])[0])
+    return GaussianMixture(x, cov, log_weights=mixture.log_weights + log_z)
 
 
 def evidence_belief(views: Sequence[FactorView], target: int, start: np.ndarray, n: int, rng: np.random.Generator,

@@ -364,3 +364,25 @@ def test_message_effective_sample_sizes_are_reported():
     from_transitions = [v for (f, k), v in actions.items() if isinstance(graph.at(f), LinearTransition)]
     assert from_transitions and max(from_transitions) < 0.9 * n
     assert d.min_ess() == min(d.ess.values()) >= 1.0
+
+
+def test_shared_kernel_kalman_update_matches_the_per_component_path():
+    """Linear evidence on a shared-kernel mixture (one Kalman gain for all components)
+    equals the per-component Laplace update of the same mixture stored unshared."""
+    from gpfactors.inference.messages import FactorView, apply_evidence
+
+    rng = np.random.default_rng(4)
+    C = np.array([[1.0, 0.5], [0.0, 1.0], [0.3, -0.2]])
+    f = LinearGaussianFactor(X(0), C, np.array([0.2, 0.3, 0.5]), measured=np.array([0.4, -0.1, 0.2]))
+    g = gtsam.PriorFactorVector(X(0), np.array([0.1, 0.3]), gtsam.noiseModel.Isotropic.Sigma(2, 0.8))
+    views = [FactorView(h, i, {X(0): 2}, {}, {X(0): np.zeros(2)}) for i, h in enumerate([f, g])]
+    means, cov = rng.normal(size=(200, 2)), np.array([[0.3, 0.1], [0.1, 0.2]])
+    log_w = rng.normal(size=200)
+    shared = GaussianMixture(means, cov, log_weights=log_w)
+    unshared = GaussianMixture(means, np.broadcast_to(cov, (200, 2, 2)).copy(), log_weights=log_w)
+    assert shared.shared and not unshared.shared
+    a = apply_evidence(shared, views, X(0), np.random.default_rng(0))
+    b = apply_evidence(unshared, views, X(0), np.random.default_rng(0))
+    np.testing.assert_allclose(a.means, b.means, atol=1e-12)
+    np.testing.assert_allclose(a.covariances, b.covariances, atol=1e-12)
+    np.testing.assert_allclose(a.log_weights, b.log_weights, atol=1e-10)
