@@ -492,18 +492,31 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
         return GaussianMixture.kde(draws, bandwidth=bandwidth)
     ridge = 1e-9 * ref_prec
     if not view.linear_in(target):
-        # where another key has the target's dimension (dynamics: x_t vs x_{t+1}), its draw
-        # is often a far better Gauss-Newton start than an unpaired draw of the target
-        # (one stacked linearization of all candidates, reused as Gauss-Newton's first)
+        # where another key has the target's dimension (dynamics: x_t vs x_{t+1}), its paired
+        # draw is usually a far better Gauss-Newton start than an unpaired draw of the target:
+        # start from the best such draw (one stacked linearization, reused as Gauss-Newton's
+        # first), and try the unpaired draw only where that start is still more than
+        # max_step (default 3) sd of the target from its Gauss-Newton target
         alts = [others[k] for k in others if others[k].shape == start.shape]
         if alts:
-            c = len(alts) + 1
-            stacked = {k: np.tile(v, (c, 1)) for k, v in others.items()}
-            e_c, g_c, H_c = _gn_terms([view], target, np.concatenate([start, *alts]), stacked, True)
+            c = len(alts)
+            cand = np.concatenate(alts)
+            stacked = {k: np.tile(v, (c, 1)) for k, v in others.items()} if c > 1 else others
+            e_c, g_c, H_c = _gn_terms([view], target, cand, stacked, True)
             best = np.argmin(np.where(np.isfinite(e_c), e_c, np.inf).reshape(c, s), axis=0)
             pick = best * s + np.arange(s)
-            start = np.concatenate([start, *alts])[pick]
-            start_terms = (e_c[pick], g_c[pick], H_c[pick])
+            x0, e0, g0, H0 = cand[pick], e_c[pick], g_c[pick], H_c[pick]
+            with np.errstate(invalid="ignore", over="ignore"):
+                step = -np.linalg.solve(H0 + ridge, g0[..., None])[..., 0]
+                reach = np.sqrt(np.einsum("si,ij,sj->s", step, ref_prec, step))
+                far = ~(reach <= (3.0 if max_step is None else max_step)) | ~np.isfinite(e0)
+            if np.any(far):
+                idx = np.flatnonzero(far)
+                e_u, g_u, H_u = _gn_terms([view], target, start[idx], {k: v[idx] for k, v in others.items()}, True)
+                better = np.isfinite(e_u) & ~(e_u >= e0[idx])
+                rows = idx[better]
+                x0[rows], e0[rows], g0[rows], H0[rows] = start[rows], e_u[better], g_u[better], H_u[better]
+            start, start_terms = x0, (e0, g0, H0)
         else:
             start_terms = None
     else:
