@@ -7,14 +7,16 @@ system), a prior on ``x_0`` and a linear 5-D observation ``z_t = C x_t + v`` of 
 step (``LinearGaussianFactor``, full rank in the latent as a PCA observation model is). The graph is a chain, so one forward-backward
 iteration is the whole of NBP: forward messages are the GP's predictive Gaussian per
 particle (the factor is affine in its output), backward messages the per-particle
-linearization of the GP with importance weights. Reports seconds per sweep (median
-of repeats) and the belief error against the simulated truth.
+linearization of the GP with importance weights. Reports seconds per sweep (wall and
+process CPU, median of repeats; the load average at the start), the belief error
+against the simulated truth, and the effective sample sizes of the messages.
 
     python benchmarks/nbp_chain.py [--quick] [--json PATH] [--particles N] [--repeats R]
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -79,22 +81,30 @@ def main() -> int:
     repeats = 1 if args.quick else args.repeats
     graph, initial, truth = build(T)
     rows = []
+    load = os.getloadavg()[0]
     for r in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         beliefs = nbp(graph, initial, n_particles=n, iterations=1, seed=r, max_newton=args.max_newton)
-        sec = time.perf_counter() - t0
+        sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         est = np.array([beliefs[X(t)].mean() for t in range(T)])
         sd = np.array([np.sqrt(np.diag(beliefs[X(t)].covariance())) for t in range(T)])
         rmse = float(np.sqrt(np.mean((est - truth) ** 2)))
         z = np.abs(est - truth) / sd
-        rows.append({"repeat": r, "seconds_per_sweep": sec, "messages": beliefs.diagnostics.messages,
+        ess = np.array(list(beliefs.diagnostics.ess.values()))
+        rows.append({"repeat": r, "seconds_per_sweep": sec, "cpu_seconds": cpu,
+                     "messages": beliefs.diagnostics.messages,
                      "rmse_vs_truth": rmse, "mean_belief_sd": float(sd.mean()),
-                     "coverage_2sd": float(np.mean(z < 2.0))})
+                     "coverage_2sd": float(np.mean(z < 2.0)),
+                     "min_message_ess": float(ess.min()), "median_backward_ess": float(np.median(ess[ess < n - 1e-6]))
+                     if np.any(ess < n - 1e-6) else float(n)})
     print_table(rows)
     med = float(np.median([r["seconds_per_sweep"] for r in rows]))
     summary = {"T": T, "latent_dim": D, "particles": n, "max_newton": args.max_newton,
-               "median_seconds_per_sweep": med, "target_seconds": 5.0,
-               "meets_target": med < 5.0}
+               "median_seconds_per_sweep": med,
+               "median_cpu_seconds": float(np.median([r["cpu_seconds"] for r in rows])),
+               "load_average_1min_at_start": load,
+               "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
+               "target_seconds": 5.0, "meets_target": med < 5.0}
     print(summary)
     write_json(args.json, {"rows": rows, "summary": summary})
     return 0
