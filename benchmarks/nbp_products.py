@@ -127,7 +127,7 @@ def moment_errors(x: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> tuple[flo
 
 def main() -> int:
     args = parse_args("nbp_products", __doc__.splitlines()[0],
-                      extra=lambda p: p.add_argument("--repeats", type=int, default=9,
+                      extra=lambda p: p.add_argument("--repeats", type=int, default=15,
                                                      help="seeds per method and size (default %(default)s)"))
     sizes = [50, 100] if args.quick else [100, 300, 1000]
     repeats = 2 if args.quick else args.repeats
