@@ -45,8 +45,8 @@ method here draws label tuples L (one per output sample), then ``x ~ N(mu_L, S_L
 point; the default ``"auto"`` (``auto_method``) is ``"exact"`` where that is cheap (one
 or two mixtures; three kernel density estimates up to ``EXACT_LIMIT`` = 3e7 label
 tuples, about M = 310 each), ``"importance"`` for three or more kernel density
-estimates beyond that (at M = 1000 in 4-D as accurate as exact sampling and ~8x
-faster, see ``benchmarks/nbp_products.py``), and ``"multiscale"`` otherwise.
+estimates beyond that (at M = 1000 in 4-D as accurate as exact sampling in 1/6 to 1/7
+of its time, see ``benchmarks/nbp_products.py``), and ``"multiscale"`` otherwise.
 """
 
 from __future__ import annotations
@@ -778,8 +778,8 @@ def auto_method(mixtures: Sequence[GaussianMixture], exact_limit: int = EXACT_LI
       ``M_0 M_1 M_2 <= exact_limit`` label tuples (the O(M^3) matrix-product sampler;
       ``EXACT_LIMIT`` = 3e7, about M = 310 each, where it takes ~20 ms here);
     - ``"importance"`` for three or more shared-covariance inputs beyond that (the
-      pair-product proposal: O(M^2 + n M) instead of O(M^3), as accurate as exact
-      sampling at M = 1000 and about 8x faster, see ``benchmarks/nbp_products.py``);
+      pair-product proposal: O(M^2 + n M) instead of O(M^3); at M = 1000 in 4-D 0.88x
+      the exact sampler's MMD^2 in 1/6 to 1/7 of its time, ``benchmarks/nbp_products.py``);
     - ``"multiscale"`` otherwise (per-component covariances, too many tuples).
     """
     mixtures = _check_mixtures(mixtures)

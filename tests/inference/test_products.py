@@ -141,7 +141,8 @@ def test_default_for_large_products_matches_exact(extra):
     mixtures = three_mixtures(shared=True)
     if extra:
         rng = np.random.default_rng(5)
-        mixtures.append(GaussianMixture(rng.normal(size=(10, 2)) * 0.8, np.diag([0.6, 0.5]), weights=rng.random(10) + 0.2))
+        mixtures.append(GaussianMixture(rng.normal(size=(10, 2)) * 0.8, np.diag([0.6, 0.5]),
+                                        weights=rng.random(10) + 0.2))
     exact = exact_product(mixtures)
     res = product(mixtures, N_DRAWS, np.random.default_rng(11), exact_limit=100)
     assert res.method == "importance" and res.labels.shape == (N_DRAWS, len(mixtures))
