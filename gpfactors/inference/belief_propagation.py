@@ -182,10 +182,11 @@ class NBPState:
 
     def __init__(self, graph, initial, n_particles, evidence, ordering, schedule, damping, tol,
                  product_method, message_mode, bandwidth, prior_scale, null_precision, max_newton,
-                 belief_particles, max_step=3.0):
+                 belief_particles, max_step=3.0, integrate_kernels="linear"):
         self.n = n_particles
         self.max_step = max_step
         self.prior_scale = prior_scale
+        self.integrate_kernels = integrate_kernels
         self.belief_particles = belief_particles
         self.evidence_oversample = 4
         self.damping = damping
@@ -363,7 +364,9 @@ class NBPState:
                 msg = linear_message(view, v, u, src, ref_prec=ref, null_precision=self.null_precision)
                 self.message_count += 1
                 return self._damped(factor, v, msg, rng)
-        others = {}
+        others, kernels = {}, {}
+        sampled = v in view.sample_targets and (self.message_mode == "sample"
+                                                or (self.message_mode == "auto" and not view.linear))
         for u in view.free:
             if u == v:
                 continue
@@ -372,7 +375,13 @@ class NBPState:
                 if not self.awaiting(u, factor):
                     return None  # u is uninformative (a free leaf): so is the message
                 src = self.fallback(u)  # nothing known about u *yet*: its weak reference prior
-            others[u] = src.sample(self.n, rng, balanced=True)
+            if (not sampled and not kernels and src.shared and view.linear_in(u)
+                    and (self.integrate_kernels is True or (self.integrate_kernels == "linear" and view.linear))):
+                # the residual is affine in u: integrate u over its kernels (component means)
+                others[u] = src.means[src.sample_components(self.n, rng)]
+                kernels[u] = src.shared_covariance
+            else:
+                others[u] = src.sample(self.n, rng, balanced=True)
         start_src = self.outgoing(v, factor, rng) or self.beliefs.get(v)
         if start_src is not None:
             start = start_src.sample(self.n, rng)
@@ -382,7 +391,7 @@ class NBPState:
             ref = self.prior_prec[v]
         msg = factor_message(view, v, others, start, rng, mode=self.message_mode, ref_prec=ref,
                              null_precision=self.null_precision, bandwidth=self.bandwidth,
-                             max_iter=self.max_newton, max_step=self.max_step)
+                             max_iter=self.max_newton, max_step=self.max_step, kernels=kernels or None)
         self.message_count += 1
         return self._damped(factor, v, msg, rng)
 
@@ -532,7 +541,8 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
              ordering: Sequence[int] | None = None, schedule: str = "auto", damping: float = 0.0,
              tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD, message_mode: str = "auto",
              bandwidth="silverman", prior_scale: float = 1.0, null_precision: float = 1e-2,
-             max_newton: int = 3, belief_particles: int | None = None, max_step: float | None = 3.0) -> NBPState:
+             max_newton: int = 3, belief_particles: int | None = None, max_step: float | None = 3.0,
+             integrate_kernels: bool | str = "linear") -> NBPState:
     """Validate the inputs and build the NBP state (see ``nbp`` for the arguments)."""
     if not isinstance(graph, gtsam.NonlinearFactorGraph):
         raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
@@ -556,6 +566,8 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
         raise ValueError(f"prior_scale must be positive, got {prior_scale}")
     if max_step is not None and not (np.isfinite(max_step) and max_step > 0):
         raise ValueError(f"max_step must be positive or None, got {max_step}")
+    if integrate_kernels not in (True, False, "linear"):
+        raise ValueError(f"integrate_kernels must be True, False or 'linear', got {integrate_kernels!r}")
     ev = {}
     for k, val in (evidence or {}).items():
         arr = np.atleast_1d(np.asarray(val, dtype=np.float64))
@@ -566,7 +578,8 @@ def nbp_init(graph, initial, n_particles: int = 500, *, evidence: Mapping[int, S
         ev[int(k)] = arr
     return NBPState(graph, initial, int(n_particles), ev, ordering, schedule, float(damping), float(tol),
                     product_method, message_mode, bandwidth, float(prior_scale), float(null_precision),
-                    int(max_newton), int(belief_particles), None if max_step is None else float(max_step))
+                    int(max_newton), int(belief_particles), None if max_step is None else float(max_step),
+                    integrate_kernels)
 
 
 class StepInfo(NamedTuple):
@@ -627,7 +640,7 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         damping: float = 0.0, tol: float = 0.05, product_method: str = DEFAULT_PRODUCT_METHOD,
         message_mode: str = "auto", bandwidth="silverman", prior_scale: float = 1.0,
         null_precision: float = 1e-2, max_newton: int = 3, belief_particles: int | None = None,
-        max_step: float | None = 3.0) -> Beliefs:
+        max_step: float | None = 3.0, integrate_kernels: bool | str = "linear") -> Beliefs:
     """Nonparametric belief propagation: marginal beliefs of every unobserved key.
 
     Parameters
@@ -674,6 +687,14 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
     max_step : bound on each nonlinear Gauss-Newton step of a message proposal, in
         standard deviations of the target's current spread (its message to the factor,
         else its belief, else the reference prior); ``None``: unbounded.
+    integrate_kernels : for linearization messages, a key the factor is affine in enters at
+        the centres of its message's kernels with the factor integrated over each kernel
+        analytically (``messages.KernelIntegratedView``) instead of at point draws.
+        ``"linear"`` (default): only for linear factors, where it is exact per component
+        (a three-key linear step's messages to an action: ESS 69 -> 167 of 500);
+        ``True``: also nonlinear ones (a GP factor's output; less weight noise, but the
+        Laplace shape of each component changes -- measured as a shift of ~0.6 sd on the
+        nbp_chain benchmark, see BENCHMARKS.md); ``False``: never.
     belief_particles : components of each final belief (default ``4 * n_particles``:
         beliefs are drawn once per iteration, so a finer belief is cheap and lowers
         the Monte-Carlo error of its moments and mode).
@@ -689,7 +710,8 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
     state = nbp_init(graph, initial, n_particles, evidence=evidence, ordering=ordering, schedule=schedule,
                      damping=damping, tol=tol, product_method=product_method, message_mode=message_mode,
                      bandwidth=bandwidth, prior_scale=prior_scale, null_precision=null_precision,
-                     max_newton=max_newton, belief_particles=belief_particles, max_step=max_step)
+                     max_newton=max_newton, belief_particles=belief_particles, max_step=max_step,
+                     integrate_kernels=integrate_kernels)
     for _ in range(int(iterations)):
         state, _info = nbp_step(state, rng)
         if state.converged:

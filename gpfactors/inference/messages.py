@@ -466,10 +466,62 @@ def _ridge_where_needed(H: np.ndarray, ref_prec: np.ndarray, null_precision: flo
 
 
 # ---- factor-to-variable messages --------------------------------------------------------
+class KernelIntegratedView:
+    """A factor view with one other key ``w`` integrated out over a Gaussian kernel.
+
+    For a residual affine in ``w`` (a GP dynamics factor in its output), with ``w`` at a
+    component mean ``w_s`` of its message and the message's shared kernel ``K``,
+    ``int exp(-||r||^2 / 2) N(w; w_s, K) dw = |C|^-1/2 exp(-r' C^-1 r / 2)``,
+    ``C = I + J_w K J_w'``: the residual is re-whitened by ``C`` (``r_c = L_C^-1 r``,
+    Jacobians likewise, ``C`` held fixed in the Jacobians: a proposal), and
+    ``half_logdet_c`` gives the ``0.5 log|C|`` the message weights add. Drawing ``w`` as
+    kernel centres instead of points removes the kernel's share of the weight noise.
+    """
+
+    def __init__(self, view: FactorView, w: int, kernel: np.ndarray):
+        self.view, self.w, self.kernel = view, w, np.asarray(kernel, dtype=np.float64)
+        self.free = view.free
+        self.name = view.name
+        self.linear = view.linear
+        self._last = None
+
+    def linear_in(self, key: int) -> bool:
+        return self.view.linear  # C depends on the other keys (and the target) otherwise
+
+    def _whiten(self, batch, target: int | None):
+        r, jac = self.view.residual(batch, jacobians=True, proposal=True)
+        Jw = jac[self.w]
+        C = Jw @ self.kernel @ np.swapaxes(Jw, 1, 2)
+        C[:, np.arange(C.shape[1]), np.arange(C.shape[1])] += 1.0
+        L = np.linalg.cholesky(C)
+        rc = np.linalg.solve(L, r[:, :, None])[:, :, 0]
+        half_logdet = np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), -1)
+        Jc = None if target is None else np.linalg.solve(L, jac[target])
+        return rc, Jc, half_logdet
+
+    def residual(self, batch, jacobians: bool = False, proposal: bool = False):
+        """Re-whitened residual ``(S, m)`` and, if asked, ``{target: (S, m, d)}`` only."""
+        rc, Jc, _ = self._whiten(batch, self._target if jacobians else None)
+        return rc, ({self._target: Jc} if jacobians else None)
+
+    def for_target(self, target: int) -> "KernelIntegratedView":
+        self._target = target
+        return self
+
+    def log_potential(self, batch) -> np.ndarray:
+        rc, _, _ = self._whiten(batch, None)
+        return -0.5 * np.einsum("sm,sm->s", rc, rc)
+
+    def energy_with_logdet(self, batch) -> np.ndarray:
+        """``0.5 ||r_c||^2 + 0.5 log|C|`` per particle: the integrated factor's ``-log``."""
+        rc, _, half_logdet = self._whiten(batch, None)
+        return 0.5 * np.einsum("sm,sm->s", rc, rc) + half_logdet
+
+
 def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
                    rng: np.random.Generator, *, mode: str = "auto", ref_prec: np.ndarray,
                    null_precision: float = 1e-2, bandwidth="silverman", max_iter: int = 8,
-                   max_step: float | None = 3.0) -> GaussianMixture:
+                   max_step: float | None = 3.0, kernels: Mapping[int, np.ndarray] | None = None) -> GaussianMixture:
     """Monte-Carlo message from ``view`` to ``target`` given draws of its other free keys.
 
     ``others`` maps each other free key to ``(S, dim)`` draws from its variable-to-
@@ -483,6 +535,11 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     each nonlinear step is bounded to ``max_step`` standard deviations of ``ref_prec``
     (``None``: unbounded), so a draw whose linearization is nearly flat in some
     direction cannot jump far outside where the target's other information lies.
+
+    ``kernels = {w: K (dim_w, dim_w)}`` (one key, optional, for (b) only): ``others[w]``
+    are component means of w's message, whose shared kernel covariance is ``K``, and the
+    residual is affine in w; the factor is then integrated over each kernel analytically
+    (``KernelIntegratedView``) instead of at a point draw.
     """
     s = start.shape[0]
     if target in view.sample_targets and (mode == "sample" or (mode == "auto" and not view.linear)):
@@ -490,6 +547,11 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
         if not np.all(np.isfinite(draws)):
             raise FloatingPointError(f"{view.name} produced non-finite samples of {key_name(target)}")
         return GaussianMixture.kde(draws, bandwidth=bandwidth)
+    integrated = None
+    if kernels:
+        (w, K), = kernels.items()
+        integrated = KernelIntegratedView(view, w, K).for_target(target)
+        view = integrated
     ridge = 1e-9 * ref_prec
     if not view.linear_in(target):
         # where another key has the target's dimension (dynamics: x_t vs x_{t+1}), its paired
@@ -529,7 +591,10 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     log_w = -e - 0.5 * _logdet(H)
     if not view.linear_in(target):
         y = _draw(x, cov, rng)
-        e_y = _energy([view], target, y, others)
+        if integrated is None:
+            e_y = _energy([view], target, y, others)
+        else:
+            e_y = integrated.energy_with_logdet({**{k: others[k] for k in view.free if k != target}, target: y})
         dy = y - x
         e_lin = e + 0.5 * np.einsum("si,sij,sj->s", dy, H, dy)
         log_w = log_w + np.clip(e_lin - e_y, -50.0, 50.0)

@@ -358,12 +358,18 @@ def test_message_effective_sample_sizes_are_reported():
     # a two-key linear step fixes the target exactly per draw (equal weights, ESS = n); the
     # three-key transition's messages to the 1-D action are overdetermined per draw: the
     # weights vary with how well each (x_t, x_{t+1}) pair fits, so the ESS drops
+    # with point draws; integrating x_{t+1} over its kernels (the default for linear
+    # factors) removes that share of the weight noise
     graph, initial, keys = linear_dbn(T=4)
-    d = nbp(graph, initial, n_particles=n, iterations=1, seed=0, message_mode="laplace").diagnostics
-    actions = {e: v for e, v in d.ess.items() if gtsam.Symbol(e[1]).chr() == ord("a")}
-    from_transitions = [v for (f, k), v in actions.items() if isinstance(graph.at(f), LinearTransition)]
-    assert from_transitions and max(from_transitions) < 0.9 * n
-    assert d.min_ess() == min(d.ess.values()) >= 1.0
+    mean_ess = {}
+    for integrate in (False, "linear"):
+        d = nbp(graph, initial, n_particles=n, iterations=1, seed=0, message_mode="laplace",
+                integrate_kernels=integrate).diagnostics
+        to_actions = [v for (f, k), v in d.ess.items()
+                      if gtsam.Symbol(k).chr() == ord("a") and isinstance(graph.at(f), LinearTransition)]
+        assert to_actions and d.min_ess() == min(d.ess.values()) >= 1.0
+        mean_ess[integrate] = float(np.mean(to_actions))
+    assert mean_ess[False] < 0.5 * n and mean_ess["linear"] > 1.5 * mean_ess[False]
 
 
 def test_shared_kernel_kalman_update_matches_the_per_component_path():
@@ -386,3 +392,21 @@ def test_shared_kernel_kalman_update_matches_the_per_component_path():
     np.testing.assert_allclose(a.means, b.means, atol=1e-12)
     np.testing.assert_allclose(a.covariances, b.covariances, atol=1e-12)
     np.testing.assert_allclose(a.log_weights, b.log_weights, atol=1e-10)
+
+
+def test_kernel_integrated_linear_messages_are_exact():
+    """Laplace-mode messages through linear factors with the other key integrated over its
+    kernels (``integrate_kernels="linear"``, the default) are exact per component: the
+    Monte-Carlo chain matches gtsam.Marginals to round-off, and point draws
+    (``integrate_kernels=False``) only to Monte-Carlo accuracy."""
+    graph, initial, keys = linear_chain(T=20, d=2)
+    exact = exact_marginals(graph, initial, keys)
+    integrated = nbp(graph, initial, n_particles=300, seed=0, message_mode="laplace")
+    points = nbp(graph, initial, n_particles=300, seed=0, message_mode="laplace", integrate_kernels=False)
+    err_i = max(np.abs(integrated[k].mean() - m).max() for k, (m, _) in exact.items())
+    err_p = max(np.abs(points[k].mean() - m).max() for k, (m, _) in exact.items())
+    assert err_i < 1e-6 < 1e-3 < err_p
+    for k, (mean, cov) in exact.items():
+        np.testing.assert_allclose(integrated[k].covariance(), cov, rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="integrate_kernels"):
+        nbp(graph, initial, n_particles=10, integrate_kernels="always")
