@@ -12,18 +12,27 @@ process CPU, median of repeats; the load average at the start), the belief error
 against the simulated truth, and the effective sample sizes of the messages.
 
     python benchmarks/nbp_chain.py [--quick] [--json PATH] [--particles N] [--repeats R]
+
+BLAS runs single-threaded unless ``OPENBLAS_NUM_THREADS`` (or ``OMP_NUM_THREADS`` /
+``MKL_NUM_THREADS``) is set: the sweep is thin GEMMs (1000 x 200 x 4..16) and batched
+4 x 4 algebra, where OpenBLAS's second thread costs more than it gives on this shared
+2-core box (measured 3.5x slower wall time at load ~6, see BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
 import os
-import sys
-import time
-from pathlib import Path
 
-import gtsam
-import numpy as np
-from gtsam.symbol_shorthand import X
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy is imported; an explicit setting wins
+
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import gtsam  # noqa: E402
+import numpy as np  # noqa: E402
+from gtsam.symbol_shorthand import X  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import parse_args, print_table, write_json  # noqa: E402
@@ -103,7 +112,7 @@ def main() -> int:
                "median_seconds_per_sweep": med,
                "median_cpu_seconds": float(np.median([r["cpu_seconds"] for r in rows])),
                "load_average_1min_at_start": load,
-               "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
+               "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
                "target_seconds": 5.0, "meets_target": med < 5.0}
     print(summary)
     write_json(args.json, {"rows": rows, "summary": summary})
