@@ -1,7 +1,8 @@
 """Dynamic imitation (imitation paper Fig. 4): trials until the inferred motion stays balanced.
 
 For the squat and the one-legged balance (3 seeds each; ``--quick``: 1 seed, fewer
-trials) and one real DeepMimic mocap clip: the balance duration of kinematic replay
+trials) and real DeepMimic mocap clips (``--clip``, default ``punch,kick``: kick is a
+one-legged motion like the paper's one-legged balance, punch a fast whole-body strike): the balance duration of kinematic replay
 (it falls), the first trial whose motion stays balanced for the whole motion (overall
 and among the constrained trials), its RMS joint error to the demonstration, the wall
 time of the whole loop and the median time of one inference (``--inference``, default
@@ -28,8 +29,9 @@ from _harness import parse_args, print_table, write_json
 def extra(parser):
     parser.add_argument("--inference", choices=("map", "nbp"), default="map")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
-    parser.add_argument("--clip", default="punch", help="DeepMimic clip for the mocap row ('' to skip)")
-    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each seed-0 loop")
+    parser.add_argument("--clip", default="punch,kick",
+                        help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
+    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each loop's final model")
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--runs", default="", help="comma-separated motion:seed pairs to run instead of the default set")
 
@@ -77,7 +79,7 @@ def main():
     t0 = time.perf_counter()
     jobs = [(m, s) for m in ("squat", "one-leg") for s in range(n_seeds)]
     if args.clip:
-        jobs.append((args.clip, 0))
+        jobs += [(c, 0) for c in args.clip.split(",") if c]
     if args.runs:
         jobs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",")]
     for motion, seed in jobs:
@@ -93,11 +95,14 @@ def main():
         cols.append("nbp_inference_s")
     print_table(rows, cols)
     demo_rows = [r for r in rows if r["motion"] in ("squat", "one-leg")]
-    target = all(r["first_full"] is not None and r["first_full"] <= n_boot + n_con for r in demo_rows)
-    target_con = all(r["first_full_constrained"] is not None for r in demo_rows)
-    print(f"target (full balance within {n_boot}+{n_con} trials, squat and one-leg, every seed): "
-          f"{'met' if target else 'NOT met'}; by a constrained trial for every seed: "
-          f"{'yes' if target_con else 'no'}; whole benchmark {total:.0f} s")
+    target = target_con = None
+    if demo_rows:
+        target = all(r["first_full"] is not None and r["first_full"] <= n_boot + n_con for r in demo_rows)
+        target_con = all(r["first_full_constrained"] is not None for r in demo_rows)
+        print(f"target (full balance within {n_boot}+{n_con} trials, squat and one-leg, every seed run): "
+              f"{'met' if target else 'NOT met'}; by a constrained trial for every seed: "
+              f"{'yes' if target_con else 'no'}")
+    print(f"whole benchmark {total:.0f} s")
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
                            "inference": args.inference, "particles": args.particles, "target_met": target,
                            "target_met_by_constrained_trials": target_con, "total_seconds": total})

@@ -20,7 +20,10 @@ Factors:
 - the forward model ``P(s_{t+1} | s_t, a_t)`` (Sec. IV): an ``ImitationDynamicsFactor``,
   a ``GPDynamicsFactor`` on the forward GP that can also ``sample`` ``s_t`` and ``a_t``
   from the backward GPs ``P(s_t | s_{t+1}, a_t)`` and ``P(a_t | s_t, s_{t+1})`` (Sec. V:
-  "rather than invert the Gaussian process we simply learn backward Gaussian processes");
+  "rather than invert the Gaussian process we simply learn backward Gaussian processes"),
+  or (``action_message="forward"``) draw the lambda-message to ``a_t`` through the forward
+  GP itself (``ImitationDynamicsFactor.sample_action_forward``; the action GP learns
+  little more than ``a_t = k_{t+1}``, so its messages barely carry the balance evidence);
 - the balance evidence (Eq. 3, b_t = 1): ``BalancePrior`` on the ``d_t`` part of ``S(t)``,
   t = 1..T, added only for constrained trials.
 """
@@ -184,7 +187,8 @@ class ImitationDynamicsFactor(GPDynamicsFactor):
     - ``s_t`` from the backward GP ``P(s_t | s_{t+1}, a_t)`` (input ``[s_{t+1}; a_t]``);
     - ``a_t`` from the action GP ``P(a_t | s_t, s_{t+1})`` (input ``[s_t; s_{t+1}]``);
 
-    so ``sample_targets`` lists all three keys whose GP is given.
+    so ``sample_targets`` lists all three keys whose GP is given; with ``action_proposal``
+    the ``a_t`` draws come from ``sample_action_forward`` (the forward GP's lambda-message).
 
     Parameters
     ----------
