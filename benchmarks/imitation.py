@@ -12,7 +12,7 @@ MAP; ``--nbp-timing`` also times one NBP inference on each loop's final model).
 Target (against Fig. 4): full balance within 20 bootstrap + 20 constrained trials for
 both motions and every seed.
 
-    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp] [--runs M:S,...]
+    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp] [--nbp-iterations N] [--runs M:S,...]
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ def extra(parser):
                         help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
     parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each loop's final model")
     parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--nbp-iterations", type=int, default=1, help="NBP forward-backward iterations")
     parser.add_argument("--runs", default="", help="comma-separated motion:seed pairs to run instead of the default set")
 
 
@@ -40,7 +41,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con):
     from gpfactors.models.imitation_loop import ImitationConfig, infer_actions, motion_preset, run_imitation
 
     cfg = ImitationConfig(bootstrap_trials=n_boot, constrained_trials=n_con, inference=args.inference,
-                          particles=args.particles, noise=motion_preset(motion), workers=2)
+                          particles=args.particles, nbp_iterations=args.nbp_iterations, noise=motion_preset(motion),
+                          workers=2)
     res = run_imitation(demos, cfg, seed=seed)
     T = res.motion_length
     full = [t for t in res.trials if t.balance_duration >= T]
@@ -104,7 +106,8 @@ def main():
               f"{'yes' if target_con else 'no'}")
     print(f"whole benchmark {total:.0f} s")
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
-                           "inference": args.inference, "particles": args.particles, "target_met": target,
+                           "inference": args.inference, "particles": args.particles,
+                           "nbp_iterations": args.nbp_iterations, "target_met": target,
                            "target_met_by_constrained_trials": target_con, "total_seconds": total})
 
 
