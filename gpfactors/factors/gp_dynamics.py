@@ -23,9 +23,11 @@ class GPDynamicsFactor(BatchedFactor):
         r(z) = (x_next - x_base - mean(z)) / sqrt(var(z))          r: (D,)
 
     so ``error = 0.5 ||r||^2`` and ``log_potential = -error``. The Gaussian normaliser
-    ``-0.5 * sum(log(2 pi var(z)))`` is *omitted*: gtsam errors are least-squares
+    ``-0.5 * sum(log(2 pi var(z)))`` is *omitted* there: gtsam errors are least-squares
     terms, so MAP with this factor minimises the Mahalanobis term only (its Jacobians
     do include ``d var / d z``, the variance's dependence on the inputs).
+    :meth:`log_density` is the full log predictive density (normaliser included): the
+    factor as a conditional density, which NBP's messages weight with.
 
     Parameters
     ----------
@@ -128,6 +130,26 @@ class GPDynamicsFactor(BatchedFactor):
 
     def residual(self, batch, jacobians=False):
         return self._residual_rows(batch, self._rows, jacobians)
+
+    def residual_and_log_normalizer(self, batch) -> tuple[np.ndarray, np.ndarray]:
+        """``r: (S, D)`` and the Gaussian normaliser ``-0.5 sum_d log(2 pi var_d(z)): (S,)``
+        from one predictor call (``batch`` as for ``residual``, not re-validated)."""
+        Z = self.gp_inputs(batch, self._rows["control"])
+        mean, var = self.predictor.mean_var(Z)
+        check_prediction(type(self).__name__, mean, var, (Z.shape[0], self.residual_dim))
+        err = batch[self.target] - mean
+        if self.base is not None:
+            err = err - batch[self.base]
+        return err / np.sqrt(var), -0.5 * np.log(2.0 * np.pi * var).sum(1)
+
+    def log_density(self, batch) -> np.ndarray:
+        """``log N(x_next; x_base + mean(z), diag(var(z)))`` per particle: ``(S,)``.
+
+        ``log_potential`` (``-error``) plus the normaliser ``-0.5 sum log(2 pi var(z))``
+        that gtsam's error leaves out; ``batch`` maps every key to ``(S, dim)`` (checked).
+        """
+        r, norm = self.residual_and_log_normalizer(self.check_batch(batch))
+        return norm - 0.5 * np.einsum("sd,sd->s", r, r)
 
     def proposal_residual(self, batch):
         """Residual ``r: (S, D)`` and *proposal* Jacobians (one ``(S, D, dim_k)`` per key).

@@ -18,6 +18,8 @@ class GPObservationFactor(BatchedFactor):
 
     As in :class:`GPDynamicsFactor`, ``error = 0.5 ||r||^2`` omits the normaliser
     ``0.5 * sum(log(2 pi var(x)[obs]))``; the Jacobian includes ``d var / d x``.
+    :meth:`log_density` is the full log predictive density of the observed components
+    (normaliser included), which NBP's messages and evidence weight with.
 
     Parameters
     ----------
@@ -91,6 +93,22 @@ class GPObservationFactor(BatchedFactor):
         # dr/dx = -(dmean + 0.5 r dvar / sd) / sd
         dx = -(dmean + (0.5 * r * inv_sd)[:, :, None] * dvar) * inv_sd[:, :, None]
         return r, [dx]
+
+    def residual_and_log_normalizer(self, batch) -> tuple[np.ndarray, np.ndarray]:
+        """``r: (S, n_obs)`` and ``-0.5 sum_obs log(2 pi var(x)): (S,)`` from one predictor
+        call (``batch`` as for ``residual``, not re-validated)."""
+        X = batch[self.key]
+        mean, var = self.predictor.mean_var(X)
+        check_prediction(type(self).__name__, mean, var, (X.shape[0], self.predictor.output_dim))
+        if not self._all:
+            mean, var = mean[:, self.observed], var[:, self.observed]
+        return (self._y_obs[None] - mean) / np.sqrt(var), -0.5 * np.log(2.0 * np.pi * var).sum(1)
+
+    def log_density(self, batch) -> np.ndarray:
+        """``log N(y[obs]; mean(x)[obs], diag(var(x)[obs]))`` per particle: ``(S,)``
+        (``log_potential`` plus the normaliser; ``batch[key]: (S, q)``, checked)."""
+        r, norm = self.residual_and_log_normalizer(self.check_batch(batch))
+        return norm - 0.5 * np.einsum("sd,sd->s", r, r)
 
     def sample_observation(self, batch, rng: np.random.Generator) -> np.ndarray:
         """Draw full observations ``y: (S, D)`` from the GP predictive given ``batch[key]: (S, q)``."""

@@ -34,6 +34,14 @@ Unary factors and observed variables are evidence (``apply_evidence``): each com
 of a product of incoming messages is updated by the Laplace approximation of
 ``component x evidence`` (exact Kalman update for linear evidence), with an
 importance-sampling correction for nonlinear evidence.
+
+Weights use each factor's *density* (``FactorView.log_density``): ``-error`` for most
+factors, plus the Gaussian normaliser ``-0.5 log det(2 pi V(z))`` for the GP factors
+(``log_density``, ``residual_and_log_normalizer``), which are conditional densities whose
+gtsam error leaves that input-dependent term out. So the linearization messages (b) and
+nonlinear evidence agree with the ``sample`` messages (a), which draw from the normalised
+predictive. Gauss-Newton itself still minimises ``error`` (a proposal; the weights
+correct it).
 """
 
 from __future__ import annotations
@@ -76,6 +84,8 @@ class FactorView:
         self.free: list[int] = [k for k in self.keys if k not in evidence]
         self.evidence = {k: np.asarray(evidence[k], dtype=np.float64) for k in self.keys if k in evidence}
         self.batched = isinstance(factor, BatchedFactor)
+        # a conditional density with an input-dependent normaliser (the GP factors)
+        self.has_density = self.batched and hasattr(factor, "residual_and_log_normalizer")
         if self.batched:
             self.sample_targets = tuple(k for k in factor.sample_targets if k in self.free)
         else:
@@ -193,6 +203,20 @@ class FactorView:
         r, _ = self.residual(batch)
         return -0.5 * np.einsum("sm,sm->s", r, r)
 
+    def energy_and_normalizer(self, batch: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+        """``error: (S,)`` and, for a factor with a density (``has_density``), its log
+        normaliser ``(S,)`` (else None), from one evaluation."""
+        if self.has_density:
+            r, norm = self.factor.residual_and_log_normalizer(self._full_batch(batch))
+            return 0.5 * np.einsum("sm,sm->s", r, r), norm
+        return -self.log_potential(batch), None
+
+    def log_density(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
+        """What NBP weights with: ``log_potential`` plus the factor's log normaliser where it
+        is a conditional density with one (GP factors), ``(S,)``."""
+        e, norm = self.energy_and_normalizer(batch)
+        return -e if norm is None else norm - e
+
     def sample(self, target: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
         """Draw the target given the other keys (factor must list it in sample_targets)."""
         full = self._full_batch(batch)
@@ -255,6 +279,19 @@ def _energy(views, target, x, others) -> np.ndarray:
         batch[target] = x
         e -= v.log_potential(batch)
     return e
+
+
+def _energy_and_normalizer(views, target, x, others) -> tuple[np.ndarray, np.ndarray]:
+    """Summed ``error`` and summed log normalisers (0 for factors without one): ``(S,)`` each."""
+    e, norm = np.zeros(x.shape[0]), np.zeros(x.shape[0])
+    for v in views:
+        batch = {k: others[k] for k in v.free if k != target}
+        batch[target] = x
+        ev, nv = v.energy_and_normalizer(batch)
+        e += ev
+        if nv is not None:
+            norm += nv
+    return e, norm
 
 
 def _gn_terms(views, target, x, others, proposal=False):
@@ -513,9 +550,13 @@ class KernelIntegratedView:
         return -0.5 * np.einsum("sm,sm->s", rc, rc)
 
     def energy_with_logdet(self, batch) -> np.ndarray:
-        """``0.5 ||r_c||^2 + 0.5 log|C|`` per particle: the integrated factor's ``-log``."""
+        """``0.5 ||r_c||^2 + 0.5 log|C|`` (minus the factor's log normaliser where it has
+        one) per particle: the integrated factor's ``-log``."""
         rc, _, half_logdet = self._whiten(batch, None)
-        return 0.5 * np.einsum("sm,sm->s", rc, rc) + half_logdet
+        out = 0.5 * np.einsum("sm,sm->s", rc, rc) + half_logdet
+        if self.view.has_density:
+            out -= self.view.energy_and_normalizer(batch)[1]
+        return out
 
 
 def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarray], start: np.ndarray,
@@ -591,13 +632,18 @@ def factor_message(view: FactorView, target: int, others: Mapping[int, np.ndarra
     log_w = -e - 0.5 * _logdet(H)
     if not view.linear_in(target):
         y = _draw(x, cov, rng)
+        norm = 0.0
         if integrated is None:
-            e_y = _energy([view], target, y, others)
+            e_y, norm = _energy_and_normalizer([view], target, y, others)
         else:
             e_y = integrated.energy_with_logdet({**{k: others[k] for k in view.free if k != target}, target: y})
         dy = y - x
         e_lin = e + 0.5 * np.einsum("si,sij,sj->s", dy, H, dy)
-        log_w = log_w + np.clip(e_lin - e_y, -50.0, 50.0)
+        log_w = log_w + np.clip(e_lin - e_y, -50.0, 50.0) + norm
+    elif getattr(view, "has_density", False):
+        # affine in the target (a GP factor towards its output): the normaliser depends on
+        # the other keys only, one value per draw
+        log_w = log_w + _energy_and_normalizer([view], target, x, others)[1]
     if not np.any(np.isfinite(log_w)):
         raise FloatingPointError(f"{view.name}: all message weights to {key_name(target)} are zero")
     log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
@@ -682,7 +728,8 @@ def apply_evidence(mixture: GaussianMixture, views: Sequence[FactorView], target
     y = np.where(from_kernel[:, None], _draw(mu, cov0, rng), _draw(x, cov, rng))
     log_q = np.logaddexp(np.log1p(-defensive) + _gaussian_logpdf(y, x, cov),
                          np.log(defensive) + _gaussian_logpdf(y, mu, cov0 if not mixture.shared else mixture.shared_covariance))
-    log_t = _gaussian_logpdf(y, mu, mixture.shared_covariance if mixture.shared else cov0) - _energy(views, target, y, {})
+    e_y, norm_y = _energy_and_normalizer(views, target, y, {})
+    log_t = _gaussian_logpdf(y, mu, mixture.shared_covariance if mixture.shared else cov0) - e_y + norm_y
     log_w = mixture.log_weights + log_t - log_q
     if divide is not None:
         log_w = log_w - _gaussian_logpdf(y, np.broadcast_to(divide[0], y.shape), divide[1])

@@ -152,3 +152,19 @@ def test_exact_gp_mean_var_mean_jacobian_matches_the_full_jacobian():
         np.testing.assert_allclose(m2, m, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(v2, v, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(dm2, dm, rtol=1e-12, atol=1e-14)
+
+
+def test_log_density_is_the_predictive_gaussian_logpdf():
+    """``log_density``: the full predictive log density (normaliser included), while
+    ``log_potential`` stays ``-error``."""
+    from scipy.stats import multivariate_normal
+
+    f = TestSecondOrderWithControl().make_factor()
+    rng = np.random.default_rng(7)
+    batch = {k: rng.normal(size=(5, D)) for k in f.key_list}
+    mean, var = f.predictor.mean_var(f.gp_inputs(batch))
+    expected = [multivariate_normal.logpdf(batch[X(2)][s], batch[X(1)][s] + mean[s], np.diag(var[s])) for s in range(5)]
+    np.testing.assert_allclose(f.log_density(batch), expected, rtol=1e-12)
+    r, _ = f.residual(batch)
+    np.testing.assert_allclose(f.log_potential(batch), -0.5 * (r**2).sum(1), rtol=1e-13)
+    assert np.all(np.abs(f.log_density(batch) - f.log_potential(batch)) > 1e-3)

@@ -67,3 +67,15 @@ class TestPartiallyObservedTrainedGP(FactorContract):
         from trained_gp import trained_predictor
 
         return GPObservationFactor(trained_predictor(Q, D, seed=1), X(0), Y, observed=[0, 2])
+
+
+def test_log_density_is_the_predictive_gaussian_logpdf_of_the_observed_part():
+    from scipy.stats import multivariate_normal
+
+    predictor = AnalyticPredictor(Q, D, seed=6)
+    f = GPObservationFactor(predictor, X(0), Y, observed=[3, 1])
+    batch = {X(0): np.random.default_rng(1).normal(size=(4, Q))}
+    mean, var = predictor.mean_var(batch[X(0)])
+    obs = [1, 3]
+    expected = [multivariate_normal.logpdf(Y[obs], mean[s, obs], np.diag(var[s, obs])) for s in range(4)]
+    np.testing.assert_allclose(f.log_density(batch), expected, rtol=1e-12)

@@ -79,6 +79,24 @@ class LinearTransition(BatchedFactor):
         return r, [eye, -eye, np.broadcast_to(-self.B / self.sigma, (S, *self.B.shape))]
 
 
+class HeteroscedasticPredictor:
+    """A 1-D -> 1-D GPPredictor with closed forms: ``mean = 0.8 sin(z)``, ``var = 0.02 +
+    0.6 sigmoid(3 z)`` (variance 30x larger on the right): the GP normaliser matters."""
+
+    input_dim = 1
+    output_dim = 1
+
+    def mean_var(self, Z):
+        Z = np.asarray(Z, dtype=np.float64)
+        return 0.8 * np.sin(Z), 0.02 + 0.6 / (1.0 + np.exp(-3.0 * Z))
+
+    def mean_var_jacobian(self, Z):
+        Z = np.asarray(Z, dtype=np.float64)
+        sig = 1.0 / (1.0 + np.exp(-3.0 * Z))
+        return (0.8 * np.sin(Z), 0.02 + 0.6 * sig, (0.8 * np.cos(Z))[:, :, None],
+                (1.8 * sig * (1.0 - sig))[:, :, None])
+
+
 def linear_dbn(T: int = 4, seed: int = 2):
     """Loopy linear-Gaussian DBN: 2-D states ``x_t`` (prior on x0, noisy position priors on
     the others), 1-D actions ``a_t`` with NO unary factor, ``x_{t+1} = x_t + B a_t + noise``

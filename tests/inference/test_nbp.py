@@ -13,8 +13,9 @@ from gpfactors.inference import GaussianMixture, nbp, nbp_init, nbp_step
 from gpfactors.inference.belief_propagation import state_beliefs as state_beliefs_of
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _nbp_problems import (LinearTransition, NearlyLinearPull, RangeMeasurement, bimodal_pair,  # noqa: E402
-                           exact_marginals, grid_kl, linear_chain, linear_dbn, loopy_cycle)
+from _nbp_problems import (HeteroscedasticPredictor, LinearTransition, NearlyLinearPull,  # noqa: E402
+                           RangeMeasurement, bimodal_pair, exact_marginals, grid_kl, linear_chain,
+                           linear_dbn, loopy_cycle)
 
 MEAN_TOL = 0.1  # belief mean error in posterior standard deviations
 VAR_TOL = 0.15  # relative error of each marginal variance
@@ -410,3 +411,28 @@ def test_kernel_integrated_linear_messages_are_exact():
         np.testing.assert_allclose(integrated[k].covariance(), cov, rtol=1e-6, atol=1e-9)
     with pytest.raises(ValueError, match="integrate_kernels"):
         nbp(graph, initial, n_particles=10, integrate_kernels="always")
+
+
+def test_gp_messages_weight_with_the_normalised_predictive():
+    """x1 ~ N(m(x0), v(x0)) with v 30x larger on one side, x0 ~ N(0, 1). Linearization
+    messages weight each draw with the factor's density (normaliser -0.5 log 2 pi v(x0)
+    included), so they agree with the exact predictive marginal; with exp(-error) alone
+    the draws with large v would be up-weighted by sqrt(v) (mean 0.22 instead of 0)."""
+    from gpfactors.factors import GPDynamicsFactor
+
+    pred = HeteroscedasticPredictor()
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorVector(X(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))
+    graph.add(GPDynamicsFactor(pred, X(1), [X(0)]))
+    initial.insert(X(0), np.zeros(1))
+    initial.insert(X(1), np.zeros(1))
+    x0 = np.linspace(-7.0, 7.0, 4001)
+    m, v = (a[:, 0] for a in pred.mean_var(x0[:, None]))
+    w = np.exp(-0.5 * x0**2)
+    w /= w.sum()
+    mean_true = float(w @ m)
+    var_true = float(w @ (v + m**2)) - mean_true**2
+    for mode in ("laplace", "sample"):
+        b = nbp(graph, initial, n_particles=1000, seed=0, message_mode=mode)
+        assert abs(b[X(1)].mean()[0] - mean_true) < 0.05 * np.sqrt(var_true), mode
+        assert abs(b[X(1)].covariance()[0, 0] / var_true - 1.0) < 0.05, mode
