@@ -156,10 +156,8 @@ class ExpertStack:
                 ([lin_cols.reshape(2 * q + 1, JM)] if self.has_linear else []) + [diag_cols]
         self.columns = np.ascontiguousarray(np.hstack(parts))
         self.n_columns = self.columns.shape[1]
-        self.n_rbf_columns = JM  # kernel-row columns per block (RBF exponents, then linear parts)
         self._any_offset = bool(np.any(self.offset))
         self._alpha_flat = self.alpha.reshape(J * M, D)
-        self._all = np.arange(J)
 
     def features_one(self, z: np.ndarray) -> np.ndarray:
         """:meth:`features` of one point ``z: (q,)`` -> ``(2q+1,)``."""
