@@ -19,8 +19,10 @@ and the remaining gates are renormalized. With ``delta`` the dropped gate mass a
           \le \delta \,(\max_j \mu_j - \min_j \mu_j)
 
 per output (the gate-weighted means of the kept and of the dropped experts), and the
-variance by at most ``((1 - delta)^-2 - 1) * var_kept + sum_dropped P_j^2 sigma_j^2``
-(tested); ``min_gate=0`` keeps every expert. So a prediction costs the gates (linear in
+variance by at most ``((1 - delta)^-2 - 1) * sum_kept P_j^2 sigma_j^2
++ sum_dropped P_j^2 sigma_j^2`` (exact gates ``P_j``; tested); ``min_gate=0`` keeps every
+expert. On the cloth data the effect on held-out eps_mean is ~2e-4 percentage points
+(BENCHMARKS.md, cloth_scaling). So a prediction costs the gates (linear in
 the number of training points) plus a bounded number of experts of at most ``N_max``
 points each.
 
