@@ -692,9 +692,10 @@ def nbp(graph, initial, n_particles: int = 500, iterations: int = 10, seed=0, sc
         analytically (``messages.KernelIntegratedView``) instead of at point draws.
         ``"linear"`` (default): only for linear factors, where it is exact per component
         (a three-key linear step's messages to an action: ESS 69 -> 167 of 500);
-        ``True``: also nonlinear ones (a GP factor's output; less weight noise, but the
-        Laplace shape of each component changes -- measured as a shift of ~0.6 sd on the
-        nbp_chain benchmark, see BENCHMARKS.md); ``False``: never.
+        ``True``: also nonlinear ones (experimental: a GP factor's output; far less weight
+        noise, but each component's Laplace shape changes -- on benchmarks/nbp_chain.py
+        the beliefs move ~0.6 sd from the point-draw answer, RMSE 0.150 -> 0.153,
+        coverage 0.866 -> 0.855, 2 seeds); ``False``: never.
     belief_particles : components of each final belief (default ``4 * n_particles``:
         beliefs are drawn once per iteration, so a finer belief is cheap and lowers
         the Monte-Carlo error of its moments and mode).
