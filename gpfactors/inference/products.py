@@ -273,16 +273,49 @@ def _exact_three_shared(infos: Sequence[_Info], n: int, rng: np.random.Generator
     return np.stack([l0, l1, l2], axis=1)
 
 
+def _pair_labels_shared(fa: _Info, fb: _Info, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` exact label pairs ``(n, 2)`` of the product of two shared-kernel mixtures.
+
+    The pair weight is ``w_a,i w_b,j N(mu_a,i; mu_b,j, S_a + S_b)``. In whitened means
+    ``z = W mu`` (``W = chol(S_a + S_b)^-1``) its log is ``la_i + lb_j + z_a,i . z_b,j``
+    with ``la = log w_a - |z_a|^2 / 2`` (``lb`` alike) plus a constant, so one matrix
+    product of augmented matrices gives all ``Na Nb`` log weights. The quadratic part
+    ``-|z_a,i - z_b,j|^2 / 2`` is <= 0, so ``max log w_a + max log w_b`` bounds every entry
+    and no max pass is needed before the one in-place ``exp`` and ``cumsum`` of the
+    systematic draw. Raises FloatingPointError when the weights' sum underflows (all
+    pairs far apart); the caller then takes the log-sum-exp path. Labels are shuffled
+    as ``systematic_indices`` shuffles them.
+    """
+    w = np.linalg.inv(np.linalg.cholesky(fa.cov + fb.cov))
+    za, zb = fa.mu @ w.T, fb.mu @ w.T
+    la = fa.log_w - 0.5 * np.einsum("ij,ij->i", za, za) - fa.log_w.max()
+    lb = fb.log_w - 0.5 * np.einsum("ij,ij->i", zb, zb) - fb.log_w.max()
+    left = np.hstack([za, la[:, None], np.ones((fa.n, 1))])
+    right = np.vstack([zb.T, np.ones((1, fb.n)), lb[None, :]])
+    cdf = (left @ right).reshape(-1)
+    np.exp(cdf, out=cdf)
+    np.cumsum(cdf, out=cdf)
+    total = cdf[-1]
+    if not total > 1e-250:
+        raise FloatingPointError("product of two mixtures: every pair weight underflows")
+    u = (rng.random() + np.arange(n)) * (total / n)
+    flat = rng.permutation(np.minimum(np.searchsorted(cdf, u, side="right"), cdf.size - 1))
+    return np.stack(np.unravel_index(flat, (fa.n, fb.n)), axis=1)
+
+
 def _exact_labels(mixtures, infos, n, rng, max_components) -> np.ndarray:
     k = len(infos)
     sizes = [f.n for f in infos]
     if k == 1:
         return systematic_indices(np.exp(infos[0].log_w), n, rng)[:, None]
     if k == 2 and all(f.shared for f in infos):
-        logz = _pair_log_norm(infos[0].mu, infos[0].cov, infos[1].mu, infos[1].cov)
-        lw = (infos[0].log_w[:, None] + infos[1].log_w[None, :] + logz).ravel()
-        flat = systematic_indices(np.exp(lw - logsumexp(lw)), n, rng)
-        return np.stack(np.unravel_index(flat, sizes), axis=1)
+        try:
+            return _pair_labels_shared(infos[0], infos[1], n, rng)
+        except FloatingPointError:  # every pair weight underflows: the log-sum-exp path
+            logz = _pair_log_norm(infos[0].mu, infos[0].cov, infos[1].mu, infos[1].cov)
+            lw = (infos[0].log_w[:, None] + infos[1].log_w[None, :] + logz).ravel()
+            flat = systematic_indices(np.exp(lw - logsumexp(lw)), n, rng)
+            return np.stack(np.unravel_index(flat, sizes), axis=1)
     if k == 3 and all(f.shared for f in infos):
         return _exact_three_shared(infos, n, rng)
     total = int(np.prod(sizes, dtype=np.float64))
