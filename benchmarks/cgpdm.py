@@ -48,14 +48,15 @@ def prediction_step_seconds(model: CGPDM, repeats: int = 2000) -> float:
     return median_time(loop, repeats=5) / repeats
 
 
-def loss_grad_seconds(model: CGPDM, repeats: int) -> float:
+def loss_grad_seconds(model: CGPDM, repeats: int, warmup: int = 1) -> float:
+    """Median seconds of one loss + gradient of ``model``'s training objective (Eq. 8)."""
     obj = model.objective
 
     def once():
         for p in obj.parameters():
             p.grad = None
         obj.loss().backward()
-    return median_time(once, repeats=repeats)
+    return median_time(once, repeats=repeats, warmup=warmup)
 
 
 def naive_loss_grad_seconds(model: CGPDM, repeats: int) -> float:

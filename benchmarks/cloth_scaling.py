@@ -45,6 +45,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
+from cgpdm import loss_grad_seconds  # noqa: E402  (benchmarks/cgpdm.py)
 
 from gpfactors.models.cgpdm import CGPDM  # noqa: E402
 from gpfactors.models.mocgpdm import MoCGPDM, MoCGPDMReport  # noqa: E402
@@ -101,16 +102,6 @@ def prediction_times(models: dict, repeats: int = 5) -> dict:
                 samples[name][f"{key}_ms"].append(1e3 * (w1 - w0) / steps)
                 samples[name][f"{key}_cpu_ms"].append(1e3 * (c1 - c0) / steps)
     return {name: {k: float(np.median(v)) for k, v in d.items()} for name, d in samples.items()}
-
-
-def cgpdm_step_seconds(model: CGPDM, repeats: int) -> float:
-    obj = model.objective
-
-    def once():
-        for p in obj.parameters():
-            p.grad = None
-        obj.loss().backward()
-    return median_time(once, repeats=repeats, warmup=1 if repeats > 1 else 0)
 
 
 def moe_step_seconds(model: MoCGPDM, repeats: int) -> float:
@@ -209,7 +200,7 @@ def main() -> int:
                 cg = CGPDM(latent_dim=5)
                 cg.fit(train, adam_steps=0, lbfgs_steps=0)
                 if not args.predict_only:
-                    row["cgpdm_step_ms"] = 1e3 * cgpdm_step_seconds(cg, repeats=3 if N <= 2040 else 1)
+                    row["cgpdm_step_ms"] = 1e3 * loss_grad_seconds(cg, repeats=3 if N <= 2040 else 1, warmup=1 if N <= 2040 else 0)
                     row["step_speedup"] = row["cgpdm_step_ms"] / row["moe_step_ms"]
                 models["cgpdm"] = cg
             times = prediction_times(models)

@@ -520,7 +520,6 @@ class KernelIntegratedView:
         self.free = view.free
         self.name = view.name
         self.linear = view.linear
-        self._last = None
 
     def linear_in(self, key: int) -> bool:
         return self.view.linear  # C depends on the other keys (and the target) otherwise

@@ -164,7 +164,7 @@ class MixtureGPPredictor:
     def _fast(self, Z: np.ndarray, with_var: bool):
         """The stacked path: gates and Eq. 20 from one feature product (``Z`` checked)."""
         stack = self._stack
-        n = self.gate_inputs.shape[0]
+        n = self._n_gate
         E = stack.features(Z) @ self._columns
         g = E[:, :n]
         g -= g.max(1, keepdims=True)
