@@ -1,7 +1,8 @@
 """Held-out accuracy (Eq. 21 eps_mean, 95% intervals) per setting and on a mixed set, CGPDM vs MoCGPDM vs baselines (the cloth paper's Fig. 2).
 
     python benchmarks/cloth_accuracy.py [--quick] [--json PATH] [--sizes 5,10,20] [--setups ...]
-                                        [--models cgpdm,mocgpdm,baselines]
+                                        [--models cgpdm,mocgpdm,baselines] [--max-dyn-points N]
+                                        [--dyn-segment-length L|none|model]
 
 Setups: every setting folder of ../shared/data/cloth (large swings at 60 and 120
 degrees, small swings at 30, 60, 90 and 120 degrees), and ``mixed`` — the paper's
@@ -28,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import parse_args, print_table, write_json  # noqa: E402
+from cloth_scaling import prediction_times  # noqa: E402
 
 from gpfactors.models.cgpdm import CGPDM  # noqa: E402
 from gpfactors.models.evaluation import evaluate_model  # noqa: E402
@@ -61,6 +63,24 @@ def summary(ev) -> dict:
             "predict_ms_per_step": ev.predict_ms_per_step}
 
 
+def gate_locality(model, test) -> dict:
+    """Mean number of experts with gate >= 1e-4 (those :class:`MixtureGPPredictor`
+    evaluates) along the open-loop rollouts of ``test`` (dynamics inputs
+    ``[x_{t-1}, x_t, v_t]`` and latent states the rollout visits), and at the training
+    dynamics inputs: ``{"dyn_rollout", "map_rollout", "dyn_train", "n_dyn", "n_map"}``."""
+    dyn, mp = [], []
+    for tr in test:
+        X0 = model.observations_to_latent(tr.states[:2])
+        X = model.rollout(X0[0], X0[1], tr.controls)
+        V = model.controls.transform(tr.controls)
+        Z = np.hstack([X[:-2], X[1:-1], V[1:-1]])
+        dyn.append((model.dynamics.gates(Z) > 0).sum(1))
+        mp.append((model.mapping.gates(X) > 0).sum(1))
+    return {"dyn_rollout": float(np.concatenate(dyn).mean()), "map_rollout": float(np.concatenate(mp).mean()),
+            "dyn_train": float((model.dynamics.gates(model.Z) > 0).sum(1).mean()),
+            "n_dyn": int(model.dynamics.n_experts), "n_map": int(model.mapping.n_experts)}
+
+
 def main() -> int:
     args = parse_args("cloth_accuracy", __doc__.splitlines()[0], extra=lambda p: (
         p.add_argument("--sizes", default=None, help="comma-separated numbers of training trajectories"),
@@ -68,6 +88,9 @@ def main() -> int:
         p.add_argument("--loops", type=int, default=8, help="MoCGPDM loops at most (default: %(default)s)"),
         p.add_argument("--max-dyn-points", type=int, default=None,
                        help="MoCGPDM's dynamics N_max (default: the model's default)"),
+        p.add_argument("--dyn-segment-length", default="model",
+                       help="MoCGPDM's dyn_segment_length: an int L, 'none' (whole trajectories) or 'model' "
+                            "(the model's default; default: %(default)s)"),
         p.add_argument("--models", default="cgpdm,mocgpdm,baselines",
                        help="comma-separated subset of cgpdm, mocgpdm, baselines (default: %(default)s)")))
     root = find_cloth_data()
@@ -104,13 +127,20 @@ def main() -> int:
                     models["cgpdm"] = cg
                 if "mocgpdm" in wanted:
                     t0 = time.perf_counter()
-                    moe = MoCGPDM(seed=0, **({} if args.max_dyn_points is None else
-                                             {"max_dyn_points": args.max_dyn_points}))
+                    kw = {} if args.max_dyn_points is None else {"max_dyn_points": args.max_dyn_points}
+                    if args.dyn_segment_length != "model":
+                        kw["dyn_segment_length"] = (None if args.dyn_segment_length.lower() == "none"
+                                                    else int(args.dyn_segment_length))
+                    moe = MoCGPDM(seed=0, **kw)
                     rep = moe.fit(train, loops=2 if args.quick else args.loops, adam_steps=30 if args.quick else 100)
                     res["mocgpdm_train_s"] = time.perf_counter() - t0
                     res["mocgpdm_loops"] = rep.loops
                     res["mocgpdm_experts"] = list(moe.n_experts)
                     res["mocgpdm_max_dyn_points"] = moe.max_dyn_points
+                    res["mocgpdm_dyn_segment_length"] = moe.dyn_segment_length
+                    res["mocgpdm_dyn_sizes"] = np.bincount(moe.z_dyn).tolist()
+                    res["mocgpdm_gates_above_1e-4"] = gate_locality(moe, test)
+                    res["mocgpdm_step_ms"] = prediction_times({"mocgpdm": moe})["mocgpdm"]
                     models["mocgpdm"] = moe
                 if "baselines" in wanted:
                     models.update(fit_baselines(train, latent_dim=5))
@@ -123,6 +153,11 @@ def main() -> int:
                         s = res["models"][name]
                         row[name] = f"{s['eps_mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
                 row["cg_s"], row["moe_s"] = res.get("cgpdm_train_s", ""), res.get("mocgpdm_train_s", "")
+                if "mocgpdm_gates_above_1e-4" in res:
+                    g = res["mocgpdm_gates_above_1e-4"]
+                    row["dyn gates>1e-4"] = f"{g['dyn_rollout']:.2f}/{g['n_dyn']}"
+                    row["map gates>1e-4"] = f"{g['map_rollout']:.2f}/{g['n_map']}"
+                    row["moe pv ms"] = res["mocgpdm_step_ms"]["predict_var_ms"]
                 rows.append(row)
                 print_table([row])
                 sys.stdout.flush()

@@ -68,7 +68,8 @@ from gpfactors.models.mixture_predictor import MixtureGPPredictor
 from gpfactors.models.pca import PCA
 from gpfactors.models.threads import limited_threads
 
-__all__ = ["MoCGPDM", "MoCGPDMReport", "ExpertParameters", "kmeans"]
+__all__ = ["MoCGPDM", "MoCGPDMReport", "ExpertParameters", "kmeans", "trajectory_segments", "local_block_assignment",
+           "segment_block_limit"]
 
 DTYPE = torch.float64
 FORMAT_VERSION = 1
@@ -191,6 +192,77 @@ def kmeans(Y: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 50
     return labels.astype(np.int64)
 
 
+def segment_block_limit(length: int) -> int:
+    """Largest block :func:`trajectory_segments` makes for segment length ``length``:
+    ``L + ceil(L / 2) - 1`` (a full segment plus a merged short tail)."""
+    return int(length) + (int(length) + 1) // 2 - 1
+
+
+def trajectory_segments(triple_traj: np.ndarray, length: int | None) -> list[np.ndarray]:
+    """Gibbs blocks of the dynamics mixture: ``triple_traj: (M,)`` the trajectory of every
+    dynamics triple (a trajectory's triples contiguous and in time order) -> list of index
+    arrays partitioning ``range(M)``.
+
+    ``length`` None: one block per trajectory (the paper's). An int ``L``: each
+    trajectory's triples cut into consecutive segments of ``L``; a tail shorter than
+    ``ceil(L / 2)`` joins the previous segment (so a block holds ``ceil(L/2) .. L +
+    ceil(L/2) - 1`` triples, or the whole trajectory when it has fewer than ``L``).
+    """
+    triple_traj = np.asarray(triple_traj, dtype=np.int64)
+    blocks = []
+    for k in np.unique(triple_traj):
+        idx = np.flatnonzero(triple_traj == k)
+        if idx.size and not np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+            raise ValueError(f"triple_traj: the triples of trajectory {k} are not contiguous")
+        if length is None or idx.size <= length:
+            blocks.append(idx)
+            continue
+        L = int(length)
+        starts = list(range(0, idx.size, L))
+        if idx.size - starts[-1] < (L + 1) // 2:
+            starts.pop()
+        bounds = starts + [idx.size]
+        blocks += [idx[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    return blocks
+
+
+def local_block_assignment(features: np.ndarray, sizes: np.ndarray, k: int, capacity: int,
+                           rng: np.random.Generator) -> np.ndarray:
+    """Local initial experts for blocks: k-means of ``features: (B, q)`` (e.g. each
+    segment's mean standardized input) into ``k`` clusters, then blocks of over-full
+    clusters (farthest from their centre first) move to the nearest cluster with room
+    for their ``sizes: (B,)``; a block that fits nowhere opens a new cluster. No cluster
+    holds more than ``capacity`` (in units of ``sizes``). Returns labels ``(B,)`` in
+    ``0 .. K-1``."""
+    features = np.asarray(features, dtype=np.float64)
+    sizes = np.asarray(sizes, dtype=np.int64)
+    if sizes.max() > capacity:
+        raise ValueError(f"capacity: a block of {sizes.max()} does not fit {capacity}")
+    labels = kmeans(features, k, rng)
+    K = int(labels.max()) + 1
+    C = np.stack([features[labels == j].mean(0) for j in range(K)])
+    dist = ((features[:, None, :] - C[None, :, :]) ** 2).sum(2)  # (B, K)
+    load = np.bincount(labels, weights=sizes, minlength=K)
+    for j in np.argsort(-load):
+        members = np.flatnonzero(labels == j)
+        for i in members[np.argsort(-dist[members, j])]:
+            if load[j] <= capacity:
+                break
+            room = np.flatnonzero(load + sizes[i] <= capacity)
+            room = room[room != j]
+            if room.size:
+                target = int(room[np.argmin(dist[i, room])])
+            else:  # no cluster has room: a new one
+                target = load.size
+                load = np.append(load, 0.0)
+                dist = np.hstack([dist, np.full((dist.shape[0], 1), np.inf)])
+            labels[i] = target
+            load[j] -= sizes[i]
+            load[target] += sizes[i]
+    _, labels = np.unique(labels, return_inverse=True)
+    return labels.astype(np.int64)
+
+
 def _compact(z: np.ndarray, modules: dict) -> tuple[np.ndarray, list]:
     """Relabel ``z`` to ``0..K-1`` (sorted old labels) and return the matching module list."""
     used = np.unique(z)
@@ -235,7 +307,8 @@ class MoCGPDM(CGPDM):
     def __init__(self, latent_dim: int = 5, frame: str = "auto", neighbours: int = 3, linear_term: bool = True,
                  noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
                  alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
-                 dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed"):
+                 dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed",
+                 dyn_segment_length: int | None = None):
         super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,
                          noise_floor=noise_floor, latent_training=latent_training)
         for name, v in (("max_map_points", max_map_points), ("max_dyn_points", max_dyn_points)):
@@ -244,6 +317,15 @@ class MoCGPDM(CGPDM):
         for name, v in (("alpha_map", alpha_map), ("alpha_dyn", alpha_dyn)):
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v}")
+        if dyn_segment_length is not None:
+            if (isinstance(dyn_segment_length, bool) or not isinstance(dyn_segment_length, (int, np.integer))
+                    or dyn_segment_length < 2):
+                raise ValueError(f"dyn_segment_length: expected None or an integer >= 2, got {dyn_segment_length!r}")
+            if segment_block_limit(int(dyn_segment_length)) > max_dyn_points:
+                raise ValueError(f"dyn_segment_length: a segment of up to {segment_block_limit(int(dyn_segment_length))} "
+                                 f"triples (L = {dyn_segment_length} plus a merged tail) must fit max_dyn_points = "
+                                 f"{max_dyn_points}")
+        self.dyn_segment_length = None if dyn_segment_length is None else int(dyn_segment_length)
         self.max_map_points = int(max_map_points)
         self.max_dyn_points = int(max_dyn_points)
         self.alpha_map = float(alpha_map)
@@ -259,7 +341,8 @@ class MoCGPDM(CGPDM):
                 "linear_term": self.linear_term, "noise_floor": self.noise_floor,
                 "max_map_points": self.max_map_points, "max_dyn_points": self.max_dyn_points,
                 "alpha_map": self.alpha_map, "alpha_dyn": self.alpha_dyn, "map_experts": self.map_experts_init,
-                "dyn_experts": self.dyn_experts_init, "seed": self.seed, "latent_training": self.latent_training}
+                "dyn_experts": self.dyn_experts_init, "seed": self.seed, "latent_training": self.latent_training,
+                "dyn_segment_length": self.dyn_segment_length}
 
     # ------------------------------------------------------------------------------------
     # experts
@@ -331,7 +414,7 @@ class MoCGPDM(CGPDM):
         rng = np.random.default_rng(self.seed)
         self._prepare(trajectories, indices)
         T_min = int(self.lengths.min())
-        if self.max_dyn_points < int(self.lengths.max()) - 2:
+        if self.dyn_segment_length is None and self.max_dyn_points < int(self.lengths.max()) - 2:
             raise ValueError(f"max_dyn_points: expected at least one trajectory's {int(self.lengths.max()) - 2} "
                              f"dynamics triples, got {self.max_dyn_points}")
         del T_min
@@ -347,20 +430,28 @@ class MoCGPDM(CGPDM):
         # trajectory of every point and of every dynamics triple
         self._point_traj = np.repeat(np.arange(self.lengths.size), self.lengths)
         self._triple_traj = self._point_traj[self.curr]
-        blocks = [np.flatnonzero(self._triple_traj == k) for k in range(self.lengths.size)]
+        blocks = trajectory_segments(self._triple_traj, self.dyn_segment_length)
         self._blocks = blocks
         # -- initialization: k-means mapping experts, random whole-trajectory dynamics experts
         k_map = self.map_experts_init or max(1, math.ceil(N / (0.8 * self.max_map_points)))
         z_map = kmeans(self.Yn, k_map, rng, capacity=self.max_map_points)
-        per = max(1, self.max_dyn_points // max(b.size for b in blocks))
-        k_dyn = self.dyn_experts_init or max(1, math.ceil(len(blocks) / per))
-        if k_dyn * per < len(blocks):
-            raise ValueError(f"dyn_experts: {k_dyn} experts of {per} trajectories cannot hold {len(blocks)} trajectories")
-        slots = np.tile(np.arange(k_dyn), per)[: len(blocks)]
-        traj_expert = rng.permutation(slots)
         z_dyn = np.empty(self.prev.size, dtype=np.int64)
+        if self.dyn_segment_length is None:
+            per = max(1, self.max_dyn_points // max(b.size for b in blocks))
+            k_dyn = self.dyn_experts_init or max(1, math.ceil(len(blocks) / per))
+            if k_dyn * per < len(blocks):
+                raise ValueError(f"dyn_experts: {k_dyn} experts of {per} trajectories cannot hold {len(blocks)} "
+                                 f"trajectories")
+            slots = np.tile(np.arange(k_dyn), per)[: len(blocks)]
+            block_expert = rng.permutation(slots)
+        else:
+            # segments: local experts, k-means of each segment's mean standardized input
+            k_dyn = self.dyn_experts_init or max(1, math.ceil(self.prev.size / (0.8 * self.max_dyn_points)))
+            feats = np.stack([(Z[b] / self._z_std).mean(0) for b in blocks])
+            block_expert = local_block_assignment(feats, np.array([b.size for b in blocks]), k_dyn,
+                                                  self.max_dyn_points, rng)
         for k, b in enumerate(blocks):
-            z_dyn[b] = traj_expert[k]
+            z_dyn[b] = block_expert[k]
         _, z_dyn = np.unique(z_dyn, return_inverse=True)
         self.map_modules = [self._new_map_expert(rng) for _ in range(int(z_map.max()) + 1)]
         self.dyn_modules = [self._new_dyn_expert(rng) for _ in range(int(z_dyn.max()) + 1)]
@@ -402,8 +493,9 @@ class MoCGPDM(CGPDM):
                     bar.set_postfix(loss=f"{loss:.6g}", map=len(self.map_modules), dyn=len(self.dyn_modules))
                 if callback is not None:
                     callback(loop, report)
+                dyn_settled = changed_dyn == 0.0 if self.dyn_segment_length is None else changed_dyn < 0.05
                 if (prev_loss is not None and abs(loss - prev_loss) <= tol * max(abs(prev_loss), 1.0)
-                        and changed_map < 0.05 and changed_dyn == 0.0):
+                        and changed_map < 0.05 and dyn_settled):
                     report.stop_reason = "converged"
                     break
                 prev_loss = loss
@@ -468,7 +560,8 @@ class MoCGPDM(CGPDM):
 
     def _gibbs(self, X: np.ndarray, blocks, sweeps: int, rng: np.random.Generator) -> tuple[float, float]:
         """Gibbs sweeps of the mapping assignment (singletons, gating prior) and of the
-        dynamics assignment (whole trajectories, DP prior). Returns the changed fractions."""
+        dynamics assignment (blocks: whole trajectories with the DP prior, or segments
+        with the gating prior). Returns the changed fractions (dynamics: of blocks)."""
         if sweeps == 0:
             return 0.0, 0.0
         # mapping mixture
@@ -496,8 +589,12 @@ class MoCGPDM(CGPDM):
             dmodules[label] = self._new_dyn_expert(rng_)
             return [dmodules[label].factor(label, Z, delta, f"dynamics expert (new {label})")]
 
+        # whole trajectories: the plain DP prior (the paper leaves the gating term out);
+        # segments: the input-dependent gating prior, which keeps experts local
+        prior = (DirichletProcessPrior(self.alpha_dyn) if self.dyn_segment_length is None
+                 else GatingPrior(Z, self.gate_dyn, self.alpha_dyn))
         sampler = GibbsSampler(
-            Z.shape[0], [DirichletProcessPrior(self.alpha_dyn)],
+            Z.shape[0], [prior],
             label_factors={j: [m.factor(j, Z, delta, f"dynamics expert {j}")] for j, m in dmodules.items()},
             open_label=open_dyn, blocks=blocks, capacity=self.max_dyn_points)
         state = sampler.init(self.z_dyn, rng)
