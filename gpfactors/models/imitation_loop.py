@@ -33,12 +33,14 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
+from gpfactors.models.action_sequence import rollout_viterbi
 from gpfactors.models.action_space import ActionSpace
-from gpfactors.models.gp import GPRegression
+from gpfactors.models.gp import GPRegression, NumericalError
 from gpfactors.models.imitation import (
     DYNAMICS_DIM,
     ConcatPredictor,
@@ -92,6 +94,17 @@ class ImitationConfig:
         analogue of ``planning_variance_scale``: the balance evidence weighed against
         the human kinematics).
     nbp_state_draws : NBP only: draws of s_t per forward message to a_t.
+    nbp_selection : NBP only: which actions are executed. "marginal": each belief's mode
+        ``argmax_a B(a_t)`` on its own (the paper's wording); "sequence": the most probable
+        *sequence* over the beliefs' particle sets (``select_action_sequence``: max-product
+        over the particles with the DBN's factors, the balance scored on the forward GP's
+        rollout along the path) -- a documented reading of "argmax B(a_t)" as the joint
+        maximiser, since the per-slice modes of marginals need not form a coherent motion.
+    nbp_sequence_candidates : particles of each B(a_t) in the sequence selection.
+    nbp_sequence_anchor : the best executed plan so far joins the candidates (the plan
+        MAP starts from); the selection then never scores below it under the model.
+    nbp_sequence_rounds : max-product particle BP rounds of the selection (> 1: particles
+        redrawn around the chosen path, ``select_action_sequence``).
     planning_variance_scale : MAP only: the forward model's predictive variance is
         multiplied by this (0.01: the dynamics factors become near-equality constraints, so
         the balance evidence moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
@@ -124,6 +137,10 @@ class ImitationConfig:
     nbp_action_message: str = "forward"
     nbp_tempering: float = 4.0
     nbp_state_draws: int = 16
+    nbp_selection: str = "marginal"
+    nbp_sequence_candidates: int = 100
+    nbp_sequence_anchor: bool = True
+    nbp_sequence_rounds: int = 1
     average_sensors: bool = False
     separate_dynamics_gps: bool = False
     sensor_noise: float = 1.0
@@ -131,7 +148,8 @@ class ImitationConfig:
     noise: ImitationNoise = field(default_factory=ImitationNoise)
 
     def validate(self) -> "ImitationConfig":
-        for name in ("n_components", "stride", "particles", "nbp_iterations", "max_points", "reoptimize_every"):
+        for name in ("n_components", "stride", "particles", "nbp_iterations", "max_points", "reoptimize_every",
+                     "nbp_sequence_candidates", "nbp_sequence_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
@@ -145,6 +163,8 @@ class ImitationConfig:
             raise ValueError(f"nbp_action_message: expected 'forward' or 'backward', got {self.nbp_action_message!r}")
         if not (np.isfinite(self.nbp_tempering) and self.nbp_tempering > 0):
             raise ValueError(f"nbp_tempering: expected > 0, got {self.nbp_tempering}")
+        if self.nbp_selection not in ("marginal", "sequence"):
+            raise ValueError(f"nbp_selection: expected 'marginal' or 'sequence', got {self.nbp_selection!r}")
         if self.inference not in ("nbp", "map"):
             raise ValueError(f"inference: expected 'nbp' or 'map', got {self.inference!r}")
         if not self.exploration_scale > 0:
@@ -281,15 +301,26 @@ def _kernel(q: int, X: np.ndarray) -> SumKernel:
                      LinearKernel(q, variances=0.01, bias_variance=0.01))
 
 
-def _fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int, name: str) -> GPRegression:
-    if previous is None:
-        gp = GPRegression(X, Y, _kernel(X.shape[1], X), noise_var=0.05, name=name)
-    else:
+def _fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int, name: str,
+            failures: list | None = None) -> GPRegression:
+    def build():
+        if previous is None:
+            return GPRegression(X, Y, _kernel(X.shape[1], X), noise_var=0.05, name=name)
         state = previous.to_state()
         state["X"], state["Y"] = X, Y
-        gp = GPRegression.from_state(state)
+        return GPRegression.from_state(state)
+
+    gp = build()
     if optimise and iterations > 0:
-        gp.fit(max_iter=iterations, num_threads=1)
+        try:
+            gp.fit(max_iter=iterations, num_threads=1)
+        except (ValueError, FloatingPointError, NumericalError) as err:
+            # the optimiser's line search can step the noise variance to an underflow
+            # (GPRegression.nll then raises ValueError): keep the hyperparameters it
+            # started from, as a trial without re-optimisation does, and report it
+            if failures is not None:
+                failures.append(f"{name}: {err}")
+            gp = build()
     return gp
 
 
@@ -306,7 +337,7 @@ class ForwardModels:
 
     @classmethod
     def fit(cls, data: TransitionData, d: int, previous: "ForwardModels | None", optimise: bool,
-            iterations: int, separate_dynamics: bool = False) -> "ForwardModels":
+            iterations: int, separate_dynamics: bool = False, failures: list | None = None) -> "ForwardModels":
         n = d + DYNAMICS_DIM
         Zf = np.hstack([data.S, data.A])
         Zb = np.hstack([data.S_next, data.A])
@@ -323,7 +354,7 @@ class ForwardModels:
             cols = slice(d + i, d + i + 1) if separate_dynamics else slice(d, n)
             targets[name] = (Zf, data.S_next[:, cols])
         prev = previous.gps if previous is not None else {}
-        gps = {name: _fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name)
+        gps = {name: _fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name, failures)
                for name, (X, Y) in targets.items()}
         P = {name: gp.predictor() for name, gp in gps.items()}
         skip_k = list(range(d)) + [-1] * DYNAMICS_DIM
@@ -362,6 +393,7 @@ class ImitationState:
     targets: list[np.ndarray] = field(default_factory=list)   # executed joint targets per trial
     actions: list[np.ndarray] = field(default_factory=list)   # slice actions per trial
     fits: int = 0
+    fit_failures: list[str] = field(default_factory=list)   # hyperparameter fits that failed (kept the old ones)
 
     @property
     def motion_length(self) -> int:
@@ -439,7 +471,7 @@ def _refit(state: ImitationState) -> None:
     saved = torch.get_num_threads()
     try:
         state.models = ForwardModels.fit(data, cfg.n_components, state.models, optimise, cfg.gp_iterations,
-                                         cfg.separate_dynamics_gps)
+                                         cfg.separate_dynamics_gps, state.fit_failures)
     finally:
         torch.set_num_threads(saved)
     state.fits += 1
@@ -493,8 +525,125 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
 
         beliefs = nbp(dbn.graph, dbn.initial, n_particles=cfg.particles, iterations=cfg.nbp_iterations,
                       seed=int(rng.integers(2**31)), ordering=dbn.ordering)
-        actions = np.stack([beliefs[k].mode() for k in dbn.actions])
+        if cfg.nbp_selection == "sequence":
+            actions = select_action_sequence(state, [beliefs[k] for k in dbn.actions],
+                                             n=cfg.nbp_sequence_candidates,
+                                             anchors=[prev] if cfg.nbp_sequence_anchor else (),
+                                             rounds=cfg.nbp_sequence_rounds, rng=rng).actions
+        else:
+            actions = np.stack([beliefs[k].mode() for k in dbn.actions])
     return actions, time.perf_counter() - t0, dbn
+
+
+class SelectedSequence(NamedTuple):
+    """``select_action_sequence``'s answer: ``actions: (T, d)``, ``states: (T+1, n)`` the
+    forward GP's mean rollout along them, ``score`` (the maximised DBN score),
+    ``candidates: (T, N, d)``, ``index: (T,)`` the chosen candidate per slice."""
+
+    actions: np.ndarray
+    states: np.ndarray
+    score: float
+    candidates: np.ndarray
+    index: np.ndarray
+
+
+def action_candidates(beliefs: Sequence, n: int | None = None, n_starts: int = 32) -> np.ndarray:
+    """Candidate actions ``(T, N + 1, d)`` of T beliefs ``B(a_t)`` (``GaussianMixture`` s):
+    each belief's mode first, then the means of its ``n`` heaviest components (default all;
+    a belief with fewer repeats its heaviest)."""
+    beliefs = list(beliefs)
+    if not beliefs:
+        raise ValueError("beliefs: expected at least one GaussianMixture")
+    n = min(b.n_components for b in beliefs) if n is None else int(n)
+    if n < 1:
+        raise ValueError(f"n: expected a positive integer, got {n}")
+    out = []
+    for b in beliefs:
+        order = np.argsort(-b.weights, kind="stable")
+        order = np.concatenate([order, np.full(max(0, n - order.size), order[0])])[:n]
+        out.append(np.vstack([b.mode(n_starts=n_starts)[None], b.means[order]]))
+    return np.stack(out)
+
+
+def select_action_sequence(state: ImitationState, beliefs: Sequence, n: int | None = None, *,
+                           anchors: Sequence[np.ndarray] = (), rounds: int = 1, jitter: float = 0.5,
+                           rng: np.random.Generator | None = None) -> SelectedSequence:
+    r"""The most probable action sequence over the particle sets of NBP's beliefs ``B(a_t)``.
+
+    Max-product over the candidates of ``action_candidates`` (``rollout_viterbi``) with the
+    DBN's factors as scores: human kinematics (Eq. 1) and the prior on ``a_0`` per
+    candidate, smoothness (Eq. 5) per consecutive pair, and the balance evidence (Eq. 3)
+    on ``d_{t+1}`` of the forward GP's prediction from the path's rolled-out state ``s_t``
+    and the candidate, in expectation over its predictive variance:
+    ``sum_i -(mu_i^2 + V_i) / (2 sigma_i^2)``. The state is the GP's mean rollout from the
+    measured start state (the motion is executed open loop: the plan's states are those
+    the model predicts for it, as MAP's near-equality dynamics factors make them).
+
+    beliefs : T ``GaussianMixture`` s over ``a_t: (d,)``.
+    n : belief particles per slice (default: all).
+    anchors : action sequences ``(T, d)`` added to every slice's candidates and scored
+        as whole paths too (the loop passes the best executed plan so far, which MAP uses
+        as its starting point): the answer never scores below them or the modes' path.
+    rounds : with ``rounds > 1``, max-product particle BP rounds: after each round half
+        of the belief particles are replaced by draws around the chosen path,
+        ``a_t + jitter^r L_t eps`` (``L_t`` the Cholesky factor of ``B(a_t)`` 's
+        covariance, r the round), and the chosen path is kept as a candidate.
+    rng : Generator for those draws (required when ``rounds > 1``).
+    """
+    cfg = state.config
+    if state.models is None or state.start_state is None:
+        raise ValueError("state: the sequence selection needs the fitted forward model (run the bootstrap first)")
+    if isinstance(rounds, bool) or int(rounds) != rounds or rounds < 1:
+        raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
+    if rounds > 1 and rng is None:
+        raise ValueError("rng: expected a numpy Generator when rounds > 1")
+    beliefs = list(beliefs)
+    base = action_candidates(beliefs, n)
+    T, N, d = base.shape
+    if T != state.n_slices or d != cfg.n_components:
+        raise ValueError(f"beliefs: expected {state.n_slices} beliefs over ({cfg.n_components},), got {T} over ({d},)")
+    anchors = [np.asarray(x, dtype=np.float64) for x in anchors]
+    for x in anchors:
+        if x.shape != (T, d):
+            raise ValueError(f"anchors: expected ({T}, {d}) action sequences, got {x.shape}")
+    fixed = np.concatenate([base[:, :1]] + [x[:, None] for x in anchors], axis=1)     # modes, anchors
+    space, noise = state.space, cfg.noise
+    D = space.C.shape[0]
+    inv_h = 1.0 / noise.human_covariance(D)
+    inv_a = 1.0 / noise.action_sigma(d) ** 2
+    sig = np.asarray(noise.balance, dtype=np.float64)
+    used = np.nonzero(np.isfinite(sig))[0]
+    w_bal = 0.5 / sig[used] ** 2
+    forward = state.models.forward
+    chols = np.stack([np.linalg.cholesky(b.covariance() + 1e-12 * np.eye(d)) for b in beliefs])
+    particles = base[:, 1:]
+    cand = np.concatenate([fixed, particles], axis=1)
+    refs = [np.full(T, i, dtype=np.intp) for i in range(fixed.shape[1])]
+    choice = None
+    for r in range(int(rounds)):
+        if r > 0:
+            best = cand[np.arange(T), choice.index]
+            h = particles.shape[1] // 2
+            eps = rng.standard_normal((T, h, d))
+            moved = best[:, None] + jitter**r * np.einsum("tij,thj->thi", chols, eps)
+            cand = np.concatenate([fixed, best[:, None], moved, particles[:, :particles.shape[1] - h]], axis=1)
+            refs = [np.full(T, i, dtype=np.intp) for i in range(fixed.shape[1] + 1)]
+        resid = state.slice_motion[:, None, :] - space.mean - np.einsum("jk,tnk->tnj", space.C, cand)
+        unary = -0.5 * np.einsum("tnj,j->tn", resid * resid, inv_h)
+        unary[0] += -0.5 * np.sum(cand[0] ** 2, axis=1) / noise.sigma_a0**2
+        diff = cand[1:, None, :, :] - cand[:-1, :, None, :]              # (T-1, N_i, N_j, d)
+        pairwise = -0.5 * np.einsum("tijk,k->tij", diff * diff, inv_a)
+
+        def transition(t, states, idx, cand=cand):
+            mean, var = forward.mean_var(np.concatenate([states, cand[t][idx]], axis=1))
+            dd, vv = mean[:, d + used], var[:, d + used]
+            return mean, -((dd * dd + vv) @ w_bal)
+
+        # the modes' path (the paper's argmax B(a_t)), the anchors and the previous round's
+        # path as reference paths: the chosen sequence never scores below them
+        choice = rollout_viterbi(unary, pairwise, state.start_state, transition, references=refs)
+    actions = cand[np.arange(T), choice.index]
+    return SelectedSequence(actions, choice.states, choice.score, cand, choice.index)
 
 
 def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None] | None = None):

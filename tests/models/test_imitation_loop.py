@@ -9,6 +9,7 @@ from gpfactors.models.imitation_loop import (
     balance_loglik,
     human_motion,
     imitation_init,
+    infer_actions,
     imitation_step,
     run_imitation,
     slice_targets,
@@ -112,3 +113,64 @@ def test_forward_models_shapes_and_separate_dynamics_gps():
         assert mean.shape == (3, 10) and np.all(var > 0)
         assert m.backward_state.output_dim == 10 and m.backward_action.output_dim == 4
         assert m.rollout(S[0], A[:5]).shape == (6, 10)
+
+
+def _dbn_score(state, actions):
+    """The DBN score the sequence selection maximises, recomputed term by term: human
+    kinematics (Eq. 1), prior on a_0, smoothness (Eq. 5), expected balance (Eq. 3) on the
+    forward GP's mean rollout (constants dropped)."""
+    noise, space = state.config.noise, state.space
+    cov_h = noise.human_covariance(space.C.shape[0])
+    score = 0.0
+    for t, a in enumerate(actions):
+        r = state.slice_motion[t] - space.mean - space.C @ a
+        score -= 0.5 * np.sum(r * r / cov_h)
+    score -= 0.5 * np.sum(actions[0] ** 2) / noise.sigma_a0 ** 2
+    score -= 0.5 * np.sum(np.diff(actions, axis=0) ** 2 / noise.action_sigma(actions.shape[1]) ** 2)
+    sig = np.asarray(noise.balance)
+    s = state.start_state
+    for a in actions:
+        m, v = state.models.forward.mean_var(np.concatenate([s, a])[None])
+        dd, vv = m[0, 4:], v[0, 4:]
+        score -= 0.5 * np.sum((dd ** 2 + vv) / sig ** 2)
+        s = m[0]
+    return score
+
+
+@pytest.mark.slow
+def test_nbp_sequence_selection_beats_the_per_slice_argmaxes(demos):
+    from gpfactors.inference import nbp
+    from gpfactors.models.imitation_loop import select_action_sequence
+
+    cfg = ImitationConfig(**{**TINY, "inference": "nbp", "nbp_selection": "sequence"})
+    state = imitation_init(demos, cfg, seed=2)
+    state, _ = imitation_step(state)
+    _, _, dbn = infer_actions(state, np.random.default_rng(0))
+    beliefs = nbp(dbn.graph, dbn.initial, n_particles=20, iterations=1, seed=3, ordering=dbn.ordering)
+    bel = [beliefs[k] for k in dbn.actions]
+    anchor = state.actions[0]
+    for rounds in (1, 3):
+        sel = select_action_sequence(state, bel, n=20, anchors=[anchor], rounds=rounds, rng=np.random.default_rng(4))
+        T = state.n_slices
+        assert sel.actions.shape == (T, 4) and sel.candidates.shape[0] == T
+        np.testing.assert_array_equal(sel.actions, sel.candidates[np.arange(T), sel.index])
+        # its states are the forward GP's mean rollout, its score the DBN score recomputed here
+        np.testing.assert_allclose(sel.states, state.models.rollout(state.start_state, sel.actions), atol=1e-10)
+        assert sel.score == pytest.approx(_dbn_score(state, sel.actions), rel=1e-9, abs=1e-9)
+        modes = np.stack([b.mode() for b in bel])
+        assert sel.score >= _dbn_score(state, modes) - 1e-9
+        assert sel.score >= _dbn_score(state, anchor) - 1e-9
+    with pytest.raises(ValueError, match="rng"):
+        select_action_sequence(state, bel, rounds=2)
+    with pytest.raises(ValueError, match="anchors"):
+        select_action_sequence(state, bel, anchors=[anchor[:-1]])
+
+
+@pytest.mark.slow
+def test_same_seed_same_trial_log_with_nbp_sequences(demos):
+    cfg = ImitationConfig(**{**TINY, "constrained_trials": 2, "inference": "nbp", "nbp_selection": "sequence",
+                             "nbp_sequence_rounds": 2})
+    a = run_imitation(demos, cfg, seed=5)
+    b = run_imitation(demos, cfg, seed=5)
+    assert _log(a) == _log(b)
+    np.testing.assert_array_equal(a.state.actions[-1], b.state.actions[-1])
