@@ -1,27 +1,42 @@
-r"""GP experts stacked into padded arrays: predictions of many experts with a few numpy calls.
+r"""GP experts stacked into shared arrays: predictions of a few selected experts with few numpy calls.
 
 A mixture of GP experts (:mod:`gpfactors.models.mixture_predictor`) evaluates, at every
-query, each expert whose gate is not negligible. Calling each expert's own predictor
-costs a dozen small numpy calls per expert, which dominates a prediction step of
-experts of ``N_max`` ~ 100-300 points. :class:`ExpertStack` holds every expert's
-precomputed quantities — ``alpha_j = K_j^{-1} Y_j``, the inverse Cholesky factor
-``L_j^{-1}`` (``K_j = L_j L_j^T``), the kernel's scaled inputs — in arrays of shape
-``(J, M, ...)`` padded to ``M = max_j N_j``. No factorization happens at prediction time.
+query, only the experts whose gate is not negligible. Calling each expert's own
+predictor costs a dozen small numpy calls per expert, and on the 2-core box every numpy
+call costs 2-5 us, which dominates a prediction step of experts of ``N_max`` ~ 100-300
+points. :class:`ExpertStack` holds every expert's precomputed quantities in shared
+arrays so that a selected expert costs about three calls. No factorization happens at
+prediction time.
 
 Every quantity a query needs before the solves is linear in the features
-``f(z) = [u, u*u, 1]`` (``u = z - center``, a fixed centre): the RBF exponents
-``log s2 - |(z - x_m)/ell|^2 / 2`` of every expert's points, the linear kernel parts
-``z . (w x_m) + b`` and the prior variances ``k_j(z, z)``. So one product
-``f(Z) @ columns`` (``columns: (2q+1, C)``, :attr:`ExpertStack.columns`; a mixture
-appends its gate exponents) gives them for all experts at once; then one ``exp``, and
-per queried expert one product with ``alpha_j`` (the mean) and one with ``L_j^{-T}``
-(the variance ``k(z,z) + sigma_j^2 - ||L_j^{-1} k_j(z)||^2``) — or one stacked product
-each when every expert is queried.
+``f(z) = [u, 1, u*u]`` (``u = z - center``, a fixed centre): the RBF exponents
+``log s2 - |(z - x_m)/ell|^2 / 2`` of an expert's points, the linear kernel parts
+``z . (w x_m) + b`` and the prior variance ``k_j(z, z)``. Per selected expert ``j``:
+ONE product ``f @ block_j`` gives them (plus a constant entry that is 1 after the
+``exp``), one ``exp`` (and one add for the linear part), and ONE product
+``[k_j, 1] @ W_j`` with the precomputed
 
-Padding is exact: padded rows of ``alpha_j`` and ``L_j^{-T}`` are zero and padded
-kernel entries are ``exp(-1e300) = 0``. Expanding the squares around ``center``
-instead of each expert's own mean changes the exponents by round-off only, so results
-agree with :class:`gpfactors.models.gp.ExactGPPredictor` to ~1e-13 (tested at 1e-9).
+.. math:: W_j = \begin{pmatrix} \alpha_j & L_j^{-T} \\ m_j & 0 \end{pmatrix}
+          \quad (\alpha_j = K_j^{-1} (Y_j - m_j),\ K_j = L_j L_j^T)
+
+gives the mean (offset included) and ``v_j = L_j^{-1} k_j`` at once; the variance is
+``k_j(z,z) + sigma_j^2 - |v_j|^2`` (one ``vecdot`` for all selected experts). The gates
+are computed first (by the mixture), so only selected experts' kernel rows and
+exponentials are computed; with most experts selected one product over every expert's
+columns replaces the per-expert ones, and with all selected one batched product over
+the padded ``W`` (``(J, M+1, D+M)``, ``M = max_j N_j``; padded entries are exactly 0).
+The mean-only path (rollouts) skips the linear kernel columns: their contribution to
+the mean is linear in ``[u, 1]`` and precomputed as a ``(q+1, D)`` matrix per expert.
+
+Measured (BENCHMARKS.md, cloth_scaling session 3): a BLAS triangular product
+(``dtrmv``, half the memory) instead of the dense ``L_j^{-T}`` block is no faster for
+experts of <= 300 points (cache-resident; one more call per expert), unlike for CGPDM's
+single N x N factor, whose single-query variance does use ``dtrmv``
+(:func:`gpfactors.models.gp._trmm_lower`).
+
+Expanding the squares around ``center`` instead of each expert's own mean changes the
+exponents by round-off only, so results agree with
+:class:`gpfactors.models.gp.ExactGPPredictor` to ~1e-13 (tested at 1e-9).
 
 Supported kernels: one RBF-ARD (:class:`~gpfactors.models.kernels.NumpyRBF`) plus any
 number of linear parts (:class:`~gpfactors.models.kernels.NumpyLinear`), or linear
@@ -70,7 +85,7 @@ def stackable(experts) -> bool:
 
 
 class ExpertStack:
-    """``J`` exact GP experts as padded stacked arrays (see the module docstring).
+    """``J`` exact GP experts in shared arrays (see the module docstring).
 
     Parameters
     ----------
@@ -87,9 +102,17 @@ class ExpertStack:
         ``N_j``.
     center : (q,)
     columns : (2q+1, C) array
-        Feature columns: ``features(Z) @ columns`` = ``[RBF exponents (J*M) | linear kernel
-        parts (J*M, only with linear parts) | k_j(z, z) (J)]``.
+        Feature columns of every expert: ``features(z) @ columns`` =
+        ``[kernel part (J (M+1)) | linear part (J (M+1), only with an RBF and linear parts)
+        | k_j(z, z) (J)]``. Expert ``j``'s run ``j (M+1) .. (j+1) (M+1)`` of the kernel part
+        holds its ``N_j`` RBF exponents (or linear kernel values without an RBF part), one
+        entry that is 1 after ``exp`` (the mean offset's), and padding (exponent
+        ``-1e300``, 0 after ``exp``).
     """
+
+    #: with at least this fraction of the experts selected, one product over every expert
+    #: replaces the per-expert products (single-query path)
+    all_experts_fraction = 0.5
 
     def __init__(self, experts, center=None):
         experts = list(experts)
@@ -114,19 +137,32 @@ class ExpertStack:
                 lin_w[j] += lin.w
                 lin_b[j] += lin.b
         self.has_linear = bool(np.any(lin_w) or np.any(lin_b))
-        rbf_cols = np.zeros((2 * q + 1, J, M))
-        rbf_cols[2 * q] = _PAD_EXPONENT
-        lin_cols = np.zeros((2 * q + 1, J, M))
-        diag_cols = np.zeros((2 * q + 1, J))
-        self.alpha = np.zeros((J, M, D))
-        self.LinvT = np.zeros((J, M, M))  # L_j^{-T}: k (S, M) @ LinvT = (L^{-1} k^T)^T
+        split = self.has_rbf and self.has_linear  # exp of the RBF part, then + the linear part
+        self._split = split
+        M1 = M + 1
+        R = J * M1
+        self._R = R
+        Fd = 2 * q + 1  # feature rows: u (q) | 1 | u*u (q)
+        U, ONE, SQ = slice(0, q), q, slice(q + 1, Fd)
+        width = (2 * R if split else R) + J
+        columns = np.zeros((Fd, width))
+        if self.has_rbf:
+            columns[ONE, :R] = _PAD_EXPONENT
+        # W_j = [[alpha_j | L_j^-T]; [m_j | 0]; 0-padding]: [k, 1, 0..] @ W_j = [mean_j | (L_j^-1 k)^T | 0..]
+        self._W = np.zeros((J, M1, D + M))
+        # the mean-only path skips the linear columns: sum_m k_lin(z, x_m) alpha_m = [u, 1] @ lin_mean[j]
+        lin_mean = np.zeros((J, q + 1, D))
         self.noise_var = np.zeros(J)
         self.inv_w2 = np.zeros((J, D))
         self.offset = np.zeros((J, D))
         for j, e in enumerate(experts):
             n = int(sizes[j])
             X = np.asarray(e.X, dtype=np.float64)
+            c = j * M1
             rbf = _kernel_parts(e.kernel)[0]
+            Xw = X * lin_w[j]
+            # linear: z.(w x) + b = u.(w x) + [s0.(w x) + b];  k(z,z) = (u*u).w + u.(2 s0 w) + s0.(s0 w) + b
+            lin_const = Xw @ s0 + lin_b[j]
             if rbf is not None:
                 # zs = (u - d) r, Xs = (x - s_j) r; exponent = zs.Xs - |zs|^2/2 + log s2 - |Xs|^2/2
                 #    = u.(r Xs + d r^2) + (u*u).(-r^2/2) + [log s2 - |Xs|^2/2 - d.(r Xs) - |d r|^2/2]
@@ -134,155 +170,215 @@ class ExpertStack:
                 sj = X.mean(0)
                 d = sj - s0
                 Xs = (X - sj) * r
-                rbf_cols[:q, j, :n] = (Xs * r + d * r * r).T
-                rbf_cols[q:2 * q, j, :n] = (-0.5 * r * r)[:, None]
-                rbf_cols[2 * q, j, :n] = (math.log(rbf.variance) - 0.5 * (Xs * Xs).sum(1) - (Xs * r) @ d
-                                          - 0.5 * float(((d * r) ** 2).sum()))
-                diag_cols[2 * q, j] += rbf.variance
-            # linear: z.(w x) + b = u.(w x) + [s0.(w x) + b];  k(z,z) = (u*u).w + u.(2 s0 w) + s0.(s0 w) + b
-            Xw = X * lin_w[j]
-            lin_cols[:q, j, :n] = Xw.T
-            lin_cols[2 * q, j, :n] = Xw @ s0 + lin_b[j]
-            diag_cols[:q, j] += 2.0 * s0 * lin_w[j]
-            diag_cols[q:2 * q, j] += lin_w[j]
-            diag_cols[2 * q, j] += float(s0 @ (s0 * lin_w[j])) + lin_b[j]
-            self.alpha[j, :n] = e.alpha
-            self.LinvT[j, :n, :n] = np.asarray(e.L_inv).T
+                columns[U, c:c + n] = (Xs * r + d * r * r).T
+                columns[SQ, c:c + n] = (-0.5 * r * r)[:, None]
+                columns[ONE, c:c + n] = (math.log(rbf.variance) - 0.5 * (Xs * Xs).sum(1) - (Xs * r) @ d
+                                         - 0.5 * float(((d * r) ** 2).sum()))
+                columns[ONE, c + n] = 0.0  # exp(0) = 1
+                if split:
+                    columns[U, R + c:R + c + n] = Xw.T
+                    columns[ONE, R + c:R + c + n] = lin_const
+            else:
+                columns[U, c:c + n] = Xw.T
+                columns[ONE, c:c + n] = lin_const
+                columns[ONE, c + n] = 1.0
+            kzz = width - J + j  # prior variance column
+            columns[U, kzz] = 2.0 * s0 * lin_w[j]
+            columns[SQ, kzz] = lin_w[j]
+            columns[ONE, kzz] = float(s0 @ (s0 * lin_w[j])) + lin_b[j] + (rbf.variance if rbf is not None else 0.0)
+            alpha = np.asarray(e.alpha, dtype=np.float64)
+            self._W[j, :n, :D] = alpha
+            self._W[j, n, :D] = e.mean_offset
+            self._W[j, :n, D:D + n] = np.asarray(e.L_inv).T
+            if split:
+                lin_mean[j, :q] = Xw.T @ alpha
+                lin_mean[j, q] = lin_const @ alpha
             self.noise_var[j] = float(e.noise_var)
             self.inv_w2[j] = e.inv_w2
             self.offset[j] = e.mean_offset
-        JM = J * M
-        parts = ([rbf_cols.reshape(2 * q + 1, JM)] if self.has_rbf else []) + \
-                ([lin_cols.reshape(2 * q + 1, JM)] if self.has_linear else []) + [diag_cols]
-        self.columns = np.ascontiguousarray(np.hstack(parts))
-        self.n_columns = self.columns.shape[1]
-        self._any_offset = bool(np.any(self.offset))
-        self._alpha_flat = self.alpha.reshape(J * M, D)
+        self.columns = np.ascontiguousarray(columns)
+        self._kernel_columns = self.columns[:, :R]  # view (the mean-only path)
+        self._W_mean = self._W[:, :, :D]  # view
+        # each expert's own columns [kernel (N_j + 1) | linear (N_j + 1, if split) | k_j(z, z)], contiguous,
+        # and views of W_j without the padding (BLAS reads them with a leading dimension)
+        self._blocks, self._head, self._Wj, self._Wj_mean = [], [], [], []
+        for j in range(J):
+            lo, n = j * M1, int(sizes[j])
+            parts = [self.columns[:, lo:lo + n + 1]] + ([self.columns[:, R + lo:R + lo + n + 1]] if split else []) + \
+                    [self.columns[:, width - J + j:width - J + j + 1]]
+            block = np.ascontiguousarray(np.hstack(parts))
+            self._blocks.append(block)
+            self._head.append(block[:, :n + 1])
+            self._Wj.append(self._W[j, :n + 1, :D + n])
+            self._Wj_mean.append(self._W[j, :n + 1, :D])
+        self._lin_mean_flat = lin_mean.reshape(J, (q + 1) * D)
+        self._n = sizes.tolist()
+        self._noise = self.noise_var.tolist()
 
+    # -- features ----------------------------------------------------------------------
     def features_one(self, z: np.ndarray) -> np.ndarray:
         """:meth:`features` of one point ``z: (q,)`` -> ``(2q+1,)``."""
         u = z - self.center
-        return np.concatenate((u, u * u, _ONE))
+        return np.concatenate((u, _ONE, u * u))
 
     def features(self, Z: np.ndarray) -> np.ndarray:
-        """``[u, u*u, 1]`` with ``u = Z - center``: ``Z: (S, q)`` -> ``(S, 2q+1)``."""
+        """``[u, 1, u*u]`` with ``u = Z - center``: ``Z: (S, q)`` -> ``(S, 2q+1)``."""
         S, q = Z.shape
         F = np.empty((S, 2 * q + 1))
         u = F[:, :q]
         np.subtract(Z, self.center, out=u)
-        np.multiply(u, u, out=F[:, q:2 * q])
-        F[:, 2 * q] = 1.0
+        F[:, q] = 1.0
+        np.multiply(u, u, out=F[:, q + 1:])
         return F
 
-    def kernel_rows(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """From ``E = features(Z) @ columns`` (``(S, n_columns)``, may be a column slice of a
-        bigger product; overwritten) -> ``K: (S, J, M)`` kernel rows ``k_j(z_s, x_m)`` (0 at
-        padded m) and ``kzz: (S, J)`` prior variances ``k_j(z_s, z_s)``."""
-        S = E.shape[0]
-        J, M = self.n_experts, self.max_points
-        JM = J * M
-        if self.has_rbf:
-            K = E[:, :JM]
-            np.exp(K, out=K)
-            if self.has_linear:
-                K += E[:, JM:2 * JM]
-        else:
-            K = E[:, :JM]
-        return K.reshape(S, J, M), E[:, self.n_columns - J:]
-
-    def mixture(self, K: np.ndarray, kzz: np.ndarray, P: np.ndarray, with_var: bool = True
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Eq. 20 from kernel rows ``K: (S, J, M)``, prior variances ``kzz: (S, J)`` and gates
-        ``P: (S, J)`` -> ``mean, var: (S, D)`` (``var`` None with ``with_var=False``).
-
-        Experts with a zero gate in every row are not evaluated; an expert evaluated for a
-        row where its gate is 0 adds exactly 0. The latent variances are clamped at 0
-        against round-off, as in ExactGPPredictor.
-        """
-        S, J = P.shape
-        act = np.flatnonzero(P.max(0) > 0)
-        every = act.size == J
-        PK = K * P[:, :, None] if every else None
-        if every:
-            mean = PK.reshape(S, -1) @ self.alpha.reshape(J * self.max_points, self.output_dim)
-        else:
-            mean = np.zeros((S, self.output_dim))
-            for j in act:
-                mean += (K[:, j, :] * P[:, j:j + 1]) @ self.alpha[j]
-        if self._any_offset:
-            mean += P @ self.offset
-        if not with_var:
-            return mean, None
-        if every:
-            Kt = K.transpose(1, 0, 2) if S > 1 else K.reshape(J, 1, self.max_points)
-            V = np.matmul(Kt, self.LinvT)  # (J, S, M)
-            lat = kzz - np.einsum("jsm,jsm->sj", V, V)
-        else:
-            lat = np.zeros((S, J))
-            for j in act:
-                V = K[:, j, :] @ self.LinvT[j]
-                lat[:, j] = kzz[:, j] - np.einsum("sm,sm->s", V, V)
-        np.maximum(lat, 0.0, out=lat)
-        lat += self.noise_var
-        lat *= P
-        lat *= P
-        var = lat @ self.inv_w2
-        return mean, var
-
-    def mixture_one(self, E: np.ndarray, p: np.ndarray, with_var: bool = True
+    # -- one query ---------------------------------------------------------------------
+    def predict_one(self, f: np.ndarray, active, weights, p: np.ndarray | None = None, with_var: bool = True
                     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`mixture` for one query (the rollout and single-factor path, fewer numpy
-        calls): ``E: (n_columns,)`` = ``features_one(z) @ columns`` (overwritten), gates
-        ``p: (J,)`` -> ``mean, var: (D,)``. Only the experts with ``p > 0`` are evaluated."""
-        J, M = self.n_experts, self.max_points
-        JM = J * M
-        kzz = E[E.size - J:]
-        act = np.flatnonzero(p)
-        if act.size == J:
-            k = E[:JM]
+        """Eq. 20 at one query from its features ``f: (2q+1,)`` (:meth:`features_one`), the
+        selected experts ``active`` (list of indices) and their gates ``weights`` (list,
+        summing to 1; optionally also as ``p: (J,)``, 0 for the others) -> ``mean, var:
+        (D,)`` (``var`` None with ``with_var=False``). Only the selected experts' kernel rows
+        are computed — or, with most experts selected, every expert's in one product (the
+        others then have weight 0). The latent variances are clamped at 0 against
+        round-off, as in ExactGPPredictor."""
+        na = len(active)
+        if na == self.n_experts:
+            if p is None:
+                p = np.array(weights)
+            return self._predict_one_all(f, p, with_var)
+        sizes, rbf = self._n, self.has_rbf
+        M1 = self.max_points + 1
+        # with many experts selected, one product (and exp) over every expert's columns
+        E = None
+        if na >= self.all_experts_fraction * self.n_experts:
+            E = f @ (self.columns if with_var else self._kernel_columns)
+            if rbf:
+                np.exp(E[:self._R], out=E[:self._R])
+                if with_var and self._split:
+                    E[:self._R] += E[self._R:2 * self._R]
+        sizes, rbf = self._n, self.has_rbf
+        w = np.array(weights)
+        if not with_var:
+            rows = np.empty((len(active), self.output_dim))
+            for i, j in enumerate(active):
+                if E is None:
+                    k = f @ self._head[j]
+                    if rbf:
+                        np.exp(k, out=k)
+                else:
+                    k = E[j * M1:j * M1 + sizes[j] + 1]
+                np.dot(k, self._Wj_mean[j], out=rows[i])
+            mean = w @ rows
+            if self._split:
+                q1 = self.input_dim + 1
+                mean += f[:q1] @ (w @ self._lin_mean_flat[active]).reshape(q1, -1)
+            return mean, None
+        split = self._split
+        D = self.output_dim
+        out = np.zeros((len(active), D + self.max_points))  # rows [mean_j | (L_j^-1 k_j)^T | 0..]
+        kzz = [0.0] * len(active)
+        kz = None if E is None else E[E.size - self.n_experts:].tolist()
+        for i, j in enumerate(active):
+            n = sizes[j]
+            if E is None:
+                e = f @ self._blocks[j]
+                k = e[:n + 1]
+                if rbf:
+                    np.exp(k, out=k)
+                    if split:
+                        k += e[n + 1:2 * n + 2]
+                kzz[i] = float(e[-1])
+            else:
+                k = E[j * M1:j * M1 + n + 1]
+                kzz[i] = kz[j]
+            np.dot(k, self._Wj[j], out=out[i, :D + n])
+        vv = np.vecdot(out[:, D:], out[:, D:]).tolist()
+        noise = self._noise
+        lat = [0.0] * self.n_experts
+        for i, j in enumerate(active):
+            lv = kzz[i] - vv[i]
+            wi = weights[i]
+            lat[j] = wi * wi * ((lv if lv > 0.0 else 0.0) + noise[j])
+        return w @ out[:, :D], np.array(lat) @ self.inv_w2
+
+    def _predict_one_all(self, f, p, with_var):
+        """:meth:`predict_one` with one product over every expert's columns, gates ``p: (J,)``."""
+        J, D, R = self.n_experts, self.output_dim, self._R
+        if not with_var:
+            K = f @ self._kernel_columns
             if self.has_rbf:
-                np.exp(k, out=k)
-                if self.has_linear:
-                    k += E[JM:2 * JM]
-            pk = k * np.repeat(p, M)
-            mean = pk @ self._alpha_flat
-            if with_var:
-                V = np.matmul(k.reshape(J, 1, M), self.LinvT)
-                lat = kzz - np.einsum("jsm,jsm->j", V, V)
-        else:
-            alpha, LinvT = self.alpha, self.LinvT
-            lat = np.zeros(J) if with_var else None
-            mean = np.zeros(self.output_dim)
-            for j in act:
-                lo = j * M
-                kj = E[lo:lo + M]
-                if self.has_rbf:
-                    np.exp(kj, out=kj)
-                    if self.has_linear:
-                        kj += E[JM + lo:JM + lo + M]
-                mean += p[j] * (kj @ alpha[j])
-                if with_var:
-                    V = kj @ LinvT[j]
-                    lat[j] = kzz[j] - V @ V
-        if self._any_offset:
-            mean += p @ self.offset
+                np.exp(K, out=K)
+            mean = p @ np.matmul(K.reshape(J, 1, -1), self._W_mean).reshape(J, D)
+            if self._split:
+                q1 = self.input_dim + 1
+                mean += f[:q1] @ (p @ self._lin_mean_flat).reshape(q1, -1)
+            return mean, None
+        E = f @ self.columns
+        K = E[:R]
+        if self.has_rbf:
+            np.exp(K, out=K)
+            if self._split:
+                K += E[R:2 * R]
+        O = np.matmul(K.reshape(J, 1, -1), self._W).reshape(J, -1)  # rows [mean_j | (L_j^-1 k_j)^T]
+        vv = np.vecdot(O[:, D:], O[:, D:]).tolist()
+        kzz = E[E.size - J:].tolist()
+        noise = self._noise
+        pl = p.tolist()
+        lat = [0.0] * J
+        for j in range(J):
+            lv = kzz[j] - vv[j]
+            lat[j] = pl[j] * pl[j] * ((lv if lv > 0.0 else 0.0) + noise[j])
+        return p @ O[:, :D], np.array(lat) @ self.inv_w2
+
+    # -- many queries ------------------------------------------------------------------
+    def predict(self, F: np.ndarray, P: np.ndarray, with_var: bool = True
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Eq. 20 from features ``F: (S, 2q+1)`` (:meth:`features`) and gates ``P: (S, J)``
+        (rows summing to 1, zeros where an expert is not selected) -> ``mean, var: (S, D)``
+        (``var`` None with ``with_var=False``). Experts with a zero gate in every row are
+        not evaluated; an expert evaluated for a row where its gate is 0 adds exactly 0."""
+        S, D = F.shape[0], self.output_dim
+        mean = np.zeros((S, D))
+        lat = np.zeros((S, self.n_experts)) if with_var else None
+        for j in np.flatnonzero(P.max(0) > 0).tolist():
+            K1, kzz = self._rows(F, j)
+            if not with_var:
+                mean += (K1 @ self._Wj_mean[j]) * P[:, j:j + 1]
+                continue
+            O = K1 @ self._Wj[j]
+            mean += O[:, :D] * P[:, j:j + 1]
+            lat[:, j] = kzz - np.vecdot(O[:, D:], O[:, D:])
         if not with_var:
             return mean, None
         np.maximum(lat, 0.0, out=lat)
         lat += self.noise_var
-        lat *= p * p
+        lat *= P
+        lat *= P
         return mean, lat @ self.inv_w2
+
+    def _rows(self, F: np.ndarray, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Expert ``j``'s kernel rows with a trailing 1, ``(S, N_j + 1)``, and prior variances
+        ``(S,)`` at features ``F: (S, 2q+1)``."""
+        n = self._n[j]
+        E = F @ self._blocks[j]
+        K = E[:, :n + 1]
+        if self.has_rbf:
+            np.exp(K, out=K)
+            if self._split:
+                K += E[:, n + 1:2 * n + 2]
+        return K, E[:, -1]
 
     def means_vars(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every expert's predictive mean and (new-output) variance at ``Z: (S, q)`` ->
         ``means, vars: (J, S, D)`` (the per-expert view; for tests and diagnostics)."""
-        K, kzz = self.kernel_rows(self.features(Z) @ self.columns)
-        J, S = self.n_experts, Z.shape[0]
-        means = np.empty((J, S, self.output_dim))
+        F = self.features(Z)
+        J, S, D = self.n_experts, Z.shape[0], self.output_dim
+        means = np.empty((J, S, D))
         var = np.empty_like(means)
         for j in range(J):
-            means[j] = K[:, j, :] @ self.alpha[j] + self.offset[j]
-            V = K[:, j, :] @ self.LinvT[j]
-            lat = np.maximum(kzz[:, j] - np.einsum("sm,sm->s", V, V), 0.0) + self.noise_var[j]
+            K1, kzz = self._rows(F, j)
+            O = K1 @ self._Wj[j]
+            means[j] = O[:, :D]
+            lat = np.maximum(kzz - np.vecdot(O[:, D:], O[:, D:]), 0.0) + self.noise_var[j]
             var[j] = lat[:, None] * self.inv_w2[j]
         return means, var

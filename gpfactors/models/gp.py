@@ -487,8 +487,14 @@ _TRMM_MIN_ROWS = 16
 
 def _trmm_lower(L_f: np.ndarray, BT: np.ndarray, trans: bool) -> np.ndarray:
     """``op(L) @ BT`` for lower-triangular Fortran-ordered ``L_f (N,N)`` and ``BT (N,S)``
-    (the transpose view of a C-ordered (S,N) array), in place when ``S >= _TRMM_MIN_ROWS``."""
-    if BT.shape[1] < _TRMM_MIN_ROWS:
+    (the transpose view of a C-ordered (S,N) array), in place when ``S == 1`` or
+    ``S >= _TRMM_MIN_ROWS``. One particle (a factor's or a rollout's single query) takes
+    BLAS ``dtrmv``, which reads only the triangle: 1.4-1.6x faster than the dense product
+    at N = 1530 on the 2-core box (memory-bound; BENCHMARKS.md, cloth_scaling session 3)."""
+    S = BT.shape[1]
+    if S == 1 and BT.strides[0] == 8:
+        return sla.blas.dtrmv(L_f, BT[:, 0], lower=1, trans=int(trans), overwrite_x=1)[:, None]
+    if S < _TRMM_MIN_ROWS:
         return (L_f.T if trans else L_f) @ BT
     return sla.blas.dtrmm(1.0, L_f, BT, side=0, lower=1, trans_a=int(trans), overwrite_b=1)
 

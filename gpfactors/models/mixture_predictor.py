@@ -27,11 +27,15 @@ the number of training points) plus a bounded number of experts of at most ``N_m
 points each.
 
 Speed: where every expert is an :class:`~gpfactors.models.gp.ExactGPPredictor` with an
-RBF(+linear) kernel (the cloth models' experts) the experts are stacked into padded
-arrays (:class:`~gpfactors.models.expert_stack.ExpertStack`, precomputed ``alpha`` and
-inverse Cholesky factors) and ``mean``, ``mean_var`` and ``mean_one`` evaluate all
-selected experts with a few batched numpy calls instead of a dozen calls per expert —
-the same numbers to round-off (tested at 1e-9 against the per-expert path,
+RBF(+linear) kernel (the cloth models' experts) the experts are stacked
+(:class:`~gpfactors.models.expert_stack.ExpertStack`, precomputed ``alpha`` and inverse
+Cholesky factors) and ``mean``, ``mean_var`` and ``mean_one`` first compute the gates —
+one product of the features ``[u, 1, u*u]`` with precomputed gate columns gives every
+training input's exponent ``-|z - x_i|^2 / (2 phi^2) <= 0`` (no max-shift needed: it
+cannot overflow; where every term underflows, below 1e-280 in total, the gates are
+recomputed with the max-shift), one ``exp``, one ``np.add.reduceat`` over label-sorted
+inputs — and then evaluate only the selected experts, with a few batched numpy calls
+each — the same numbers to round-off (tested at 1e-9 against the per-expert path,
 ``stacked=False``). ``mean_var_jacobian`` (factor linearization) keeps the per-expert
 path.
 
@@ -123,20 +127,24 @@ class MixtureGPPredictor:
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
         self._stack = None
         if stacked and stackable(self.experts) and np.bincount(self.gate_labels, minlength=K).min() > 0:
-            # the gate exponents z.(x_i / phi^2) - |x_i / phi|^2 / 2 are linear in the stack's
-            # features [u, u*u, 1] too: one product gives gates and experts' kernel rows
+            # the gate exponents are quadratic in z, so linear in the stack's features
+            # [u, 1, u*u] (u = z - c): one product gives every point's
+            # -|z - x_i|^2 / (2 phi^2) = u.(x_i - c)/phi^2 - |u/phi|^2/2 - |(x_i - c)/phi|^2/2,
+            # all <= 0, so their exp never overflows and needs no max-shift (a shifted
+            # fallback handles queries where every term underflows)
             stack = ExpertStack(self.experts, center=self.gate_inputs.mean(0))
             q = self.input_dim
             # gate columns sorted by expert, so that a gate is the sum of one contiguous run
             order = np.argsort(self.gate_labels, kind="stable")
             self._starts = np.searchsorted(self.gate_labels[order], np.arange(K))
-            gate_cols = np.zeros((2 * q + 1, self.gate_inputs.shape[0]))
-            Xi = self.gate_inputs[order] * self._inv ** 2
-            gate_cols[:q] = Xi.T
-            gate_cols[2 * q] = Xi @ stack.center - self._half_sq[order]
-            self._columns = np.ascontiguousarray(np.hstack([gate_cols, stack.columns]))
+            inv2 = self._inv ** 2
+            Xc = self.gate_inputs[order] - stack.center
+            gate_cols = np.empty((2 * q + 1, self.gate_inputs.shape[0]))
+            gate_cols[:q] = (Xc * inv2).T
+            gate_cols[q] = -0.5 * (Xc * Xc) @ inv2
+            gate_cols[q + 1:] = -0.5 * inv2[:, None]
+            self._gate_cols = np.ascontiguousarray(gate_cols)
             self._stack = stack
-            self._n_gate = self.gate_inputs.shape[0]
 
     def _point_weights(self, Z: np.ndarray) -> np.ndarray:
         """Normalized gate weights of every training input, ``(S, n)`` (log domain, max-shifted)."""
@@ -161,32 +169,51 @@ class MixtureGPPredictor:
         P /= P.sum(1, keepdims=True)
         return P
 
-    def _fast(self, Z: np.ndarray, with_var: bool):
-        """The stacked path: gates and Eq. 20 from one feature product (``Z`` checked)."""
-        stack = self._stack
-        n = self._n_gate
-        E = stack.features(Z) @ self._columns
-        g = E[:, :n]
-        g -= g.max(1, keepdims=True)
+    #: below this unnormalized gate mass the unshifted exponentials may have underflowed:
+    #: the gates are recomputed with the max-shift (log-domain) instead
+    _UNDERFLOW = 1e-280
+
+    def _point_weights_stacked(self, F: np.ndarray, shift: bool) -> np.ndarray:
+        """Unnormalized gates ``(S, K)`` from stack features ``F: (S, 2q+1)``."""
+        g = F @ self._gate_cols
+        if shift:
+            g -= g.max(1, keepdims=True)
         np.exp(g, out=g)
-        P = np.add.reduceat(g, self._starts, axis=1)  # gate columns are sorted by expert
+        return np.add.reduceat(g, self._starts, axis=1)  # gate columns are sorted by expert
+
+    def _fast(self, Z: np.ndarray, with_var: bool):
+        """The stacked path: gates first, then Eq. 20 from the selected experts (``Z`` checked)."""
+        stack = self._stack
+        F = stack.features(Z)
+        P = self._point_weights_stacked(F, shift=False)
+        if P.sum(1).min() < self._UNDERFLOW:
+            P = self._point_weights_stacked(F, shift=True)
         P /= P.sum(1, keepdims=True)
         self._truncate(P)
-        K, kzz = stack.kernel_rows(E[:, n:])
-        return stack.mixture(K, kzz, P, with_var=with_var)
+        return stack.predict(F, P, with_var=with_var)
 
     def _fast_one(self, z: np.ndarray, with_var: bool):
-        """:meth:`_fast` for one point ``z: (q,)`` -> ``mean, var: (D,)``."""
+        """:meth:`_fast` for one point ``z: (q,)`` -> ``mean, var: (D,)``: the gates, then
+        only the selected experts' kernel rows."""
         stack = self._stack
-        n = self._n_gate
-        E = stack.features_one(z) @ self._columns
-        g = E[:n]
-        g -= g.max()
+        f = stack.features_one(z)
+        g = f @ self._gate_cols
         np.exp(g, out=g)
-        p = np.add.reduceat(g, self._starts)  # gate columns are sorted by expert
-        p[p < self.min_gate * p.sum()] = 0.0
-        p *= 1.0 / p.sum()
-        return stack.mixture_one(E[n:], p, with_var=with_var)
+        P = np.add.reduceat(g, self._starts)  # gate columns are sorted by expert
+        p = P.tolist()
+        total = sum(p)
+        if total < self._UNDERFLOW:
+            P = self._point_weights_stacked(f[None], shift=True)[0]
+            p = P.tolist()
+            total = sum(p)
+        thr = self.min_gate * total
+        active = [j for j, pj in enumerate(p) if pj >= thr and pj > 0.0]
+        if len(active) == len(p):
+            s = 1.0 / total
+            P *= s
+            return stack.predict_one(f, active, [pj * s for pj in p], P, with_var=with_var)
+        s = 1.0 / sum([p[j] for j in active])
+        return stack.predict_one(f, active, [p[j] * s for j in active], None, with_var=with_var)
 
     def gates(self, Z, return_dropped: bool = False):
         """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates

@@ -12,13 +12,15 @@ from gpfactors.models.mixture_predictor import MixtureGPPredictor, combine_exper
 Q, D = 3, 4
 
 
-def _experts(rng, linear: bool, sizes=(20, 35, 50, 12)):
+def _experts(rng, linear: bool, sizes=(20, 35, 50, 12), rbf: bool = True):
     experts, Xs, labels = [], [], []
     for j, n in enumerate(sizes):
         X = rng.normal(size=(n, Q)) * 0.7 + rng.normal(size=Q) * 1.5
         Y = np.column_stack([np.sin(X @ rng.normal(size=Q)) for _ in range(D)]) + 0.3 * j
         k = NumpyRBF(rng.uniform(0.5, 1.5, Q), variance=rng.uniform(0.5, 2.0))
-        if linear:
+        if not rbf:
+            k = NumpyLinear(np.append(rng.uniform(0.05, 0.3, Q), 0.1))
+        elif linear:
             k = NumpySum([k, NumpyLinear(np.append(rng.uniform(0.05, 0.3, Q), 0.1))])
         experts.append(ExactGPPredictor.from_data(k, X, Y, noise_var=rng.uniform(1e-3, 1e-2),
                                                   output_scales=rng.uniform(0.5, 2.0, D)))
@@ -27,8 +29,8 @@ def _experts(rng, linear: bool, sizes=(20, 35, 50, 12)):
     return experts, np.vstack(Xs), np.concatenate(labels)
 
 
-def _mixtures(rng, linear, min_gate=1e-4):
-    experts, X, z = _experts(rng, linear)
+def _mixtures(rng, linear, min_gate=1e-4, rbf=True):
+    experts, X, z = _experts(rng, linear, rbf=rbf)
     phi = np.full(Q, 0.8)
     fast = MixtureGPPredictor(experts, X, z, phi, min_gate=min_gate)
     slow = MixtureGPPredictor(experts, X, z, phi, min_gate=min_gate, stacked=False)
@@ -41,24 +43,51 @@ def _queries(rng, X):
     return np.vstack([near, far])
 
 
-@pytest.mark.parametrize("linear", [False, True])
+@pytest.mark.parametrize("kernel", ["rbf", "rbf+linear", "linear"])
 @pytest.mark.parametrize("min_gate", [0.0, 1e-4, 0.05])
-def test_stacked_path_equals_per_expert_path(linear, min_gate):
+@pytest.mark.parametrize("all_fraction", [0.0, 0.5, 2.0])
+def test_stacked_path_equals_per_expert_path(kernel, min_gate, all_fraction):
+    """Every single-query path (per selected expert; one product over every expert with
+    some or all selected; all_fraction 2.0 never, 0.0 always) and the batched path equal
+    the per-expert reference."""
     rng = np.random.default_rng(3)
-    fast, slow, X = _mixtures(rng, linear, min_gate)
+    fast, slow, X = _mixtures(rng, kernel == "rbf+linear", min_gate, rbf=kernel != "linear")
     assert fast.stacked and not slow.stacked
+    fast._stack.all_experts_fraction = all_fraction
     Z = _queries(rng, X)
     m_f, v_f = fast.mean_var(Z)
     m_s, v_s = slow.mean_var(Z)
     np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
     np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(fast.mean(Z), m_s, rtol=0, atol=1e-9)
+    n_active = set()
     for s in range(Z.shape[0]):  # the single-point paths (factor and rollout)
         m1, v1 = fast.mean_var(Z[s:s + 1])
         np.testing.assert_allclose(m1, m_s[s:s + 1], rtol=0, atol=1e-9)
         np.testing.assert_allclose(v1, v_s[s:s + 1], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(fast.mean_one(Z[s]), slow.mean_one(Z[s]), rtol=0, atol=1e-9)
+        n_active.add(int((fast.gates(Z[s:s + 1]) > 0).sum()))
     np.testing.assert_allclose(fast.gates(Z), slow.gates(Z), rtol=0, atol=1e-12)
+    # the queries exercise one, some and (without truncation) all of the 4 experts
+    assert (4 in n_active) if min_gate == 0.0 else (1 in n_active), n_active
+    if min_gate == 1e-4:
+        assert n_active & ({2, 3} if kernel == "rbf" else {4}), n_active
+
+
+def test_gates_fall_back_to_the_shifted_exponent_where_every_term_underflows():
+    rng = np.random.default_rng(8)
+    fast, slow, X = _mixtures(rng, linear=True)
+    far = X.mean(0) + np.array([[300.0, -200.0, 50.0]])  # |z - x|^2 / (2 phi^2) >> 745
+    F = fast._stack.features(far)
+    assert fast._point_weights_stacked(F, shift=False).sum() < fast._UNDERFLOW
+    m_f, v_f = fast.mean_var(far)
+    m_s, v_s = slow.mean_var(far)
+    assert np.isfinite(m_f).all() and np.isfinite(v_f).all()
+    np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.mean_one(far[0]), m_s[0], rtol=0, atol=1e-9)
+    m1, v1 = fast.mean_var(far)
+    np.testing.assert_allclose(v1, v_s, rtol=1e-9, atol=1e-12)
 
 
 def test_stack_means_and_variances_equal_each_expert():
@@ -72,6 +101,16 @@ def test_stack_means_and_variances_equal_each_expert():
         np.testing.assert_allclose(means[j], m, rtol=0, atol=1e-9)
         np.testing.assert_allclose(var[j], v, rtol=1e-9, atol=1e-12)
     assert stack.max_points == 50 and stack.sizes.tolist() == [20, 35, 50, 12]
+    # unselected experts add exactly nothing: gates on one expert give that expert's prediction
+    P = np.zeros((Z.shape[0], len(experts)))
+    P[:, 2] = 1.0
+    m, v = stack.predict(stack.features(Z), P)
+    np.testing.assert_allclose(m, means[2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v, var[2], rtol=1e-12, atol=0)
+    for s in range(Z.shape[0]):
+        m1, v1 = stack.predict_one(stack.features_one(Z[s]), [2], [1.0])
+        np.testing.assert_allclose(m1, means[2, s], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(v1, var[2, s], rtol=1e-12, atol=0)
 
 
 def test_unsupported_kernels_keep_the_per_expert_path():

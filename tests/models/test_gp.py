@@ -259,8 +259,24 @@ def test_mean_and_variance_jacobians_match_central_differences():
     np.testing.assert_allclose(dm2, dmean, rtol=1e-12, atol=1e-15)
 
 
+def test_single_point_triangular_path_equals_dense_solve():
+    """One point (BLAS dtrmv path), a few (GEMM) and many (trmm): the same variances as the
+    dense solve, for every predictor method that computes one."""
+    gp, _, _ = _model()
+    pred = gp.predictor()
+    Z = np.random.default_rng(9).uniform(-2, 2, size=(20, 3))
+    ref_mean, ref_var = _dense_prediction(gp, Z)
+    for s in range(len(Z)):
+        for out in (pred.mean_var(Z[s:s + 1]), pred.mean_var_mean_jacobian(Z[s:s + 1]),
+                    pred.mean_var_jacobian(Z[s:s + 1])):
+            np.testing.assert_allclose(out[0], ref_mean[s:s + 1], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(out[1], ref_var[s:s + 1], rtol=1e-9, atol=1e-12)
+    for S in (2, 5, 20):
+        np.testing.assert_allclose(pred.mean_var(Z[:S])[1], ref_var[:S], rtol=1e-9, atol=1e-12)
+
+
 def test_batched_equals_looped():
-    """S = 40 particles (BLAS trmm path) equal 40 single-particle calls (GEMM path)."""
+    """S = 40 particles (BLAS trmm path) equal 40 single-particle calls (dtrmv path)."""
     gp, _, _ = _model()
     pred = gp.predictor()
     Z = np.random.default_rng(7).uniform(-2, 2, size=(40, 3))
