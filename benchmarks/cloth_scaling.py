@@ -1,6 +1,7 @@
 """Training-step and prediction-step time vs training-set size, CGPDM vs MoCGPDM (the cloth paper's Fig. 1).
 
     python benchmarks/cloth_scaling.py [--quick] [--json PATH] [--sizes 1,2,5,10,15,20,30,40]
+        [--predict-only] [--repeats R] [--dyn-segment-length L] [--trained-loops K] [--dense-cgpdm]
 
 On the real large swings (8x8_rng_swing_60_deg, trajectories 0..n-1 of 102 steps, so
 N = 102 n training points), for each n:
@@ -23,18 +24,30 @@ N = 102 n training points), for each n:
   so the ratios come from the same moments of a shared box's load (``load_avg_1min``).
 
 CGPDM predicts from precomputed ``alpha = K^{-1} Y`` (mean, O(N D)) and ``L^{-1}``
-(variance ``||L^{-1} k_*||^2``, O(N^2)); no factorization happens in a step. MoCGPDM
-uses the stacked expert path of :mod:`gpfactors.models.expert_stack` (gates O(N q),
-variances O(sum over evaluated experts of N_j^2)). ``--predict-only`` skips the
-training-side columns.
+(variance ``||L^{-1} k_*||^2``, O(N^2), one BLAS ``dtrmv`` on the triangle for a single
+query); no factorization happens in a step. ``--dense-cgpdm`` also times CGPDM's
+predict+var with the dense ``L^{-1} k_*`` product instead (``cgpdm_dense_*``, the
+baseline of the earlier sessions). MoCGPDM uses the stacked expert path of
+:mod:`gpfactors.models.expert_stack` (gates O(N q), then only the selected experts:
+O(sum over them of N_j (D + N_j))); ``*_active`` columns give the mean number of
+selected experts along the timed inputs. ``--predict-only`` skips the training-side
+columns.
+
+The prediction timings depend on the gates' locality, which training changes: by
+default MoCGPDM is timed at initialization (gates pre-trained, 40 steps, no loop);
+``--trained-loops K`` times it after ``fit(train, loops=K, adam_steps=30)`` instead
+(``moe_fit_s`` = its training time). ``--dyn-segment-length L`` builds MoCGPDM with
+``dyn_segment_length=L`` (dynamics experts of trajectory segments). CGPDM is always at
+its initialization: its step cost does not depend on the trained values.
 
 Single-threaded BLAS and torch for both models (the box is a shared 2-core machine).
-The prediction-step timings use the models at initialization (the time does not depend
-on the trained values). Writes JSON and, with matplotlib, a plot beside it.
+Writes JSON and, with matplotlib, a plot beside it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import inspect
 import os
 import sys
 import time
@@ -47,6 +60,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
 from cgpdm import loss_grad_seconds  # noqa: E402  (benchmarks/cgpdm.py)
 
+import gpfactors.models.gp as gp_module  # noqa: E402
 from gpfactors.models.cgpdm import CGPDM  # noqa: E402
 from gpfactors.models.mocgpdm import MoCGPDM, MoCGPDMReport  # noqa: E402
 from gpfactors.models.threads import limited_threads  # noqa: E402
@@ -63,9 +77,27 @@ def _rollout_inputs(model):
     return Z, model.X[1:T - 1]
 
 
-def _step_loops(model):
+@contextlib.contextmanager
+def _dense_one_point_variance():
+    """Within: ExactGPPredictor computes a single query's ``L^{-1} k_*`` with the dense
+    product (the earlier sessions' CGPDM baseline) instead of BLAS ``dtrmv``."""
+    triangular = gp_module._trmm_lower
+
+    def dense(L_f, BT, trans):
+        if BT.shape[1] == 1:
+            return (L_f.T if trans else L_f) @ BT
+        return triangular(L_f, BT, trans)
+    gp_module._trmm_lower = dense
+    try:
+        yield
+    finally:
+        gp_module._trmm_lower = triangular
+
+
+def _step_loops(model, dense: bool = False):
     """Two loops over the steps of training trajectory 0: the mean-only rollout step
-    (``mean_one`` of both predictors) and the step with variances (``mean_var`` of both)."""
+    (``mean_one`` of both predictors) and the step with variances (``mean_var`` of both;
+    with ``dense``, CGPDM's dense one-point variance product)."""
     Z, X = _rollout_inputs(model)
     dyn, mapping = model.dynamics, model.mapping
 
@@ -75,19 +107,30 @@ def _step_loops(model):
             mapping.mean_one(x)
 
     def var_loop():
-        for z, x in zip(Z, X):
-            dyn.mean_var(z[None])
-            mapping.mean_var(x[None])
+        with _dense_one_point_variance() if dense else contextlib.nullcontext():
+            for z, x in zip(Z, X):
+                dyn.mean_var(z[None])
+                mapping.mean_var(x[None])
     return len(Z), mean_loop, var_loop
 
 
-def prediction_times(models: dict, repeats: int = 5) -> dict:
+def active_experts(model) -> dict:
+    """Mean number of selected experts (gate >= min_gate) of the mapping and the dynamics
+    along the timed inputs: ``{"map_active", "dyn_active"}``."""
+    Z, X = _rollout_inputs(model)
+    return {"map_active": float((model.mapping.gates(X) > 0).sum(1).mean()),
+            "dyn_active": float((model.dynamics.gates(Z) > 0).sum(1).mean())}
+
+
+def prediction_times(models: dict, repeats: int = 5, dense: tuple = ()) -> dict:
     """Per-step milliseconds of the mean-only step and the predict+var step of every model
     in ``models`` (name -> model), measured INTERLEAVED (model after model within each
     repeat, so load changes hit all alike): ``{name: {"predict_ms", "predict_var_ms",
     "predict_cpu_ms", "predict_var_cpu_ms"}}`` — medians over ``repeats`` of wall time
-    and of this process's CPU time (the latter is less sensitive to other jobs on the box)."""
-    loops = {name: _step_loops(m) for name, m in models.items()}
+    and of this process's CPU time (the latter is less sensitive to other jobs on the box).
+    Names in ``dense`` (CGPDM models) are timed with the dense one-point variance product
+    (:func:`_dense_one_point_variance`), predict+var only."""
+    loops = {name: _step_loops(m, dense=name in dense) for name, m in models.items()}
     samples = {name: {k: [] for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms")}
                for name in models}
     for name, (_, mean_loop, var_loop) in loops.items():  # warm-up
@@ -96,12 +139,14 @@ def prediction_times(models: dict, repeats: int = 5) -> dict:
     for _ in range(repeats):
         for name, (steps, mean_loop, var_loop) in loops.items():
             for key, fn in (("predict", mean_loop), ("predict_var", var_loop)):
+                if key == "predict" and name in dense:
+                    continue
                 w0, c0 = time.perf_counter(), time.process_time()
                 fn()
                 w1, c1 = time.perf_counter(), time.process_time()
                 samples[name][f"{key}_ms"].append(1e3 * (w1 - w0) / steps)
                 samples[name][f"{key}_cpu_ms"].append(1e3 * (c1 - c0) / steps)
-    return {name: {k: float(np.median(v)) for k, v in d.items()} for name, d in samples.items()}
+    return {name: {k: float(np.median(v)) for k, v in d.items() if v} for name, d in samples.items()}
 
 
 def moe_step_seconds(model: MoCGPDM, repeats: int) -> float:
@@ -157,6 +202,14 @@ def main() -> int:
                        help="skip CGPDM above this many points (time)"),
         p.add_argument("--max-dyn-points", type=int, default=None,
                        help="MoCGPDM's dynamics N_max (default: the model's default)"),
+        p.add_argument("--dyn-segment-length", type=int, default=None,
+                       help="MoCGPDM's dyn_segment_length (dynamics experts of trajectory segments; "
+                            "default: whole trajectories)"),
+        p.add_argument("--trained-loops", type=int, default=0,
+                       help="time MoCGPDM after fit(loops=K, adam_steps=30) instead of at initialization"),
+        p.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the prediction timing"),
+        p.add_argument("--dense-cgpdm", action="store_true",
+                       help="also time CGPDM's predict+var with the dense one-point variance product"),
         p.add_argument("--replot", action="store_true", help="only redraw the plot from the JSON at --json"),
         p.add_argument("--predict-only", action="store_true",
                        help="time only the prediction steps (skip the training-step, Gibbs and gating columns)")))
@@ -165,6 +218,16 @@ def main() -> int:
 
         plot(json.loads(Path(args.json).read_text())["rows"], Path(args.json).with_suffix(".png"))
         return 0
+    moe_kw = {} if args.max_dyn_points is None else {"max_dyn_points": args.max_dyn_points}
+    if args.dyn_segment_length is not None:
+        if "dyn_segment_length" not in inspect.signature(MoCGPDM.__init__).parameters:
+            print("benchmarks/cloth_scaling.py: --dyn-segment-length needs MoCGPDM(dyn_segment_length=...), "
+                  "which this gpfactors.models.mocgpdm does not have", file=sys.stderr)
+            return 2
+        moe_kw["dyn_segment_length"] = args.dyn_segment_length
+    if args.trained_loops < 0 or args.repeats < 1:
+        print("benchmarks/cloth_scaling.py: --trained-loops must be >= 0 and --repeats >= 1", file=sys.stderr)
+        return 2
     root = find_cloth_data()
     if root is None:
         print("benchmarks/cloth_scaling.py: real cloth data not found; skipped")
@@ -180,11 +243,16 @@ def main() -> int:
             N = 102 * n
             row = {"trajectories": n, "N": N}
             rng = np.random.default_rng(0)
-            moe = MoCGPDM(seed=0, **({} if args.max_dyn_points is None else {"max_dyn_points": args.max_dyn_points}))
-            moe.fit(train, loops=0, adam_steps=0, gating_steps=40)  # gates pre-trained (Sec. 3.3)
+            moe = MoCGPDM(seed=0, **moe_kw)
+            t0 = time.perf_counter()
+            if args.trained_loops:
+                moe.fit(train, loops=args.trained_loops, adam_steps=30)
+                row["moe_fit_s"] = time.perf_counter() - t0
+            else:
+                moe.fit(train, loops=0, adam_steps=0, gating_steps=40)  # gates pre-trained (Sec. 3.3)
             moe._prev_t, moe._curr_t, moe._nxt_t = (torch.as_tensor(a) for a in (moe.prev, moe.curr, moe.nxt))
             row["map_experts"], row["dyn_experts"] = moe.n_experts
-            if not args.predict_only:
+            if not args.predict_only and not args.trained_loops:
                 row["moe_step_ms"] = 1e3 * moe_step_seconds(moe, repeats=5)
                 X = moe.X.copy()
                 t0 = time.perf_counter()
@@ -195,6 +263,7 @@ def main() -> int:
                 row["moe_gating_s"] = time.perf_counter() - t0
                 row["moe_loop_s"] = STEPS_PER_LOOP * row["moe_step_ms"] / 1e3 + row["moe_gibbs_s"] + row["moe_gating_s"]
             moe._build_predictors()
+            row.update(active_experts(moe))
             models = {"moe": moe}
             if N <= args.max_cgpdm_points:
                 cg = CGPDM(latent_dim=5)
@@ -203,13 +272,18 @@ def main() -> int:
                     row["cgpdm_step_ms"] = 1e3 * loss_grad_seconds(cg, repeats=3 if N <= 2040 else 1, warmup=1 if N <= 2040 else 0)
                     row["step_speedup"] = row["cgpdm_step_ms"] / row["moe_step_ms"]
                 models["cgpdm"] = cg
-            times = prediction_times(models)
+                if args.dense_cgpdm:
+                    models["cgpdm_dense"] = cg
+            times = prediction_times(models, repeats=args.repeats, dense=("cgpdm_dense",))
             for name, t in times.items():
                 for k, v in t.items():
                     row[f"{name}_{k}"] = v
             if "cgpdm" in times:
                 for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms"):
                     row[f"{k[:-3]}_speedup"] = times["cgpdm"][k] / times["moe"][k]
+            if "cgpdm_dense" in times:
+                for k in ("predict_var_ms", "predict_var_cpu_ms"):
+                    row[f"dense_{k[:-3]}_speedup"] = times["cgpdm_dense"][k] / times["moe"][k]
             row["load_avg_1min"] = os.getloadavg()[0]
             rows.append(row)
             print_table([row])
@@ -217,8 +291,9 @@ def main() -> int:
     print()
     print_table(rows)
     write_json(args.json, {"setting": SETTING, "steps_per_loop": STEPS_PER_LOOP, "rows": rows,
-                           "max_dyn_points": MoCGPDM(**({} if args.max_dyn_points is None else
-                                                       {"max_dyn_points": args.max_dyn_points})).max_dyn_points})
+                           "max_dyn_points": MoCGPDM(**moe_kw).max_dyn_points,
+                           "dyn_segment_length": args.dyn_segment_length, "trained_loops": args.trained_loops,
+                           "repeats": args.repeats})
     plot(rows, Path(args.json).with_suffix(".png"))
     return 0
 
