@@ -27,22 +27,33 @@ from _harness import parse_args, print_table, write_json
 
 
 def extra(parser):
-    parser.add_argument("--inference", choices=("map", "nbp"), default="map")
+    parser.add_argument("--inference", choices=("map", "nbp"), default=None,
+                        help="constrained-trial inference (default: ImitationConfig's)")
+    parser.add_argument("--nbp-selection", choices=("marginal", "sequence"), default=None,
+                        help="NBP: execute each belief's mode or the most probable sequence (default: ImitationConfig's)")
+    parser.add_argument("--nbp-rounds", type=int, default=None,
+                        help="NBP sequence selection: max-product particle rounds (default: ImitationConfig's)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
     parser.add_argument("--clip", default="punch,kick",
                         help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
     parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each loop's final model")
     parser.add_argument("--particles", type=int, default=100)
-    parser.add_argument("--nbp-iterations", type=int, default=1, help="NBP forward-backward iterations")
+    parser.add_argument("--nbp-iterations", type=int, default=None, help="NBP forward-backward iterations")
     parser.add_argument("--runs", default="", help="comma-separated motion:seed pairs to run instead of the default set")
+
+
+def config_overrides(args) -> dict:
+    """The ImitationConfig fields the command line sets (the rest keep their defaults)."""
+    pairs = (("inference", args.inference), ("nbp_selection", args.nbp_selection),
+             ("nbp_sequence_rounds", args.nbp_rounds), ("nbp_iterations", args.nbp_iterations))
+    return {k: v for k, v in pairs if v is not None}
 
 
 def run_one(motion, demos, seed, args, n_boot, n_con):
     from gpfactors.models.imitation_loop import ImitationConfig, infer_actions, motion_preset, run_imitation
 
-    cfg = ImitationConfig(bootstrap_trials=n_boot, constrained_trials=n_con, inference=args.inference,
-                          particles=args.particles, nbp_iterations=args.nbp_iterations, noise=motion_preset(motion),
-                          workers=2)
+    cfg = ImitationConfig(bootstrap_trials=n_boot, constrained_trials=n_con, particles=args.particles,
+                          noise=motion_preset(motion), workers=2, **config_overrides(args))
     res = run_imitation(demos, cfg, seed=seed)
     T = res.motion_length
     full = [t for t in res.trials if t.balance_duration >= T]
@@ -62,8 +73,12 @@ def run_one(motion, demos, seed, args, n_boot, n_con):
         "wall_s": round(res.wall_seconds, 1),
         "inference_s": round(float(np.median([t.inference_seconds for t in con])), 2) if con else None,
         "durations": [t.balance_duration for t in res.trials],
+        # constrained full-balance trials that re-executed an earlier trial's plan exactly
+        # (the NBP sequence selection can choose the best executed plan, its anchor, again)
+        "full_con_repeats": sum(1 for t in full_con if any(np.array_equal(res.state.actions[t.index - 1], a)
+                                                          for a in res.state.actions[:t.index - 1])),
     }
-    if args.nbp_timing and res.state is not None and args.inference != "nbp":
+    if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
         st = res.state
         st.config = replace(st.config, inference="nbp", particles=args.particles)
         _, secs, _ = infer_actions(st, np.random.default_rng(0))
@@ -91,8 +106,8 @@ def main():
         print({k: v for k, v in row.items() if k != "durations"}, flush=True)
     total = time.perf_counter() - t0
     cols = ["motion", "seed", "T", "replay", "first_full", "first_full_constrained", "rms_first_full",
-            "rms_first_full_constrained", "full_bootstrap", "full_constrained", "best_boot", "final_rms", "wall_s",
-            "inference_s"]
+            "rms_first_full_constrained", "full_bootstrap", "full_constrained", "full_con_repeats", "best_boot",
+            "final_rms", "wall_s", "inference_s"]
     if args.nbp_timing:
         cols.append("nbp_inference_s")
     print_table(rows, cols)
@@ -105,9 +120,14 @@ def main():
               f"{'met' if target else 'NOT met'}; by a constrained trial for every seed: "
               f"{'yes' if target_con else 'no'}")
     print(f"whole benchmark {total:.0f} s")
+    from dataclasses import asdict
+
+    from gpfactors.models.imitation_loop import ImitationConfig
+
+    cfg = {k: v for k, v in asdict(replace(ImitationConfig(), **config_overrides(args))).items() if k != "noise"}
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
-                           "inference": args.inference, "particles": args.particles,
-                           "nbp_iterations": args.nbp_iterations, "target_met": target,
+                           "inference": cfg["inference"], "particles": args.particles, "config": cfg,
+                           "nbp_iterations": cfg["nbp_iterations"], "target_met": target,
                            "target_met_by_constrained_trials": target_con, "total_seconds": total})
 
 

@@ -52,7 +52,8 @@ def _check(unary, pairwise):
     return unary, pairwise
 
 
-def rollout_viterbi(unary, pairwise, start_state, transition: Callable, references=()) -> SequenceChoice:
+def rollout_viterbi(unary, pairwise, start_state, transition: Callable, references=(),
+                    beam: int | None = None) -> SequenceChoice:
     r"""The best path through T candidate sets of N, with a state rolled out along it.
 
     Path score: ``sum_t unary[t, j_t] + sum_t pairwise[t, j_t, j_{t+1}] + sum_t r_t``,
@@ -68,6 +69,8 @@ def rollout_viterbi(unary, pairwise, start_state, transition: Callable, referenc
         scores (M,))``, vectorised over M (state, candidate) pairs.
     references : paths ``(T,)`` of candidate indices scored as well: the answer is the
         best of the recursion's path and these (so it never scores below any of them).
+    beam : extend only the ``beam`` best survivors of each slice (default all N: the
+        full recursion; fewer: ``beam * N`` instead of ``N^2`` transitions per slice).
 
     Returns a ``SequenceChoice``. Recursion: for each candidate j of slice t the best
     path ending in j is kept with its state (exact Viterbi when ``transition``'s score
@@ -91,6 +94,11 @@ def rollout_viterbi(unary, pairwise, start_state, transition: Callable, referenc
             raise FloatingPointError(f"transition: non-finite state or score at slice {t}")
         return nxt, r
 
+    if beam is None:
+        beam = N
+    if isinstance(beam, bool) or int(beam) != beam or beam < 1:
+        raise ValueError(f"beam: expected a positive integer, got {beam!r}")
+    K = min(int(beam), N)
     cand = np.arange(N)
     states, r = step(0, np.broadcast_to(s0, (N, n)), cand)
     value = unary[0] + r
@@ -98,13 +106,15 @@ def rollout_viterbi(unary, pairwise, start_state, transition: Callable, referenc
     paths = cand[:, None].copy()          # (N, t+1) survivor paths
     hist = [np.broadcast_to(s0, (N, n)), states]   # states along the survivors
     for t in range(1, T):
-        prev = np.repeat(cand, N)         # pair (i, j): survivor i extended by candidate j
-        j = np.tile(cand, N)
+        alive = np.arange(N) if K == N else np.sort(np.argsort(-value, kind="stable")[:K])
+        prev = np.repeat(alive, N)        # pair (i, j): survivor i extended by candidate j
+        j = np.tile(cand, K)
         nxt, r = step(t, states[prev], j)
-        total = (value[prev] + pairwise[t - 1][prev, j] + unary[t][j] + r).reshape(N, N)
-        best = np.argmax(total, axis=0)   # (N,) best survivor for each candidate j
-        pick = best * N + cand
-        value = total[best, cand]
+        total = (value[prev] + pairwise[t - 1][prev, j] + unary[t][j] + r).reshape(K, N)
+        rank = np.argmax(total, axis=0)   # (N,) best (alive) survivor for each candidate j
+        best = alive[rank]
+        pick = rank * N + cand
+        value = total[rank, cand]
         states = nxt[pick]
         paths = np.hstack([paths[best], cand[:, None]])
         step_sc = np.hstack([step_sc[best], r[pick][:, None]])

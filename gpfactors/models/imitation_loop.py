@@ -105,6 +105,9 @@ class ImitationConfig:
         MAP starts from); the selection then never scores below it under the model.
     nbp_sequence_rounds : max-product particle BP rounds of the selection (> 1: particles
         redrawn around the chosen path, ``select_action_sequence``).
+    nbp_sequence_variance_weight : weight of the forward GP's predictive variance in the
+        selection's balance score (``select_action_sequence``'s ``variance_weight``).
+    nbp_sequence_beam : survivors extended per slice in the selection (None: all).
     planning_variance_scale : MAP only: the forward model's predictive variance is
         multiplied by this (0.01: the dynamics factors become near-equality constraints, so
         the balance evidence moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
@@ -141,6 +144,8 @@ class ImitationConfig:
     nbp_sequence_candidates: int = 100
     nbp_sequence_anchor: bool = True
     nbp_sequence_rounds: int = 1
+    nbp_sequence_variance_weight: float = 1.0
+    nbp_sequence_beam: int | None = None
     average_sensors: bool = False
     separate_dynamics_gps: bool = False
     sensor_noise: float = 1.0
@@ -163,6 +168,11 @@ class ImitationConfig:
             raise ValueError(f"nbp_action_message: expected 'forward' or 'backward', got {self.nbp_action_message!r}")
         if not (np.isfinite(self.nbp_tempering) and self.nbp_tempering > 0):
             raise ValueError(f"nbp_tempering: expected > 0, got {self.nbp_tempering}")
+        b = self.nbp_sequence_beam
+        if b is not None and (isinstance(b, bool) or int(b) != b or b < 1):
+            raise ValueError(f"nbp_sequence_beam: expected None or a positive integer, got {b!r}")
+        if not (np.isfinite(self.nbp_sequence_variance_weight) and self.nbp_sequence_variance_weight >= 0):
+            raise ValueError(f"nbp_sequence_variance_weight: expected >= 0, got {self.nbp_sequence_variance_weight}")
         if self.nbp_selection not in ("marginal", "sequence"):
             raise ValueError(f"nbp_selection: expected 'marginal' or 'sequence', got {self.nbp_selection!r}")
         if self.inference not in ("nbp", "map"):
@@ -529,7 +539,9 @@ def infer_actions(state: ImitationState, rng: np.random.Generator):
             actions = select_action_sequence(state, [beliefs[k] for k in dbn.actions],
                                              n=cfg.nbp_sequence_candidates,
                                              anchors=[prev] if cfg.nbp_sequence_anchor else (),
-                                             rounds=cfg.nbp_sequence_rounds, rng=rng).actions
+                                             rounds=cfg.nbp_sequence_rounds, rng=rng,
+                                             variance_weight=cfg.nbp_sequence_variance_weight,
+                                             beam=cfg.nbp_sequence_beam).actions
         else:
             actions = np.stack([beliefs[k].mode() for k in dbn.actions])
     return actions, time.perf_counter() - t0, dbn
@@ -567,7 +579,8 @@ def action_candidates(beliefs: Sequence, n: int | None = None, n_starts: int = 3
 
 def select_action_sequence(state: ImitationState, beliefs: Sequence, n: int | None = None, *,
                            anchors: Sequence[np.ndarray] = (), rounds: int = 1, jitter: float = 0.5,
-                           rng: np.random.Generator | None = None) -> SelectedSequence:
+                           rng: np.random.Generator | None = None, variance_weight: float = 1.0,
+                           beam: int | None = None) -> SelectedSequence:
     r"""The most probable action sequence over the particle sets of NBP's beliefs ``B(a_t)``.
 
     Max-product over the candidates of ``action_candidates`` (``rollout_viterbi``) with the
@@ -589,6 +602,10 @@ def select_action_sequence(state: ImitationState, beliefs: Sequence, n: int | No
         ``a_t + jitter^r L_t eps`` (``L_t`` the Cholesky factor of ``B(a_t)`` 's
         covariance, r the round), and the chosen path is kept as a candidate.
     rng : Generator for those draws (required when ``rounds > 1``).
+    variance_weight : weight of the predictive variance in the balance score (1: the
+        expectation above; 0: the balance of the mean rollout only, as MAP's near-equality
+        dynamics factors score it).
+    beam : survivors extended per slice (``rollout_viterbi``; default all).
     """
     cfg = state.config
     if state.models is None or state.start_state is None:
@@ -637,11 +654,11 @@ def select_action_sequence(state: ImitationState, beliefs: Sequence, n: int | No
         def transition(t, states, idx, cand=cand):
             mean, var = forward.mean_var(np.concatenate([states, cand[t][idx]], axis=1))
             dd, vv = mean[:, d + used], var[:, d + used]
-            return mean, -((dd * dd + vv) @ w_bal)
+            return mean, -((dd * dd + variance_weight * vv) @ w_bal)
 
         # the modes' path (the paper's argmax B(a_t)), the anchors and the previous round's
         # path as reference paths: the chosen sequence never scores below them
-        choice = rollout_viterbi(unary, pairwise, state.start_state, transition, references=refs)
+        choice = rollout_viterbi(unary, pairwise, state.start_state, transition, references=refs, beam=beam)
     actions = cand[np.arange(T), choice.index]
     return SelectedSequence(actions, choice.states, choice.score, cand, choice.index)
 

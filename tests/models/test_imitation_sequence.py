@@ -35,6 +35,8 @@ def test_viterbi_is_exact_when_the_step_score_ignores_the_state(seed):
     np.testing.assert_allclose(choice.states[1:, 0], np.cumsum(gain[np.arange(T), best]), atol=1e-12)
     # and the answer is unique here (random scores): the runner-up is strictly worse
     assert sorted(scores.values())[-2] < score
+    # a beam of all N survivors is the same recursion
+    np.testing.assert_array_equal(rollout_viterbi(unary, pairwise, np.zeros(1), transition, beam=N).index, best)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -61,6 +63,9 @@ def test_viterbi_with_a_path_dependent_state(seed):
         assert choice.score >= scores[tuple(r)] - 1e-12
     spread = score - min(scores.values())
     assert choice.score >= score - 0.1 * spread
+    narrow = rollout_viterbi(unary, pairwise, s0, transition, references=refs, beam=2)
+    assert narrow.score == pytest.approx(sequence_score(unary, pairwise, s0, transition, narrow.index), abs=1e-12)
+    assert all(narrow.score >= scores[tuple(r)] - 1e-12 for r in refs)
 
 
 def test_viterbi_bad_input():
@@ -68,6 +73,8 @@ def test_viterbi_bad_input():
         rollout_viterbi(np.zeros((3, 2)), np.zeros((3, 2, 2)), np.zeros(1), lambda t, s, i: (s, np.zeros(len(i))))
     with pytest.raises(ValueError, match="transition"):
         rollout_viterbi(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(1), lambda t, s, i: (s[:1], np.zeros(1)))
+    with pytest.raises(ValueError, match="beam"):
+        rollout_viterbi(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(1), lambda t, s, i: (s, np.zeros(len(i))), beam=0)
     with pytest.raises(FloatingPointError, match="slice 0"):
         rollout_viterbi(np.zeros((3, 2)), np.zeros((2, 2, 2)), np.zeros(1),
                         lambda t, s, i: (s, np.full(len(i), np.nan)))
