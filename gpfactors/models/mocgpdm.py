@@ -300,6 +300,17 @@ class MoCGPDM(CGPDM):
         As CGPDM's: X stays at PCA (default; CGPDM's measured best for rollouts), is
         refined jointly only in the final expert optimization, or in every loop (Eq. 18
         over X, the paper's procedure).
+    dyn_segment_length : int or None
+        Gibbs blocks of the dynamics mixture. None: whole trajectories (the paper's
+        blocks, random initial experts, plain Dirichlet-process prior). An int ``L >= 2``:
+        contiguous segments of ``L`` dynamics triples of each trajectory (a tail shorter
+        than ``ceil(L/2)`` joins the previous segment, :func:`trajectory_segments`), so that
+        an expert can hold one region of the input space ``[x_{t-1}, x_t, u_t]`` from many
+        trajectories: the initial experts are then local (k-means of the segments' mean
+        standardized inputs within the cap, :func:`local_block_assignment`) and the Gibbs
+        moves use the input-dependent gating prior (Eqs. 5-7) as the mapping does —
+        the paper drops the gating term only for whole trajectories. Segments must fit
+        the cap: ``L + ceil(L/2) - 1 <= max_dyn_points``.
     """
 
     model_type = "mocgpdm"
