@@ -101,6 +101,8 @@ for message in ("forward", "backward"):
                                   start_dynamics=state.start_state[4:], balance=balance, action_message=message,
                                   message_tempering=config.nbp_tempering)
         b = nbp(g.graph, g.initial, n_particles=P, iterations=1, seed=0, ordering=g.ordering)
+        if message == "forward" and balance:
+            forward_beliefs = [b[k] for k in g.actions]
         modes[balance] = (np.stack([b[k].mode() for k in g.actions]),
                           np.stack([np.sqrt(np.diag(b[k].covariance())) for k in g.actions]))
     shifts[message] = np.max(np.abs(modes[True][0] - modes[False][0]) / modes[False][1], axis=1)
@@ -110,6 +112,33 @@ fig, ax = plt.subplots(figsize=(7, 2.8))
 for message, c in (("forward", "tab:blue"), ("backward", "tab:gray")):
     ax.plot(shifts[message], "o-", color=c, label=f"{message} lambda-messages")
 ax.set_xlabel("slice t"); ax.set_ylabel("argmax shift (sd)"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+plt.show()"""),
+    ("md", """### NBP: the per-slice argmaxes or the most probable sequence?
+
+Each marginal's mode `argmax B(a_t)` is chosen on its own, against the state beliefs that
+the neighbouring (unsteered) actions imply, so the modes need not form a coherent
+balancing motion. `select_action_sequence` reads "argmax B" as the most probable
+*sequence*: max-product over the beliefs' particle sets (plus the best executed plan so
+far), scored by the DBN's factors -- human kinematics, smoothness and the balance evidence
+on the forward GP's rollout along the path (`nbp_selection="sequence"`). Predicted
+balance (Eq. 3 summed over the slices, on the GP's mean rollout) of each choice:"""),
+    ("code", """from gpfactors.models.imitation_loop import select_action_sequence
+
+best_plan = max(range(len(state.trials)), key=lambda i: (state.trials[i].balance_duration,
+                                                         state.trials[i].balance_loglik))
+sel = select_action_sequence(state, forward_beliefs, n=P, anchors=[state.actions[best_plan]], rounds=3,
+                             rng=np.random.default_rng(0))
+choices = {"argmax of each marginal": np.stack([b.mode() for b in forward_beliefs]),
+           "most probable sequence": sel.actions, f"best executed plan (trial {best_plan + 1})": state.actions[best_plan]}
+fig, ax = plt.subplots(figsize=(7, 2.8))
+for name, acts in choices.items():
+    roll = state.models.rollout(state.start_state, acts)
+    pred = balance_loglik(roll[:, 4:], config.noise.balance, state.n_slices)
+    print(f"{name:32s} predicted sum log P(b|d) {pred:8.1f}   RMS to the kinematic posterior mean "
+          f"{np.sqrt(np.mean((acts - state.prior_mean) ** 2)):.3f}")
+    ax.plot(roll[1:, 5], "o-", ms=3, label=name)
+ax.axhline(0, color="k", lw=0.6)
+ax.set_xlabel("slice t"); ax.set_ylabel("predicted g_y (rad/s)"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
 plt.show()"""),
     ("md", """## 4. Figs. 4 and 5: balance duration and balance log-likelihood per trial
 
