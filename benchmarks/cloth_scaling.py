@@ -116,10 +116,25 @@ def _step_loops(model, dense: bool = False):
 
 def active_experts(model) -> dict:
     """Mean number of selected experts (gate >= min_gate) of the mapping and the dynamics
-    along the timed inputs: ``{"map_active", "dyn_active"}``."""
+    along the timed inputs, ``{"map_active", "dyn_active"}``, and the mean number of
+    float64 entries of the selected experts' precomputed arrays one predict+var step
+    reads, ``"moe_floats"`` = sum over them of ``(N_j + 1) (D + N_j)`` (``[alpha_j | L_j^-T]``)."""
     Z, X = _rollout_inputs(model)
-    return {"map_active": float((model.mapping.gates(X) > 0).sum(1).mean()),
-            "dyn_active": float((model.dynamics.gates(Z) > 0).sum(1).mean())}
+    out, floats = {}, 0.0
+    for key, pred, inputs in (("map_active", model.mapping, X), ("dyn_active", model.dynamics, Z)):
+        sel = pred.gates(inputs) > 0
+        out[key] = float(sel.sum(1).mean())
+        n = np.bincount(pred.gate_labels, minlength=pred.n_experts)
+        floats += float((sel * ((n + 1) * (pred.output_dim + n))).sum(1).mean())
+    out["moe_floats"] = floats
+    return out
+
+
+def cgpdm_floats(model) -> float:
+    """float64 entries CGPDM's predict+var step reads: ``N D`` of ``alpha`` and the
+    ``N (N + 1) / 2`` of the triangle of ``L^-1``, for both GPs."""
+    return float(sum(g.X.shape[0] * g.output_dim + g.X.shape[0] * (g.X.shape[0] + 1) / 2
+                     for g in (model.dynamics, model.mapping)))
 
 
 def prediction_times(models: dict, repeats: int = 5, dense: tuple = ()) -> dict:
@@ -272,6 +287,8 @@ def main() -> int:
                     row["cgpdm_step_ms"] = 1e3 * loss_grad_seconds(cg, repeats=3 if N <= 2040 else 1, warmup=1 if N <= 2040 else 0)
                     row["step_speedup"] = row["cgpdm_step_ms"] / row["moe_step_ms"]
                 models["cgpdm"] = cg
+                row["cgpdm_floats"] = cgpdm_floats(cg)
+                row["floats_ratio"] = row["cgpdm_floats"] / row["moe_floats"]
                 if args.dense_cgpdm:
                     models["cgpdm_dense"] = cg
             times = prediction_times(models, repeats=args.repeats, dense=("cgpdm_dense",))
