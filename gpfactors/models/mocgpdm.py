@@ -6,12 +6,15 @@ One shared latent space ``X: (N, d)`` and two separate mixtures of GP experts ov
   noise kernel, Eqs. 12-13);
 - **latent dynamics** (Eq. 10): expert ``z_dyn[m]`` explains the increment
   ``x_{t+1} - x_t`` from ``[x_{t-1}, x_t, u_t]`` (RBF-ARD + linear + noise, Eqs. 14-15);
-  every dynamics triple of one trajectory shares one expert.
+  the triples move between experts in blocks: by default contiguous segments of 8
+  triples of a trajectory (``dyn_segment_length``), or whole trajectories (the paper's
+  choice, ``dyn_segment_length=None``; see "Deviation from the paper" below).
 
 Training (Sec. 3.3), :meth:`MoCGPDM.fit`:
 
 1. *Initialization.* PCA latents (as CGPDM); mapping experts from k-means on the
-   observations; dynamics experts by assigning whole trajectories to random experts;
+   observations; dynamics experts by assigning whole trajectories to random experts
+   (segments: k-means of the segments' mean inputs within the cap — local experts);
    every expert parameter drawn from UNIFORM(0.5, 1) in the data's units (lengthscales
    times the input's standard deviation, output scales over the output's standard
    deviation, noise standard deviation times 0.1; the linear term's variances times
@@ -25,7 +28,8 @@ Training (Sec. 3.3), :meth:`MoCGPDM.fit`:
    O(N_max^2) per candidate) plus the prior — for the mapping the input-dependent
    Dirichlet-process prior :class:`~gpfactors.models.gating.GatingPrior` (Eq. 7), for
    the dynamics the plain Dirichlet-process prior over whole trajectories (the paper
-   samples whole trajectories "avoiding the gating term"). At most ``N_max`` points
+   samples whole trajectories "avoiding the gating term") or, with segments, the same
+   gating prior as the mapping (over the dynamics inputs). At most ``N_max`` points
    per expert; a new expert opens with probability ``alpha / (n - 1 + alpha)`` times its
    likelihood; emptied experts close.
 4. *Gating optimization* (Eq. 19): the gating lengthscales that maximize the
@@ -36,6 +40,21 @@ Training (Sec. 3.3), :meth:`MoCGPDM.fit`:
 Steps 2-4 repeat until the loss changes by less than ``tol`` (relative) and the
 assignments settle (under 5% of mapping points and no trajectory changed expert), or
 ``loops`` is reached.
+
+Deviation from the paper (the default ``dyn_segment_length=8``): the paper's dynamics
+experts hold whole trajectories. Trajectories of one setting overlap in the dynamics
+inputs, so whole-trajectory experts cannot be told apart by the gates (every dynamics
+expert has gate >= 1e-4 at every query, N = 1530: 5 of 5) and an expert of three
+trajectories generalizes poorly to a new 120-degree swing. Segment experts hold one
+region of the input space from many trajectories. Measured (BENCHMARKS.md
+cloth_accuracy, "segment experts (session 3)"; eps_mean % on held-out trajectories 41-50,
+whole trajectories -> segments of 8): 120-degree large swings n = 10 5.73 -> 4.51
+(CGPDM 4.16 [3.16, 5.15]: now within its interval), n = 5 8.20 -> 6.58; 60 degrees n = 10
+3.42 -> 2.78; the mixed set n = 20 2.94 [1.62, 4.25] -> 2.11 [1.20, 3.02] (narrower than
+CGPDM's [1.10, 3.15]); worse only on the mixed set n = 10 (2.96 -> 3.99, inside the
+whole-trajectory interval). Gates: at N = 1530 (60 degrees, 15 trajectories) 4.2 of 7
+dynamics experts above 1e-4 along held-out rollouts instead of 5 of 5; longer segments
+(L >= 17) are no more local than whole trajectories (6.5-7 of 7 at initialization).
 
 Prediction combines the experts by Eq. 20 (:class:`~gpfactors.models.mixture_predictor.
 MixtureGPPredictor`), with log-domain gates that fall back to the nearest training
@@ -278,7 +297,8 @@ class MoCGPDM(CGPDM):
     ----------
     max_map_points, max_dyn_points : int
         ``N_max`` of the mapping and of the dynamics experts (the dynamics cap must hold
-        one trajectory's ``T - 2`` triples). Default 150 and 300 (three trajectories of 102
+        one block: one trajectory's ``T - 2`` triples with ``dyn_segment_length=None``).
+        The figures below are of whole-trajectory experts. Default 150 and 300 (three trajectories of 102
         steps per dynamics expert). The dynamics cap trades accuracy for speed (measured,
         BENCHMARKS.md cloth_accuracy / cloth_scaling): a dynamics expert of three
         trajectories generalizes poorly to new 120-degree large swings (10 training
@@ -301,7 +321,8 @@ class MoCGPDM(CGPDM):
         refined jointly only in the final expert optimization, or in every loop (Eq. 18
         over X, the paper's procedure).
     dyn_segment_length : int or None
-        Gibbs blocks of the dynamics mixture. None: whole trajectories (the paper's
+        Gibbs blocks of the dynamics mixture (default 8, see the module docstring's
+        "Deviation from the paper"). None: whole trajectories (the paper's
         blocks, random initial experts, plain Dirichlet-process prior). An int ``L >= 2``:
         contiguous segments of ``L`` dynamics triples of each trajectory (a tail shorter
         than ``ceil(L/2)`` joins the previous segment, :func:`trajectory_segments`), so that
@@ -319,7 +340,7 @@ class MoCGPDM(CGPDM):
                  noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
                  alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
                  dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed",
-                 dyn_segment_length: int | None = None):
+                 dyn_segment_length: int | None = 8):
         super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,
                          noise_floor=noise_floor, latent_training=latent_training)
         for name, v in (("max_map_points", max_map_points), ("max_dyn_points", max_dyn_points)):
@@ -703,7 +724,9 @@ class MoCGPDM(CGPDM):
     def load(cls, path) -> "MoCGPDM":
         """Read a model written by :meth:`save` (identical predictions)."""
         meta, arrays = read_saved_model(path, cls.model_type)
-        model = cls(**meta["config"])
+        config = dict(meta["config"])
+        config.setdefault("dyn_segment_length", None)  # files from before the option: whole trajectories
+        model = cls(**config)
         model._restore_training_data(meta, arrays)
         model.X = arrays["X"]
         Z, delta = model._dynamics_arrays(model.X)

@@ -15,7 +15,7 @@ SETTING = "8x8_rng_swing_60_deg"
 @pytest.fixture(scope="module")
 def trained(cloth_data_dir):
     train = load_cloth_dataset(cloth_data_dir / SETTING, trajectories=[0, 1, 2])
-    model = MoCGPDM(seed=1, max_map_points=80, max_dyn_points=200)
+    model = MoCGPDM(seed=1, max_map_points=80, max_dyn_points=200, dyn_segment_length=None)  # the paper's blocks
     report = model.fit(train, loops=2, adam_steps=25, gating_steps=10)
     return model, report, train
 

@@ -109,3 +109,23 @@ def test_save_load_keeps_the_segment_length(trained_segments, tmp_path, cloth_da
     tr = load_cloth_dataset(cloth_data_dir / SETTING, trajectories=[44])[0]
     np.testing.assert_allclose(loaded.predict_trajectory(tr.states[:2], tr.controls),
                                model.predict_trajectory(tr.states[:2], tr.controls), rtol=0, atol=1e-10)
+
+
+def test_default_is_segments_of_eight():
+    assert MoCGPDM().dyn_segment_length == 8
+    assert MoCGPDM(dyn_segment_length=None).dyn_segment_length is None
+
+
+def test_a_file_without_the_option_loads_as_whole_trajectories(trained_segments, tmp_path):
+    """Models saved before the option existed were trained on whole trajectories."""
+    import json
+
+    path = trained_segments[0].save(tmp_path / "seg.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays.pop("meta_json")))
+    del meta["config"]["dyn_segment_length"]
+    old = tmp_path / "old.npz"
+    with open(old, "wb") as fh:
+        np.savez(fh, meta_json=np.array(json.dumps(meta)), **arrays)
+    assert MoCGPDM.load(old).dyn_segment_length is None
