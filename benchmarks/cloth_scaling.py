@@ -37,7 +37,8 @@ The prediction timings depend on the gates' locality, which training changes: by
 default MoCGPDM is timed at initialization (gates pre-trained, 40 steps, no loop);
 ``--trained-loops K`` times it after ``fit(train, loops=K, adam_steps=30)`` instead
 (``moe_fit_s`` = its training time). ``--dyn-segment-length L`` builds MoCGPDM with
-``dyn_segment_length=L`` (dynamics experts of trajectory segments). CGPDM is always at
+``dyn_segment_length=L`` (dynamics experts of trajectory segments; ``none``: whole
+trajectories, the paper's experts; default: the model's default). CGPDM is always at
 its initialization: its step cost does not depend on the trained values.
 
 Single-threaded BLAS and torch for both models (the box is a shared 2-core machine).
@@ -217,9 +218,9 @@ def main() -> int:
                        help="skip CGPDM above this many points (time)"),
         p.add_argument("--max-dyn-points", type=int, default=None,
                        help="MoCGPDM's dynamics N_max (default: the model's default)"),
-        p.add_argument("--dyn-segment-length", type=int, default=None,
-                       help="MoCGPDM's dyn_segment_length (dynamics experts of trajectory segments; "
-                            "default: whole trajectories)"),
+        p.add_argument("--dyn-segment-length", default=None,
+                       help="MoCGPDM's dyn_segment_length: an int L (dynamics experts of trajectory segments) "
+                            "or 'none' (whole trajectories); default: the model's default"),
         p.add_argument("--trained-loops", type=int, default=0,
                        help="time MoCGPDM after fit(loops=K, adam_steps=30) instead of at initialization"),
         p.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the prediction timing"),
@@ -239,7 +240,15 @@ def main() -> int:
             print("benchmarks/cloth_scaling.py: --dyn-segment-length needs MoCGPDM(dyn_segment_length=...), "
                   "which this gpfactors.models.mocgpdm does not have", file=sys.stderr)
             return 2
-        moe_kw["dyn_segment_length"] = args.dyn_segment_length
+        if args.dyn_segment_length.lower() == "none":
+            moe_kw["dyn_segment_length"] = None
+        else:
+            try:
+                moe_kw["dyn_segment_length"] = int(args.dyn_segment_length)
+            except ValueError:
+                print(f"benchmarks/cloth_scaling.py: --dyn-segment-length: expected an integer or 'none', "
+                      f"got {args.dyn_segment_length!r}", file=sys.stderr)
+                return 2
     if args.trained_loops < 0 or args.repeats < 1:
         print("benchmarks/cloth_scaling.py: --trained-loops must be >= 0 and --repeats >= 1", file=sys.stderr)
         return 2
@@ -309,7 +318,8 @@ def main() -> int:
     print_table(rows)
     write_json(args.json, {"setting": SETTING, "steps_per_loop": STEPS_PER_LOOP, "rows": rows,
                            "max_dyn_points": MoCGPDM(**moe_kw).max_dyn_points,
-                           "dyn_segment_length": args.dyn_segment_length, "trained_loops": args.trained_loops,
+                           "dyn_segment_length": MoCGPDM(**moe_kw).dyn_segment_length,
+                           "trained_loops": args.trained_loops,
                            "repeats": args.repeats})
     plot(rows, Path(args.json).with_suffix(".png"))
     return 0
