@@ -110,9 +110,11 @@ class ExpertStack:
         ``-1e300``, 0 after ``exp``).
     """
 
-    #: with at least this fraction of the experts selected, one product over every expert
-    #: replaces the per-expert products (single-query path)
-    all_experts_fraction = 0.5
+    #: with at least this fraction of the experts selected, one product (and one exp) over
+    #: every expert's columns replaces the per-expert ones (single-query path); measured on
+    #: the cloth models (N = 1530, segment dynamics experts, 3.8 of 7 selected): 0.75 is
+    #: 7% faster than 0.5 and as fast as never
+    all_experts_fraction = 0.75
 
     def __init__(self, experts, center=None):
         experts = list(experts)
