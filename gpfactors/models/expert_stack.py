@@ -258,7 +258,6 @@ class ExpertStack:
                 np.exp(E[:self._R], out=E[:self._R])
                 if with_var and self._split:
                     E[:self._R] += E[self._R:2 * self._R]
-        sizes, rbf = self._n, self.has_rbf
         w = np.array(weights)
         if not with_var:
             rows = np.empty((len(active), self.output_dim))
