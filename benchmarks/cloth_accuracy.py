@@ -15,6 +15,12 @@ four components, 20 trajectories). Models: CGPDM (default schedule), MoCGPDM (de
 settings, 8 loops at most), and the baselines "linear_latent" and "repeat_last" fitted on
 the same training trajectories. Errors in %, data frame. Single-threaded BLAS/torch.
 
+``--dyn-segment-length`` sets MoCGPDM's dynamics Gibbs blocks (an int L: segments of L
+triples; ``none``: whole trajectories, the paper's; default: the model's, 8). For every
+MoCGPDM row the JSON also holds ``mocgpdm_gates_above_1e-4`` (mean number of experts with
+gate >= 1e-4 along the held-out rollouts) and ``mocgpdm_step_ms`` (per-step prediction
+times of the trained model, ``cloth_scaling.prediction_times``).
+
 ``--models`` runs a subset (e.g. the slow CGPDM trainings of one grid in one process and
 MoCGPDM in another; rows of runs with the same data split combine by (setup, n)).
 """
