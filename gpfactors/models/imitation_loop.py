@@ -84,7 +84,10 @@ class ImitationConfig:
         imitation): NBP's marginal beliefs do move towards balance (with the forward
         lambda-messages, ``nbp_action_message="forward"``), but each a_t is steered
         against the state beliefs of the unsteered neighbours, while MAP plans the whole
-        sequence through the GP mean; NBP is also 3-8x slower per inference.
+        sequence through the GP mean. Executing the most probable sequence over NBP's
+        particles (``nbp_selection="sequence"``) raises NBP's constrained full balances
+        on the squat (seed 0) from 1 to 8-9 of 20, still short of MAP's 14, and not on
+        the one-legged balance (seed 1: 0 of 20, MAP 1); it is also 20-100x slower.
     nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
         "forward" (the forward GP's lambda-message, linearised per s_t draw:
         ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
