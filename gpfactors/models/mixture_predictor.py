@@ -163,9 +163,16 @@ class MixtureGPPredictor:
         """Whether predictions take the stacked fast path."""
         return self._stack is not None
 
+    def _dropped(self, P: np.ndarray) -> np.ndarray:
+        """Mask of the gates of normalized ``P: (S, K)`` to drop: below ``min_gate``, except
+        each row's largest gate, which is always kept (with ``min_gate > 1/K`` every gate of
+        a row could otherwise be below it)."""
+        return (P < self.min_gate) & (P < P.max(1, keepdims=True))
+
     def _truncate(self, P: np.ndarray) -> np.ndarray:
-        """Drop gates below ``min_gate`` of normalized ``P: (S, K)`` and renormalize (in place)."""
-        P[P < self.min_gate] = 0.0
+        """Drop gates below ``min_gate`` of normalized ``P: (S, K)`` (never a row's largest)
+        and renormalize (in place)."""
+        P[self._dropped(P)] = 0.0
         P /= P.sum(1, keepdims=True)
         return P
 
@@ -206,7 +213,7 @@ class MixtureGPPredictor:
             P = self._point_weights_stacked(f[None], shift=True)[0]
             p = P.tolist()
             total = sum(p)
-        thr = self.min_gate * total
+        thr = min(self.min_gate * total, max(p))  # the largest gate is always kept
         active = [j for j, pj in enumerate(p) if pj >= thr and pj > 0.0]
         if len(active) == len(p):
             s = 1.0 / total
@@ -221,7 +228,7 @@ class MixtureGPPredictor:
         (pre-renormalization) gate mass per row, ``(S,)``."""
         Z = self._check_Z(Z)
         P = self._point_weights(Z) @ self._onehot
-        dropped = np.where(P < self.min_gate, P, 0.0).sum(1)
+        dropped = np.where(self._dropped(P), P, 0.0).sum(1)
         self._truncate(P)
         return (P, dropped) if return_dropped else P
 
@@ -237,7 +244,7 @@ class MixtureGPPredictor:
             sel = self.gate_labels == j
             # sum_{i in j} w_i g_i - P_j sum_i w_i g_i
             dP[:, j, :] = w[:, sel] @ Xi[sel] - P[:, j:j + 1] * zi - P[:, j:j + 1] * mean_g
-        drop = P < self.min_gate
+        drop = self._dropped(P)
         P[drop] = 0.0
         dP[drop] = 0.0
         # renormalize: P' = P / s, dP' = (dP - P' ds) / s
@@ -288,7 +295,7 @@ class MixtureGPPredictor:
         np.exp(e, out=e)
         P = e @ self._onehot
         P /= P.sum()
-        keep = np.flatnonzero(P >= self.min_gate)
+        keep = np.flatnonzero((P >= self.min_gate) | (P == P.max()))
         if keep.size == 1:
             return self.experts[keep[0]].mean_one(z)
         w = P[keep] / P[keep].sum()

@@ -74,6 +74,36 @@ def test_stacked_path_equals_per_expert_path(kernel, min_gate, all_fraction):
         assert n_active & ({2, 3} if kernel == "rbf" else {4}), n_active
 
 
+@pytest.mark.parametrize("min_gate", [0.5, 0.9])
+def test_a_min_gate_above_one_over_k_keeps_each_querys_largest_gate(min_gate):
+    """With min_gate above 1/K a query's gates can all lie below it: the largest one is
+    kept (no 0/0, no NaN), on every path, and the prediction is that expert's alone
+    wherever it is the only gate at or above min_gate."""
+    rng = np.random.default_rng(5)
+    fast, slow, X = _mixtures(rng, linear=True, min_gate=min_gate)
+    mid = 0.5 * (X[:20].mean(0) + X[20:55].mean(0))  # between experts: gates near 1/2 or lower
+    Z = np.vstack([_queries(rng, X), mid[None]])
+    exact = MixtureGPPredictor(fast.experts, X, fast.gate_labels, fast.gate_lengthscales, min_gate=0.0).gates(Z)
+    P = fast.gates(Z)
+    assert np.isfinite(P).all()
+    np.testing.assert_allclose(P.sum(1), 1.0, rtol=0, atol=1e-12)
+    assert (exact < min_gate).all(1).any(), "no query exercises the all-below case"
+    np.testing.assert_array_equal(P.argmax(1), exact.argmax(1))
+    m_s, v_s = slow.mean_var(Z)
+    m_f, v_f = fast.mean_var(Z)
+    assert np.isfinite(m_f).all() and np.isfinite(v_f).all()
+    np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-12)
+    for s in range(Z.shape[0]):
+        np.testing.assert_allclose(fast.mean_one(Z[s]), m_s[s], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(slow.mean_one(Z[s]), m_s[s], rtol=0, atol=1e-9)
+        m1, _ = fast.mean_var(Z[s:s + 1])
+        np.testing.assert_allclose(m1[0], m_s[s], rtol=0, atol=1e-9)
+        if (P[s] > 0).sum() == 1:
+            j = int(P[s].argmax())
+            np.testing.assert_allclose(m_s[s], fast.experts[j].mean(Z[s:s + 1])[0], rtol=0, atol=1e-9)
+
+
 def test_gates_fall_back_to_the_shifted_exponent_where_every_term_underflows():
     rng = np.random.default_rng(8)
     fast, slow, X = _mixtures(rng, linear=True)
