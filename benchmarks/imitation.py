@@ -33,6 +33,8 @@ def extra(parser):
                         help="NBP: execute each belief's mode or the most probable sequence (default: ImitationConfig's)")
     parser.add_argument("--nbp-rounds", type=int, default=None,
                         help="NBP sequence selection: max-product particle rounds (default: ImitationConfig's)")
+    parser.add_argument("--nbp-variance-weight", type=float, default=None,
+                        help="NBP sequence selection: weight of the GP's predictive variance (default: ImitationConfig's)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
     parser.add_argument("--clip", default="punch,kick",
                         help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
@@ -45,7 +47,8 @@ def extra(parser):
 def config_overrides(args) -> dict:
     """The ImitationConfig fields the command line sets (the rest keep their defaults)."""
     pairs = (("inference", args.inference), ("nbp_selection", args.nbp_selection),
-             ("nbp_sequence_rounds", args.nbp_rounds), ("nbp_iterations", args.nbp_iterations))
+             ("nbp_sequence_rounds", args.nbp_rounds), ("nbp_iterations", args.nbp_iterations),
+             ("nbp_sequence_variance_weight", args.nbp_variance_weight))
     return {k: v for k, v in pairs if v is not None}
 
 

@@ -12,8 +12,10 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI).
    are refitted, their hyperparameters re-optimised every ``reoptimize_every`` trials
    (else kept), on a random subset once the data exceed ``max_points``.
 4. Constrained trials: inference in the full DBN with the balance evidence b_t = 1 added
-   (MAP by default, NBP with ``inference="nbp"``), execute the most probable actions
-   (NBP: ``argmax_a B(a_t)``, each belief's mode), add the data, refit, repeat.
+   (NBP by default, MAP with ``inference="map"``), execute the most probable actions
+   (NBP: the most probable sequence over the beliefs' particles, ``select_action_sequence``;
+   ``nbp_selection="marginal"``: ``argmax_a B(a_t)``, each belief's mode), add the data,
+   refit, repeat.
 
 Time: one DBN slice spans ``stride`` control steps (1/30 s each); the joint targets are
 interpolated linearly between the slices' postures. Per-trial log (``TrialRecord``):
@@ -78,16 +80,12 @@ class ImitationConfig:
     bootstrap_trials, constrained_trials : trials of each phase.
     stride : control steps per DBN slice.
     particles, nbp_iterations : NBP particles per message and iterations.
-    inference : "map" (default: ``gpfactors.inference.optimize`` on the DBN, the mode of the
-        joint posterior) or "nbp" (the paper's nonparametric BP; each action's belief mode).
-        On this humanoid MAP is what finds balanced motions soonest (BENCHMARKS.md,
-        imitation): NBP's marginal beliefs do move towards balance (with the forward
-        lambda-messages, ``nbp_action_message="forward"``), but each a_t is steered
-        against the state beliefs of the unsteered neighbours, while MAP plans the whole
-        sequence through the GP mean. Executing the most probable sequence over NBP's
-        particles (``nbp_selection="sequence"``) raises NBP's constrained full balances
-        on the squat (seed 0) from 1 to 8-9 of 20, still short of MAP's 14, and not on
-        the one-legged balance (seed 1: 0 of 20, MAP 1); it is also 20-100x slower.
+    inference : "nbp" (default: the paper's nonparametric BP, ``gpfactors.inference.nbp``, with
+        the executed actions chosen by ``nbp_selection``) or "map"
+        (``gpfactors.inference.optimize`` on the DBN, the mode of the joint posterior).
+        BENCHMARKS.md (imitation, session 3): NBP with the sequence selection (3 rounds,
+        variance weight 4) balances 19 of 20 constrained squat trials (seed 0; MAP 14,
+        NBP with the per-slice modes 1); MAP is 20-50x faster per inference.
     nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
         "forward" (the forward GP's lambda-message, linearised per s_t draw:
         ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
@@ -109,7 +107,11 @@ class ImitationConfig:
     nbp_sequence_rounds : max-product particle BP rounds of the selection (> 1: particles
         redrawn around the chosen path, ``select_action_sequence``).
     nbp_sequence_variance_weight : weight of the forward GP's predictive variance in the
-        selection's balance score (``select_action_sequence``'s ``variance_weight``).
+        selection's balance score (``select_action_sequence``'s ``variance_weight``; 1:
+        the expected Eq. 3 log-likelihood under the GP's prediction). Default 4, a
+        deviation: uncertainty-averse, the plan stays where the GP has data (with 0 or 1
+        the selection picks paths the GP predicts balanced far from its data, and they
+        fall: 8-9 of 20 constrained squat trials balanced, 19 of 20 with 4).
     nbp_sequence_beam : survivors extended per slice in the selection (None: all).
     planning_variance_scale : MAP only: the forward model's predictive variance is
         multiplied by this (0.01: the dynamics factors become near-equality constraints, so
@@ -134,7 +136,7 @@ class ImitationConfig:
     stride: int = 3
     particles: int = 100
     nbp_iterations: int = 1
-    inference: str = "map"
+    inference: str = "nbp"
     max_points: int = 300
     reoptimize_every: int = 5
     gp_iterations: int = 60
@@ -143,11 +145,11 @@ class ImitationConfig:
     nbp_action_message: str = "forward"
     nbp_tempering: float = 4.0
     nbp_state_draws: int = 16
-    nbp_selection: str = "marginal"
+    nbp_selection: str = "sequence"
     nbp_sequence_candidates: int = 100
     nbp_sequence_anchor: bool = True
-    nbp_sequence_rounds: int = 1
-    nbp_sequence_variance_weight: float = 1.0
+    nbp_sequence_rounds: int = 3
+    nbp_sequence_variance_weight: float = 4.0
     nbp_sequence_beam: int | None = None
     average_sensors: bool = False
     separate_dynamics_gps: bool = False

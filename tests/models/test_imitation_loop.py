@@ -71,8 +71,9 @@ def test_same_seed_same_trial_log(demos):
     assert summary["motion_length"] == 24
 
 
-def test_nbp_inference_runs_on_the_dbn(demos):
-    cfg = ImitationConfig(**{**TINY, "inference": "nbp", "nbp_iterations": 1})
+@pytest.mark.parametrize("setting", [dict(inference="nbp", nbp_selection="marginal"), dict(inference="map")])
+def test_other_inferences_run_on_the_dbn(demos, setting):
+    cfg = ImitationConfig(**{**TINY, "nbp_iterations": 1, **setting})
     state = imitation_init(demos, cfg, seed=2)
     state, _ = imitation_step(state)
     state, (rec,) = imitation_step(state)
