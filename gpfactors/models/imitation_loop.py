@@ -84,8 +84,10 @@ class ImitationConfig:
         the executed actions chosen by ``nbp_selection``) or "map"
         (``gpfactors.inference.optimize`` on the DBN, the mode of the joint posterior).
         BENCHMARKS.md (imitation, session 3): NBP with the sequence selection (3 rounds,
-        variance weight 4) balances 19 of 20 constrained squat trials (seed 0; MAP 14,
-        NBP with the per-slice modes 1); MAP is 20-50x faster per inference.
+        variance weight 4) balances 19 of 20 constrained squat trials on seed 0 (MAP 14,
+        NBP with the per-slice modes 1), 13 on seed 1 (MAP 18), 0 on one-leg seed 1
+        (MAP 1): on par with MAP overall, closer to the human motion, and 30-300x slower
+        per inference (20-40 s against 0.1-1.4 s).
     nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
         "forward" (the forward GP's lambda-message, linearised per s_t draw:
         ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
