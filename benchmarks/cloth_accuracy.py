@@ -70,7 +70,7 @@ def summary(ev) -> dict:
 
 
 def gate_locality(model, test) -> dict:
-    """Mean number of experts with gate >= 1e-4 (those :class:`MixtureGPPredictor`
+    """Mean number of experts selected (gate >= the model's ``min_gate``; those :class:`MixtureGPPredictor`
     evaluates) along the open-loop rollouts of ``test`` (dynamics inputs
     ``[x_{t-1}, x_t, v_t]`` and latent states the rollout visits), and at the training
     dynamics inputs: ``{"dyn_rollout", "map_rollout", "dyn_train", "n_dyn", "n_map"}``."""
@@ -97,6 +97,9 @@ def main() -> int:
         p.add_argument("--dyn-segment-length", default="model",
                        help="MoCGPDM's dyn_segment_length: an int L, 'none' (whole trajectories) or 'model' "
                             "(the model's default; default: %(default)s)"),
+        p.add_argument("--min-gates", default=None,
+                       help="comma-separated MoCGPDM min_gate values to evaluate the same trained model at "
+                            "(rows mocgpdm@G; default: the model's own only)"),
         p.add_argument("--models", default="cgpdm,mocgpdm,baselines",
                        help="comma-separated subset of cgpdm, mocgpdm, baselines (default: %(default)s)")))
     root = find_cloth_data()
@@ -152,9 +155,18 @@ def main() -> int:
                     models.update(fit_baselines(train, latent_dim=5))
                 for name, m in models.items():
                     res["models"][name] = summary(evaluate_model(m, test, name=name))
+                if "mocgpdm" in models and args.min_gates:
+                    own = moe.min_gate
+                    for g in (float(v) for v in args.min_gates.split(",")):
+                        moe.set_min_gate(g)
+                        name = f"mocgpdm@{g:g}"
+                        res["models"][name] = summary(evaluate_model(moe, test, name=name))
+                        res["models"][name]["selected"] = gate_locality(moe, test)
+                    moe.set_min_gate(own)
                 results.append(res)
                 row = {"setup": setup, "n": n}
-                for name in ("cgpdm", "mocgpdm", "linear_latent", "repeat_last"):
+                for name in ("cgpdm", "mocgpdm", "linear_latent", "repeat_last") + tuple(
+                        k for k in res["models"] if k.startswith("mocgpdm@")):
                     if name in res["models"]:
                         s = res["models"][name]
                         row[name] = f"{s['eps_mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"

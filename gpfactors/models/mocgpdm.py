@@ -56,6 +56,16 @@ whole-trajectory interval). Gates: at N = 1530 (60 degrees, 15 trajectories) 4.2
 dynamics experts above 1e-4 along held-out rollouts instead of 5 of 5; longer segments
 (L >= 17) are no more local than whole trajectories (6.5-7 of 7 at initialization).
 
+Second deviation, at prediction only (the default ``min_gate=0.3``): Eq. 20 sums every
+expert. Here an expert whose gate is below 0.3 at the query is left out and the kept
+gates renormalized (the largest is always kept), so a step evaluates 1-2 experts per
+mixture instead of 4-6. Measured on trained models, the same model evaluated both ways
+(eps_mean %, held-out 41-50; 1e-4 -> 0.3): 60 degrees n = 15 2.20 -> 2.02, 120 degrees
+n = 10 4.51 -> 4.28, mixed n = 10 3.99 -> 3.79, small 30-degree swings n = 10 0.396 ->
+0.397; the predict+var step at N = 1530 goes from 2.9x to 7.3x faster than CGPDM's
+(BENCHMARKS.md cloth_scaling / cloth_accuracy, session 3). ``min_gate=1e-4`` is Eq. 20
+to 1e-4 of the gate mass; :meth:`MoCGPDM.set_min_gate` changes it on a trained model.
+
 Prediction combines the experts by Eq. 20 (:class:`~gpfactors.models.mixture_predictor.
 MixtureGPPredictor`), with log-domain gates that fall back to the nearest training
 input's expert where every gate underflows (never 0/0). Everything else — data frames,
@@ -332,6 +342,13 @@ class MoCGPDM(CGPDM):
         moves use the input-dependent gating prior (Eqs. 5-7) as the mapping does —
         the paper drops the gating term only for whole trajectories. Segments must fit
         the cap: ``L + ceil(L/2) - 1 <= max_dyn_points``.
+    min_gate : float in [0, 1)
+        Prediction only: at a query, experts whose gate is below ``min_gate`` are left
+        out of Eq. 20 and the other gates renormalized (the largest gate is always kept;
+        :class:`~gpfactors.models.mixture_predictor.MixtureGPPredictor`). 1e-4 is Eq. 20
+        to ~1e-4 of the gate mass; larger values evaluate fewer experts per step (faster)
+        at a bounded change of the prediction. May be changed on a trained model with
+        :meth:`set_min_gate`.
     """
 
     model_type = "mocgpdm"
@@ -340,7 +357,7 @@ class MoCGPDM(CGPDM):
                  noise_floor: float = 1e-6, max_map_points: int = 150, max_dyn_points: int = 300,
                  alpha_map: float = 1.0, alpha_dyn: float = 1.0, map_experts: int | None = None,
                  dyn_experts: int | None = None, seed: int = 0, latent_training: str = "fixed",
-                 dyn_segment_length: int | None = 8):
+                 dyn_segment_length: int | None = 8, min_gate: float = 0.3):
         super().__init__(latent_dim=latent_dim, frame=frame, neighbours=neighbours, linear_term=linear_term,
                          noise_floor=noise_floor, latent_training=latent_training)
         for name, v in (("max_map_points", max_map_points), ("max_dyn_points", max_dyn_points)):
@@ -358,6 +375,9 @@ class MoCGPDM(CGPDM):
                                  f"triples (L = {dyn_segment_length} plus a merged tail) must fit max_dyn_points = "
                                  f"{max_dyn_points}")
         self.dyn_segment_length = None if dyn_segment_length is None else int(dyn_segment_length)
+        if not (isinstance(min_gate, (int, float, np.floating)) and 0.0 <= float(min_gate) < 1.0):
+            raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate!r}")
+        self.min_gate = float(min_gate)
         self.max_map_points = int(max_map_points)
         self.max_dyn_points = int(max_dyn_points)
         self.alpha_map = float(alpha_map)
@@ -374,7 +394,7 @@ class MoCGPDM(CGPDM):
                 "max_map_points": self.max_map_points, "max_dyn_points": self.max_dyn_points,
                 "alpha_map": self.alpha_map, "alpha_dyn": self.alpha_dyn, "map_experts": self.map_experts_init,
                 "dyn_experts": self.dyn_experts_init, "seed": self.seed, "latent_training": self.latent_training,
-                "dyn_segment_length": self.dyn_segment_length}
+                "dyn_segment_length": self.dyn_segment_length, "min_gate": self.min_gate}
 
     # ------------------------------------------------------------------------------------
     # experts
@@ -665,9 +685,19 @@ class MoCGPDM(CGPDM):
                        for j, m in enumerate(self.map_modules)]
         dyn_experts = [m.predictor(Z[self.z_dyn == j], delta[self.z_dyn == j], name=f"dynamics expert {j}")
                        for j, m in enumerate(self.dyn_modules)]
-        self.mapping = MixtureGPPredictor(map_experts, X, self.z_map, self.gate_map)
-        self.dynamics = MixtureGPPredictor(dyn_experts, Z, self.z_dyn, self.gate_dyn)
+        self.mapping = MixtureGPPredictor(map_experts, X, self.z_map, self.gate_map, min_gate=self.min_gate)
+        self.dynamics = MixtureGPPredictor(dyn_experts, Z, self.z_dyn, self.gate_dyn, min_gate=self.min_gate)
         self._Yn_sq = (self.Yn ** 2).sum(1)
+
+    def set_min_gate(self, min_gate: float) -> None:
+        """Change the prediction-time gate truncation ``min_gate`` (see the class
+        docstring) of a trained model; no retraining, the experts are kept."""
+        if not (isinstance(min_gate, (int, float, np.floating)) and 0.0 <= float(min_gate) < 1.0):
+            raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate!r}")
+        self.min_gate = float(min_gate)
+        for predictor in (getattr(self, "mapping", None), getattr(self, "dynamics", None)):
+            if predictor is not None:
+                predictor.min_gate = self.min_gate
 
     def predict_trajectory(self, Y_init, U) -> np.ndarray:
         """As :meth:`CGPDM.predict_trajectory` (``Y_init: (2, D)``, ``U: (T, c)`` -> ``(T, D)``),
@@ -726,6 +756,7 @@ class MoCGPDM(CGPDM):
         meta, arrays = read_saved_model(path, cls.model_type)
         config = dict(meta["config"])
         config.setdefault("dyn_segment_length", None)  # files from before the option: whole trajectories
+        config.setdefault("min_gate", 1e-4)  # and the gate truncation they predicted with
         model = cls(**config)
         model._restore_training_data(meta, arrays)
         model.X = arrays["X"]

@@ -115,6 +115,34 @@ def test_save_load_round_trip(trained, tmp_path, cloth_data_dir):
 
 
 @pytest.mark.slow
+def test_min_gate_is_saved_changeable_and_bounds_the_selected_experts(trained, tmp_path, cloth_data_dir):
+    """``min_gate`` travels through save/load; ``set_min_gate`` changes the predictions of a
+    trained model without retraining (back to the saved value: identical rollouts), and a
+    larger value never selects more experts."""
+    model = trained[0]
+    tr = load_cloth_dataset(cloth_data_dir / SETTING, trajectories=[45])[0]
+    own = model.min_gate
+    ref = model.predict_trajectory(tr.states[:2], tr.controls)
+    again = MoCGPDM.load(model.save(tmp_path / "moe.npz"))
+    assert again.min_gate == own and again.dynamics.min_gate == own
+    counts = []
+    for g in (0.0, 1e-4, 0.1, 0.3, 0.6):
+        again.set_min_gate(g)
+        P = again.dynamics.gates(again.Z)
+        np.testing.assert_allclose(P.sum(1), 1.0, atol=1e-12)
+        counts.append(float((P > 0).sum(1).mean()))
+        assert np.isfinite(again.predict_trajectory(tr.states[:2], tr.controls)).all()
+    assert all(a >= b for a, b in zip(counts, counts[1:])), counts
+    assert counts[0] > counts[-1] >= 1.0, counts
+    again.set_min_gate(own)
+    np.testing.assert_array_equal(again.predict_trajectory(tr.states[:2], tr.controls), ref)
+    with pytest.raises(ValueError, match="min_gate"):
+        again.set_min_gate(1.0)
+    with pytest.raises(ValueError, match="min_gate"):
+        MoCGPDM(min_gate=-0.1)
+
+
+@pytest.mark.slow
 def test_factor_export_gives_finite_errors(trained, cloth_data_dir):
     model = trained[0]
     tr = load_cloth_dataset(cloth_data_dir / SETTING, trajectories=[33])[0]
