@@ -9,10 +9,14 @@ The second half of the cloth paper (Secs. 2.2, 3.1-3.3, 4): one shared latent sp
 two separate mixtures of GP experts — the mapping (Eq. 9) and the latent dynamics
 (Eq. 10). Training loops over expert likelihood optimization (Eq. 18), Gibbs sampling of
 the assignments (Eqs. 5-7, with `gpfactors.inference.GibbsSampler`: one GP-expert factor
-per expert plus the Dirichlet-process / gating prior; whole trajectories at a time for
-the dynamics; at most N_max points per expert) and gating optimization (Eq. 19).
-Predictions combine the experts by Eq. 20 with log-domain gates (never 0/0: far from the
-data the gates fall back to the nearest training input's expert).
+per expert plus the Dirichlet-process / gating prior; at most N_max points per expert)
+and gating optimization (Eq. 19). The dynamics experts move in blocks: by default
+segments of 8 consecutive steps of a trajectory (`dyn_segment_length=8`; the paper moves
+whole trajectories, `dyn_segment_length=None`), which makes the dynamics experts local
+in their inputs. Predictions combine the experts by Eq. 20 with log-domain gates (never
+0/0: far from the data the gates fall back to the nearest training input's expert),
+leaving out experts whose gate is below `min_gate=0.3` (the largest always kept). Both
+defaults deviate from the paper; the `MoCGPDM` docstring gives the measured reasons.
 
 We reproduce the paper's two figures on the real data:
 
