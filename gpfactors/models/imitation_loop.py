@@ -621,6 +621,10 @@ def select_action_sequence(state: ImitationState, beliefs: Sequence, n: int | No
         raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
     if rounds > 1 and rng is None:
         raise ValueError("rng: expected a numpy Generator when rounds > 1")
+    if not (np.isfinite(jitter) and 0 < jitter <= 1):
+        raise ValueError(f"jitter: expected a scale in (0, 1], got {jitter}")
+    if not (np.isfinite(variance_weight) and variance_weight >= 0):
+        raise ValueError(f"variance_weight: expected >= 0, got {variance_weight}")
     beliefs = list(beliefs)
     base = action_candidates(beliefs, n)
     T, N, d = base.shape

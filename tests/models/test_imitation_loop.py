@@ -165,6 +165,12 @@ def test_nbp_sequence_selection_beats_the_per_slice_argmaxes(demos):
         select_action_sequence(state, bel, rounds=2)
     with pytest.raises(ValueError, match="anchors"):
         select_action_sequence(state, bel, anchors=[anchor[:-1]])
+    with pytest.raises(ValueError, match="jitter"):
+        select_action_sequence(state, bel, jitter=0.0)
+    with pytest.raises(ValueError, match="nbp_selection"):
+        ImitationConfig(nbp_selection="best").validate()
+    with pytest.raises(ValueError, match="nbp_sequence_variance_weight"):
+        ImitationConfig(nbp_sequence_variance_weight=-1.0).validate()
 
 
 @pytest.mark.slow
