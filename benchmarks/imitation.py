@@ -6,8 +6,8 @@ one-legged motion like the paper's one-legged balance, punch a fast whole-body s
 (it falls), the first trial whose motion stays balanced for the whole motion (overall
 and among the constrained trials), its RMS joint error to the demonstration, the wall
 time of the whole loop and the median time of one inference (``--inference``, default
-ImitationConfig's: NBP with the sequence selection; ``--nbp-timing`` with ``--inference map``
-also times one NBP inference on each loop's final model).
+ImitationConfig's, MAP; ``--nbp-timing`` also times one NBP inference, with the sequence
+selection, on each loop's final model).
 ``--runs squat:0,one-leg:1`` runs only those (motion, seed) pairs (no mocap row).
 
 Target (against Fig. 4): full balance within 20 bootstrap + 20 constrained trials for

@@ -33,9 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="constrained trials (default: %(default)s)")
     parser.add_argument("--bootstrap", type=int, default=20, help="bootstrap trials (default: %(default)s)")
     parser.add_argument("--particles", type=int, default=100, help="NBP particles per message (default: %(default)s)")
-    parser.add_argument("--inference", choices=("map", "nbp"), default="nbp",
-                        help="inference in the constrained trials (default: %(default)s: NBP, executing the most "
-                             "probable action sequence over its beliefs' particles)")
+    parser.add_argument("--inference", choices=("map", "nbp"), default="map",
+                        help="inference in the constrained trials (default: %(default)s; nbp: the paper's NBP, "
+                             "executing the most probable action sequence over its beliefs' particles)")
     parser.add_argument("--stride", type=int, default=3, help="control steps per DBN slice (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=None, help="processes for the bootstrap trials")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the trial log as JSON")

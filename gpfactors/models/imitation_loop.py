@@ -12,7 +12,7 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI).
    are refitted, their hyperparameters re-optimised every ``reoptimize_every`` trials
    (else kept), on a random subset once the data exceed ``max_points``.
 4. Constrained trials: inference in the full DBN with the balance evidence b_t = 1 added
-   (NBP by default, MAP with ``inference="map"``), execute the most probable actions
+   (MAP by default, NBP with ``inference="nbp"``), execute the most probable actions
    (NBP: the most probable sequence over the beliefs' particles, ``select_action_sequence``;
    ``nbp_selection="marginal"``: ``argmax_a B(a_t)``, each belief's mode), add the data,
    refit, repeat.
@@ -80,14 +80,14 @@ class ImitationConfig:
     bootstrap_trials, constrained_trials : trials of each phase.
     stride : control steps per DBN slice.
     particles, nbp_iterations : NBP particles per message and iterations.
-    inference : "nbp" (default: the paper's nonparametric BP, ``gpfactors.inference.nbp``, with
-        the executed actions chosen by ``nbp_selection``) or "map"
-        (``gpfactors.inference.optimize`` on the DBN, the mode of the joint posterior).
-        BENCHMARKS.md (imitation, session 3): NBP with the sequence selection (3 rounds,
-        variance weight 4) balances 19 of 20 constrained squat trials on seed 0 (MAP 14,
-        NBP with the per-slice modes 1), 13 on seed 1 (MAP 18), 0 on one-leg seed 1
-        (MAP 1): on par with MAP overall, closer to the human motion, and 30-300x slower
-        per inference (20-40 s against 0.1-1.4 s).
+    inference : "map" (default: ``gpfactors.inference.optimize`` on the DBN, the mode of the
+        joint posterior) or "nbp" (the paper's nonparametric BP, ``gpfactors.inference.nbp``,
+        with the executed actions chosen by ``nbp_selection``). BENCHMARKS.md (imitation,
+        session 3): NBP with the sequence selection (3 rounds, variance weight 4, the NBP
+        defaults) balances 19 of 20 constrained squat trials on seed 0 (MAP 14; NBP with
+        the per-slice modes 1) and 13 on seed 1 (MAP 18), but 0 of 20 on one-leg seeds 0
+        and 1 (MAP 1 on seed 1, 6 on seed 0 in session 2); it is also 30-300x slower per
+        inference (15-40 s against 0.1-1.4 s). So MAP stays the default.
     nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
         "forward" (the forward GP's lambda-message, linearised per s_t draw:
         ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
@@ -113,7 +113,7 @@ class ImitationConfig:
         the expected Eq. 3 log-likelihood under the GP's prediction). Default 4, a
         deviation: uncertainty-averse, the plan stays where the GP has data (with 0 or 1
         the selection picks paths the GP predicts balanced far from its data, and they
-        fall: 8-9 of 20 constrained squat trials balanced, 19 of 20 with 4).
+        fall: 8-9 of 20 constrained squat trials (seed 0) balanced, 19 of 20 with 4).
     nbp_sequence_beam : survivors extended per slice in the selection (None: all).
     planning_variance_scale : MAP only: the forward model's predictive variance is
         multiplied by this (0.01: the dynamics factors become near-equality constraints, so
@@ -138,7 +138,7 @@ class ImitationConfig:
     stride: int = 3
     particles: int = 100
     nbp_iterations: int = 1
-    inference: str = "nbp"
+    inference: str = "map"
     max_points: int = 300
     reoptimize_every: int = 5
     gp_iterations: int = 60

@@ -71,7 +71,7 @@ def test_same_seed_same_trial_log(demos):
     assert summary["motion_length"] == 24
 
 
-@pytest.mark.parametrize("setting", [dict(inference="nbp", nbp_selection="marginal"), dict(inference="map")])
+@pytest.mark.parametrize("setting", [dict(inference="nbp", nbp_selection="marginal"), dict(inference="nbp")])
 def test_other_inferences_run_on_the_dbn(demos, setting):
     cfg = ImitationConfig(**{**TINY, "nbp_iterations": 1, **setting})
     state = imitation_init(demos, cfg, seed=2)
