@@ -85,9 +85,9 @@ class ImitationConfig:
         with the executed actions chosen by ``nbp_selection``). BENCHMARKS.md (imitation,
         session 3): NBP with the sequence selection (3 rounds, variance weight 4, the NBP
         defaults) balances 19 of 20 constrained squat trials on seed 0 (MAP 14; NBP with
-        the per-slice modes 1) and 13 on seed 1 (MAP 18), but 0 of 20 on one-leg seeds 0
-        and 1 (MAP 1 on seed 1, 6 on seed 0 in session 2); it is also 30-300x slower per
-        inference (15-40 s against 0.1-1.4 s). So MAP stays the default.
+        the per-slice modes 1), but 43 of 60 over the three squat seeds (MAP 48) and 6 of
+        60 over the three one-leg seeds (MAP 12, none on seeds 0 and 1); it is also
+        15-300x slower per inference (15-40 s against 0.1-1.4 s). So MAP stays the default.
     nbp_action_message : NBP only: how the dynamics factors' messages to a_t are drawn,
         "forward" (the forward GP's lambda-message, linearised per s_t draw:
         ``ImitationDynamicsFactor.sample_action_forward``) or "backward" (the action GP
