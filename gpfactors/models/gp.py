@@ -301,9 +301,17 @@ class GPRegression(nn.Module):
 
     # -- objective -----------------------------------------------------------------------
     def nll(self) -> torch.Tensor:
-        """Negative log marginal likelihood (Eq. 13/15, constants included), scalar tensor."""
-        return multi_output_nll(self.kernel, self.noise_var, self.X, self.Y - self.y_mean,
-                                self.output_scales, name=self.name)
+        """Negative log marginal likelihood (Eq. 13/15, constants included), scalar tensor.
+
+        Raises :class:`NumericalError` (not ``ValueError``) when the trainable noise
+        variance or output scales have underflowed to 0 or become non-finite: that is an
+        optimizer's step gone too far, which :meth:`fit` handles by keeping its best state."""
+        noise, w = self.noise_var, self.output_scales
+        if not (bool(torch.isfinite(noise).all()) and float(noise) > 0.0
+                and bool(torch.isfinite(w).all()) and bool((w > 0).all())):
+            raise NumericalError(f"{self.name}: noise variance {float(noise):.3g} or output scales "
+                                 f"(min {float(w.min()):.3g}) left the positive finite range")
+        return multi_output_nll(self.kernel, noise, self.X, self.Y - self.y_mean, w, name=self.name)
 
     def _finite_state(self) -> bool:
         return all(bool(torch.isfinite(p).all()) for p in self.parameters())

@@ -343,6 +343,31 @@ def test_fit_stops_on_numerical_trouble_with_last_finite_state(method):
     assert all(bool(torch.isfinite(p).all()) for p in gp.parameters())
 
 
+def test_fit_keeps_its_best_state_when_the_noise_variance_underflows():
+    """An optimizer step that drives softplus(raw_noise) to exactly 0 is numerical
+    trouble (NumericalError inside nll), so fit stops with its best finite state instead
+    of escaping with the ValueError meant for a user's bad noise_var."""
+    X, Y = _data()
+    gp = GPRegression(X, Y, _kernel(), noise_var=0.05)
+    with torch.no_grad():
+        gp.raw_noise.fill_(-800.0)  # softplus(-800) == 0.0 in float64
+    assert float(gp.noise_var) == 0.0
+    with pytest.raises(NumericalError, match="noise variance"):
+        gp.nll()
+    gp = GPRegression(X, Y, _kernel(), noise_var=0.05)
+    calls = [0]
+
+    def push_noise_down(it, loss):
+        calls[0] += 1
+        if calls[0] == 3:
+            with torch.no_grad():
+                gp.raw_noise.fill_(-800.0)
+    result = gp.fit(method="adam", max_iter=20, callback=push_noise_down)
+    assert result.stop_reason.startswith("numerical:"), result.stop_reason
+    assert np.isfinite(result.losses).all()
+    assert float(gp.noise_var) > 0.0 and np.isfinite(float(gp.nll()))
+
+
 def test_fit_raises_when_initial_nll_not_finite():
     X, Y = _data()
     gp = _FailingGP(X, Y, _kernel(), noise_var=0.05)
