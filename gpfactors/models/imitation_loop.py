@@ -332,9 +332,10 @@ def _fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int
         try:
             gp.fit(max_iter=iterations, num_threads=1)
         except (ValueError, FloatingPointError, NumericalError) as err:
-            # the optimiser's line search can step the noise variance to an underflow
-            # (GPRegression.nll then raises ValueError): keep the hyperparameters it
-            # started from, as a trial without re-optimisation does, and report it
+            # a fit that fails outright (GPRegression.fit itself already keeps its best
+            # state on NumericalError, e.g. a noise variance the line search underflowed):
+            # keep the hyperparameters it started from, as a trial without
+            # re-optimisation does, and report it
             if failures is not None:
                 failures.append(f"{name}: {err}")
             gp = build()
