@@ -22,7 +22,9 @@ per output (the gate-weighted means of the kept and of the dropped experts), and
 variance by at most ``((1 - delta)^-2 - 1) * sum_kept P_j^2 sigma_j^2
 + sum_dropped P_j^2 sigma_j^2`` (exact gates ``P_j``; tested); ``min_gate=0`` keeps every
 expert. On the cloth data the effect on held-out eps_mean is ~2e-4 percentage points
-(BENCHMARKS.md, cloth_scaling). So a prediction costs the gates (linear in
+(BENCHMARKS.md, cloth_scaling). :class:`~gpfactors.models.mocgpdm.MoCGPDM` uses
+``min_gate=0.3`` by default (1-2 experts per query; measured there as both faster and
+more accurate on the cloth data). The largest gate of a query is always kept. So a prediction costs the gates (linear in
 the number of training points) plus a bounded number of experts of at most ``N_max``
 points each.
 
