@@ -307,10 +307,11 @@ class GPRegression(nn.Module):
         variance or output scales have underflowed to 0 or become non-finite: that is an
         optimizer's step gone too far, which :meth:`fit` handles by keeping its best state."""
         noise, w = self.noise_var, self.output_scales
-        if not (bool(torch.isfinite(noise).all()) and float(noise) > 0.0
-                and bool(torch.isfinite(w).all()) and bool((w > 0).all())):
-            raise NumericalError(f"{self.name}: noise variance {float(noise):.3g} or output scales "
-                                 f"(min {float(w.min()):.3g}) left the positive finite range")
+        nv, wd = noise.detach(), w.detach()
+        if not (bool(torch.isfinite(nv).all()) and float(nv) > 0.0
+                and bool(torch.isfinite(wd).all()) and bool((wd > 0).all())):
+            raise NumericalError(f"{self.name}: noise variance {float(nv):.3g} or output scales "
+                                 f"(min {float(wd.min()):.3g}) left the positive finite range")
         return multi_output_nll(self.kernel, noise, self.X, self.Y - self.y_mean, w, name=self.name)
 
     def _finite_state(self) -> bool:

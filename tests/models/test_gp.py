@@ -351,7 +351,7 @@ def test_fit_keeps_its_best_state_when_the_noise_variance_underflows():
     gp = GPRegression(X, Y, _kernel(), noise_var=0.05)
     with torch.no_grad():
         gp.raw_noise.fill_(-800.0)  # softplus(-800) == 0.0 in float64
-    assert float(gp.noise_var) == 0.0
+        assert float(gp.noise_var) == 0.0
     with pytest.raises(NumericalError, match="noise variance"):
         gp.nll()
     gp = GPRegression(X, Y, _kernel(), noise_var=0.05)
@@ -365,7 +365,8 @@ def test_fit_keeps_its_best_state_when_the_noise_variance_underflows():
     result = gp.fit(method="adam", max_iter=20, callback=push_noise_down)
     assert result.stop_reason.startswith("numerical:"), result.stop_reason
     assert np.isfinite(result.losses).all()
-    assert float(gp.noise_var) > 0.0 and np.isfinite(float(gp.nll()))
+    with torch.no_grad():
+        assert float(gp.noise_var) > 0.0 and np.isfinite(float(gp.nll()))
 
 
 def test_fit_raises_when_initial_nll_not_finite():

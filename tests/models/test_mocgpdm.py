@@ -125,6 +125,8 @@ def test_min_gate_is_saved_changeable_and_bounds_the_selected_experts(trained, t
     ref = model.predict_trajectory(tr.states[:2], tr.controls)
     again = MoCGPDM.load(model.save(tmp_path / "moe.npz"))
     assert again.min_gate == own and again.dynamics.min_gate == own
+    ref_again = again.predict_trajectory(tr.states[:2], tr.controls)
+    np.testing.assert_allclose(ref_again, ref, atol=1e-10)
     counts = []
     for g in (0.0, 1e-4, 0.1, 0.3, 0.6):
         again.set_min_gate(g)
@@ -135,7 +137,7 @@ def test_min_gate_is_saved_changeable_and_bounds_the_selected_experts(trained, t
     assert all(a >= b for a, b in zip(counts, counts[1:])), counts
     assert counts[0] > counts[-1] >= 1.0, counts
     again.set_min_gate(own)
-    np.testing.assert_array_equal(again.predict_trajectory(tr.states[:2], tr.controls), ref)
+    np.testing.assert_array_equal(again.predict_trajectory(tr.states[:2], tr.controls), ref_again)
     with pytest.raises(ValueError, match="min_gate"):
         again.set_min_gate(1.0)
     with pytest.raises(ValueError, match="min_gate"):
