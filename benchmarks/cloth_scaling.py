@@ -48,7 +48,6 @@ Writes JSON and, with matplotlib, a plot beside it.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import os
 import sys
 import time
@@ -236,10 +235,6 @@ def main() -> int:
         return 0
     moe_kw = {} if args.max_dyn_points is None else {"max_dyn_points": args.max_dyn_points}
     if args.dyn_segment_length is not None:
-        if "dyn_segment_length" not in inspect.signature(MoCGPDM.__init__).parameters:
-            print("benchmarks/cloth_scaling.py: --dyn-segment-length needs MoCGPDM(dyn_segment_length=...), "
-                  "which this gpfactors.models.mocgpdm does not have", file=sys.stderr)
-            return 2
         if args.dyn_segment_length.lower() == "none":
             moe_kw["dyn_segment_length"] = None
         else:
