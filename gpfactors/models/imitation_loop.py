@@ -331,7 +331,7 @@ def _fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int
     if optimise and iterations > 0:
         try:
             gp.fit(max_iter=iterations, num_threads=1)
-        except (ValueError, FloatingPointError, NumericalError) as err:
+        except NumericalError as err:
             # a fit that fails outright (GPRegression.fit itself already keeps its best
             # state on NumericalError, e.g. a noise variance the line search underflowed):
             # keep the hyperparameters it started from, as a trial without

@@ -292,6 +292,14 @@ def local_block_assignment(features: np.ndarray, sizes: np.ndarray, k: int, capa
     return labels.astype(np.int64)
 
 
+def _checked_min_gate(min_gate) -> float:
+    """``min_gate`` as a float in [0, 1), else ValueError naming it."""
+    if isinstance(min_gate, bool) or not isinstance(min_gate, (int, float, np.floating)) \
+            or not 0.0 <= float(min_gate) < 1.0:
+        raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate!r}")
+    return float(min_gate)
+
+
 def _compact(z: np.ndarray, modules: dict) -> tuple[np.ndarray, list]:
     """Relabel ``z`` to ``0..K-1`` (sorted old labels) and return the matching module list."""
     used = np.unique(z)
@@ -375,9 +383,7 @@ class MoCGPDM(CGPDM):
                                  f"triples (L = {dyn_segment_length} plus a merged tail) must fit max_dyn_points = "
                                  f"{max_dyn_points}")
         self.dyn_segment_length = None if dyn_segment_length is None else int(dyn_segment_length)
-        if not (isinstance(min_gate, (int, float, np.floating)) and 0.0 <= float(min_gate) < 1.0):
-            raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate!r}")
-        self.min_gate = float(min_gate)
+        self.min_gate = _checked_min_gate(min_gate)
         self.max_map_points = int(max_map_points)
         self.max_dyn_points = int(max_dyn_points)
         self.alpha_map = float(alpha_map)
@@ -692,9 +698,7 @@ class MoCGPDM(CGPDM):
     def set_min_gate(self, min_gate: float) -> None:
         """Change the prediction-time gate truncation ``min_gate`` (see the class
         docstring) of a trained model; no retraining, the experts are kept."""
-        if not (isinstance(min_gate, (int, float, np.floating)) and 0.0 <= float(min_gate) < 1.0):
-            raise ValueError(f"min_gate: expected a number in [0, 1), got {min_gate!r}")
-        self.min_gate = float(min_gate)
+        self.min_gate = _checked_min_gate(min_gate)
         for predictor in (getattr(self, "mapping", None), getattr(self, "dynamics", None)):
             if predictor is not None:
                 predictor.min_gate = self.min_gate
