@@ -22,14 +22,17 @@ mean of the 5 time-normalised repetitions of the squat demonstration (seed 0)", 
 "first N steps of" where truncated), ``n_repetitions``, ``first_full_balance_trial`` (null
 if none) and the run's settings; ``--out DIR`` also writes ``balance_duration.png`` (Fig. 4),
 ``balance_loglik.png`` (Fig. 5), ``trials.json`` and ``final_motion.json`` (a joint
-trajectory that ``gpfactors replay --motion DIR/final_motion.json`` runs).
+trajectory that ``gpfactors replay --motion DIR/final_motion.json`` runs). ``--animate FILE``
+writes an animation (``.gif``; ``.mp4`` where ffmpeg is on the PATH) of the kinematic replay
+beside the final learned motion, each executed again from the standing state to its last
+step (``gpfactors.sim.animation.animate_motions``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from gpfactors.commands.replay import MEAN, describe_replay
+from gpfactors.commands.replay import MEAN, add_animate_argument, describe_replay
 from gpfactors.sim.motions import load_demonstrations
 
 HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstrap + constrained trials)"
@@ -55,6 +58,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the trial log as JSON to FILE")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="write the plots of Figs. 4 and 5, the trial log and the final joint trajectory here")
+    add_animate_argument(parser, "the kinematic replay beside the final learned motion")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bar (it is shown only where stderr is a terminal)")
 
@@ -163,4 +167,10 @@ def run(args) -> int:
                                              meta={"trial": result.final_trial, "seed": args.seed}))
         for p in written:
             print(f"wrote {p}")
+    if args.animate is not None:
+        from gpfactors.sim.animation import animate_motions
+
+        animate_motions(args.animate, [("kinematic replay", result.human_motion),
+                                       (f"learned motion (trial {result.final_trial})", result.final_targets)])
+        print(f"wrote {args.animate}")
     return 0

@@ -24,6 +24,11 @@ squat demonstration (seed 0)"), ``n_repetitions`` (of a demonstration; null othe
 ``d_names``, ``d_units``, ``pressure_names`` and ``traces``: ``time`` (T+1,), ``d``
 (T+1, 6), ``pressures`` (T+1, 8) in N, ``torso_height`` (T+1,) in m, ``joint_angles``
 (T+1, 21) in rad.
+
+``--animate FILE`` writes the replay as an animation (``.gif``, or ``.mp4`` where ffmpeg
+is on the PATH), rendered by PyBullet's CPU renderer with a camera that follows the
+torso, every step to the end of the motion (a fall included): ``gpfactors replay --motion
+squat --animate squat.gif`` (``gpfactors.sim.animation``).
 """
 
 from __future__ import annotations
@@ -64,6 +69,23 @@ def describe_replay(motion: str, source: str, repetition, n_repetitions: int | N
     return f"repetition {repetition} of {n_repetitions} of the {motion} demonstration (seed {seed})"
 
 
+def animation_path(text: str) -> Path:
+    """``--animate``: a ``.gif``, or an ``.mp4`` where ffmpeg is on the PATH (checked before anything runs)."""
+    from gpfactors.sim.animation import check_animation_path
+
+    try:
+        return check_animation_path(text, name="--animate")
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err).removeprefix("--animate: ")) from None
+
+
+def add_animate_argument(parser, what: str) -> None:
+    """The ``--animate FILE`` option of replay and imitate; ``what``: what the animation shows."""
+    parser.add_argument("--animate", type=animation_path, default=None, metavar="FILE",
+                        help=f"write an animation of {what} to FILE (.gif, or .mp4 where ffmpeg is on the PATH), "
+                             "rendered by PyBullet's CPU renderer")
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--motion", default="squat",
                         help="squat | shallow-squat | one-leg | weight-shift | a DeepMimic clip (path or shipped "
@@ -76,6 +98,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--noise", type=float, default=1.0, help="sensor-noise scale (0: noise-free)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the result as JSON to FILE")
     parser.add_argument("--plot", type=Path, default=None, metavar="PATH", help="save a plot of the sensor traces")
+    add_animate_argument(parser, "the replay (to its last step, a fall included)")
 
 
 def load_replay(motion: str, seed: int, repetition) -> tuple:
@@ -180,4 +203,8 @@ def run(args) -> int:
     if args.plot is not None:
         plot_traces(summary, args.plot)
         print(f"wrote {args.plot}")
+    if args.animate is not None:
+        from gpfactors.sim.animation import animate_trials
+
+        print(f"wrote {animate_trials(args.animate, [(f'kinematic replay: {Path(args.motion).name}', res)])}")
     return 0
