@@ -19,7 +19,9 @@ Humanoid: ``humanoid`` (the PyBullet world, ``JOINT_NAMES``, ``STANDING_POSE``),
 (``run_trial``, ``run_trials``, ``TrialPool``, ``TrialResult``), ``demonstrations``
 (``make_demonstration``: squat, shallow-squat, one-leg, weight-shift), ``mocap``
 (DeepMimic clips -> joint vectors), ``joint_trajectory`` (files for ``gpfactors replay``),
-``motions`` (a demonstration, clip or file by name: the ``--motion`` of replay and imitate).
+``motions`` (a demonstration, clip or file by name: the ``--motion`` of replay and imitate),
+``animation`` (trials drawn by PyBullet's CPU renderer, side by side, as GIF or MP4: the
+``--animate`` of replay and imitate).
 """
 
 import importlib.util as _importlib_util

@@ -24,9 +24,9 @@ whole animation, looping), ``.mp4`` through ``ffmpeg`` on the PATH (H.264 where 
 build has it), written atomically (``gpfactors.files``). A frame count of N rows per
 panel gives ``ceil(N / every)`` frames, plus one where the last row is not among them.
 
-Time: a 63-step motion in two panels at the defaults (320 x 240 px, every 2nd step:
-64 frames) renders in a few seconds on one core (about 20 ms per panel frame); see
-``tests/sim/test_animation.py``.
+Time: at the defaults, a two-panel animation of a 63-step motion (2 x 33 rendered frames
+of 320 x 240 px with shadows) takes under 15 s on one core, the two trials' execution
+included; ``shadows=False`` saves about a third of it.
 """
 
 from __future__ import annotations
@@ -263,7 +263,7 @@ def _write_gif(path: Path, frames: np.ndarray, fps: float) -> None:
     images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
     with atomic_write(path, "wb") as fh:
         images[0].save(fh, format="GIF", save_all=True, append_images=images[1:],
-                       duration=max(20, int(round(1000.0 / fps))), loop=0, disposal=1)
+                       duration=max(20, round(1000.0 / fps)), loop=0, disposal=1)
 
 
 def _write_mp4(path: Path, frames: np.ndarray, fps: float) -> None:
@@ -271,14 +271,14 @@ def _write_mp4(path: Path, frames: np.ndarray, fps: float) -> None:
     if ffmpeg is None:
         raise ValueError(f"path: {str(path)!r}: writing .mp4 needs ffmpeg on the PATH, which has none; "
                          "use a .gif instead")
-    n, h, w, _ = frames.shape
+    _, h, w, _ = frames.shape
     with tempfile.TemporaryDirectory(prefix="gpfactors_animation_") as tmp:
         out = os.path.join(tmp, "animation.mp4")
         cmd = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
                "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
                "-pix_fmt", "yuv420p", "-movflags", "+faststart", out]
         done = subprocess.run(cmd, input=np.ascontiguousarray(frames, dtype=np.uint8).tobytes(),
-                              capture_output=True)
+                              capture_output=True, check=False)
         if done.returncode != 0 or not os.path.exists(out):
             why = (done.stderr.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
             raise OSError(f"{path}: ffmpeg could not write the animation (exit {done.returncode}: {why})")
