@@ -11,6 +11,8 @@ reconstruct the two given observations, rows 2.. are open-loop predictions drive
   standardised, see :mod:`gpfactors.models.cloth.controls`) controls, fitted on all
   consecutive triples of every training trajectory; observations map to latent space
   by the PCA projection and back by the PCA reconstruction. Works in the data's frame.
+  Its ``step`` and ``rollout_batch`` (one state or a batch; B rollouts at once) have the
+  signatures of :class:`~gpfactors.models.cloth.latent_model.LatentTrajectoryModel`'s.
 """
 
 from __future__ import annotations
@@ -19,10 +21,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gpfactors.errors import NumericalError
 from gpfactors.models.cloth.controls import ControlReduction
 from gpfactors.models.gp.pca import PCA
 
-__all__ = ["RepeatLast", "LinearLatent", "BASELINES", "fit_baselines", "as_arrays"]
+__all__ = ["RepeatLast", "LinearLatent", "BASELINES", "fit_baselines", "as_arrays", "check_step_inputs",
+           "check_batch_rollout_inputs"]
 
 
 def as_arrays(trajectories) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -76,6 +80,47 @@ def check_rollout_inputs(Y_init, U, D: int, c: int) -> tuple[np.ndarray, np.ndar
     if not np.isfinite(U).all():
         raise ValueError("U: contains NaN or infinite values")
     return Y_init, U
+
+
+def check_step_inputs(x_prev, x_curr, u, d: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Inputs of one (batched) step: ``x_prev, x_curr: (d,)`` and ``u: (c,)``, or ``(B, d)``,
+    ``(B, d)`` and ``(B, c)``; returns float64 2-D arrays and whether the input was one
+    state. ValueError naming the argument on a wrong shape (values are not checked: a
+    non-finite state gives a non-finite result)."""
+    x_prev = np.asarray(x_prev, dtype=np.float64)
+    x_curr = np.asarray(x_curr, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    single = x_curr.ndim == 1
+    if single:
+        for name, a, n in (("x_prev", x_prev, d), ("x_curr", x_curr, d), ("u", u, c)):
+            if a.shape != (n,):
+                raise ValueError(f"{name}: expected shape ({n},) (one state, as x_curr is 1-D), got {a.shape}")
+        return x_prev[None], x_curr[None], u[None], True
+    if x_curr.ndim != 2 or x_curr.shape[1] != d:
+        raise ValueError(f"x_curr: expected shape ({d},) or (B, {d}), got {x_curr.shape}")
+    B = x_curr.shape[0]
+    for name, a, n in (("x_prev", x_prev, d), ("u", u, c)):
+        if a.shape != (B, n):
+            raise ValueError(f"{name}: expected shape ({B}, {n}) like x_curr, got {a.shape}")
+    return x_prev, x_curr, u, False
+
+
+def check_batch_rollout_inputs(x0, x1, U, d: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inputs of a batched rollout: ``x0, x1: (B, d)``, ``U: (B, T, c)`` with T >= 2, all
+    finite; returns float64 arrays. ValueError naming the argument otherwise."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    x1 = np.asarray(x1, dtype=np.float64)
+    U = np.asarray(U, dtype=np.float64)
+    if x0.ndim != 2 or x0.shape[1] != d or x0.shape[0] < 1:
+        raise ValueError(f"x0: expected shape (B, {d}) with B >= 1, got {x0.shape}")
+    if x1.shape != x0.shape:
+        raise ValueError(f"x1: expected shape {x0.shape} like x0, got {x1.shape}")
+    if U.ndim != 3 or U.shape[0] != x0.shape[0] or U.shape[2] != c or U.shape[1] < 2:
+        raise ValueError(f"U: expected shape ({x0.shape[0]}, T, {c}) with T >= 2, got {U.shape}")
+    for name, a in (("x0", x0), ("x1", x1), ("U", U)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}: contains NaN or infinite values")
+    return x0, x1, U
 
 
 class RepeatLast:
@@ -136,6 +181,32 @@ class LinearLatent:
         for t in range(1, T - 1):
             z = np.concatenate([X[t - 1], X[t], V[t], [1.0]])
             X[t + 1] = X[t] + z @ self.A
+        return X
+
+    def step(self, x_prev, x_curr, u) -> np.ndarray:
+        """One-step mean ``x_{t+1} = x_t + A^T [x_{t-1}, x_t, v_t, 1]``: ``x_prev, x_curr: (d,)``,
+        ``u: (c,)`` raw -> ``(d,)``, or a batch ``(B, d)``, ``(B, d)``, ``(B, c)`` -> ``(B, d)``."""
+        P, C, u, single = check_step_inputs(x_prev, x_curr, u, self.latent_dim, self.c)
+        out = C + self._features(P, C, self.controls.transform(u)) @ self.A
+        return out[0] if single else out
+
+    def rollout_batch(self, x0, x1, U) -> np.ndarray:
+        """:meth:`rollout` of B sequences at once: ``x0, x1: (B, d)``, ``U: (B, T, c)`` ->
+        ``X: (B, T, d)`` (``X[b]`` is ``rollout(x0[b], x1[b], U[b])`` to round-off).
+        ValueError on bad input; NumericalError if a state leaves the finite numbers."""
+        d = self.latent_dim
+        x0, x1, U = check_batch_rollout_inputs(x0, x1, U, d, self.c)
+        B, T, _ = U.shape
+        V = self.controls.transform(U.reshape(B * T, -1)).reshape(B, T, -1)
+        r = V.shape[2]
+        A_prev, A_curr, A_v, a_1 = self.A[:d], self.A[d:2 * d], self.A[2 * d:2 * d + r], self.A[2 * d + r]
+        X = np.empty((B, T, d))
+        X[:, 0], X[:, 1] = x0, x1
+        with np.errstate(over="ignore", invalid="ignore"):  # reported as NumericalError below
+            for t in range(1, T - 1):
+                X[:, t + 1] = X[:, t] + X[:, t - 1] @ A_prev + X[:, t] @ A_curr + V[:, t] @ A_v + a_1
+                if not np.isfinite(X[:, t + 1]).all():
+                    raise NumericalError(f"LinearLatent rollout_batch: latent state became non-finite at step {t + 1}")
         return X
 
     def predict_trajectory(self, Y_init, U) -> np.ndarray:

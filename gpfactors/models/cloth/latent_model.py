@@ -19,7 +19,9 @@ factor graph export depend on these parts only, so they live here;
 a model class adds how the parts are trained (its own ``fit``), saved and loaded.
 
 Prediction: :meth:`LatentTrajectoryModel.rollout` (latent mean rollout from two latent
-states and a control sequence), :meth:`~LatentTrajectoryModel.observations_to_latent`
+states and a control sequence; :meth:`~LatentTrajectoryModel.rollout_batch` runs B of them
+at once with one batched dynamics prediction per step, and
+:meth:`~LatentTrajectoryModel.step` takes one state or a batch), :meth:`~LatentTrajectoryModel.observations_to_latent`
 (the paper's rule: average of the latents of the ``neighbours`` nearest training
 observations) and :meth:`~LatentTrajectoryModel.predict_trajectory` (both, mapped back
 to the data's frame). :meth:`~LatentTrajectoryModel.factor_graph` exports the model as
@@ -33,7 +35,7 @@ import math
 import numpy as np
 
 from gpfactors.errors import NumericalError
-from gpfactors.models.cloth.baselines import check_rollout_inputs
+from gpfactors.models.cloth.baselines import check_batch_rollout_inputs, check_rollout_inputs, check_step_inputs
 from gpfactors.models.cloth.trajectory_set import TrajectorySet
 from gpfactors.models.gp.pca import PCA
 
@@ -149,11 +151,17 @@ class LatentTrajectoryModel:
         return self.controls.transform(U)
 
     def step(self, x_prev, x_curr, u) -> np.ndarray:
-        """One-step mean: ``x_{t+1} = x_t + f([x_{t-1}, x_t, v_t])``; ``x_prev, x_curr: (d,)``, ``u: (c,)`` raw."""
+        """One-step mean: ``x_{t+1} = x_t + f([x_{t-1}, x_t, v_t])``; ``x_prev, x_curr: (d,)``,
+        ``u: (c,)`` raw -> ``(d,)``, or a batch ``x_prev, x_curr: (B, d)``, ``u: (B, c)`` ->
+        ``(B, d)`` (row b is the step of row b's inputs, to round-off). ValueError naming the
+        argument on a wrong shape."""
         self._require_trained()
-        v = self.controls.transform(np.asarray(u, dtype=np.float64).reshape(1, -1))[0]
-        z = np.concatenate([np.asarray(x_prev, dtype=np.float64), np.asarray(x_curr, dtype=np.float64), v])
-        return np.asarray(x_curr, dtype=np.float64) + self.dynamics.mean(z[None])[0]
+        P, C, u, single = check_step_inputs(x_prev, x_curr, u, self.latent_dim, self.c)
+        V = self.controls.transform(u)
+        if single:
+            z = np.concatenate([P[0], C[0], V[0]])
+            return C[0] + self.dynamics.mean(z[None])[0]
+        return C + self.dynamics.mean(np.hstack([P, C, V]))
 
     def rollout(self, x0, x1, U) -> np.ndarray:
         """Mean latent rollout: ``x0, x1: (d,)``, ``U: (T, c)`` -> ``X: (T, d)``.
@@ -185,6 +193,35 @@ class LatentTrajectoryModel:
         if not np.isfinite(X).all():
             bad = int(np.argmax(~np.isfinite(X).all(1)))
             raise NumericalError(f"{type(self).__name__} rollout: latent state became non-finite at step {bad}")
+        return X
+
+    def rollout_batch(self, x0, x1, U) -> np.ndarray:
+        """B mean latent rollouts at once: ``x0, x1: (B, d)``, ``U: (B, T, c)`` -> ``X: (B, T, d)``.
+
+        The recursion of :meth:`rollout` for every row, one batched dynamics prediction
+        per step: ``X[:, 0], X[:, 1] = x0, x1``, ``X[:, t+1] = X[:, t] + f([X[:, t-1],
+        X[:, t], v_t])``; ``X[b]`` equals ``rollout(x0[b], x1[b], U[b])`` to round-off.
+        ValueError naming the argument on a wrong shape or non-finite input;
+        NumericalError (naming the step) if a state leaves the finite numbers.
+        """
+        self._require_trained()
+        d = self.latent_dim
+        x0, x1, U = check_batch_rollout_inputs(x0, x1, U, d, self.c)
+        B, T, _ = U.shape
+        V = self.controls.transform(U.reshape(B * T, -1)).reshape(B, T, -1)
+        X = np.empty((B, T, d))
+        X[:, 0], X[:, 1] = x0, x1
+        Z = np.empty((B, 2 * d + V.shape[2]))
+        mean_batch = getattr(self.dynamics, "mean_batch", self.dynamics.mean)
+        with np.errstate(over="ignore", invalid="ignore"):  # reported as NumericalError below
+            for t in range(1, T - 1):
+                Z[:, :d] = X[:, t - 1]
+                Z[:, d:2 * d] = X[:, t]
+                Z[:, 2 * d:] = V[:, t]
+                np.add(X[:, t], mean_batch(Z), out=X[:, t + 1])
+                if not np.isfinite(X[:, t + 1]).all():
+                    raise NumericalError(f"{type(self).__name__} rollout_batch: latent state became non-finite at "
+                                         f"step {t + 1}")
         return X
 
     def map_to_model_frame(self, X) -> np.ndarray:

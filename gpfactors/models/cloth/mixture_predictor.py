@@ -287,6 +287,13 @@ class MixtureGPPredictor:
             mean[rows] += P[rows, j][:, None] * self.experts[j].mean(Z[rows])
         return mean
 
+    def mean_batch(self, Z: np.ndarray) -> np.ndarray:
+        """:meth:`mean` without the input checks, ``Z: (S, q)`` finite float64 -> ``(S, D)``
+        (batched rollouts)."""
+        if self._stack is not None:
+            return self._fast(Z, False)[0]
+        return self.mean(Z)
+
     def mean_one(self, z: np.ndarray) -> np.ndarray:
         """Mixture mean at one point ``z: (q,)`` -> ``(D,)`` (no input checks; rollouts)."""
         if self._stack is not None:

@@ -90,7 +90,7 @@ class ExactGPPredictor:
     Methods (``Z: (S, q)``): :meth:`mean`, :meth:`mean_var`, :meth:`mean_jacobian`,
     :meth:`mean_var_jacobian`, :meth:`mean_var_mean_jacobian` (no variance derivative),
     and :meth:`mean_one` for one point ``z: (q,)``.
-    Inputs are checked (shape, finiteness) except in :meth:`mean_one`.
+    Inputs are checked (shape, finiteness) except in :meth:`mean_one` and :meth:`mean_batch`.
     """
 
     def __init__(self, kernel, X: np.ndarray, alpha: np.ndarray, L_inv: np.ndarray,
@@ -236,6 +236,13 @@ class ExactGPPredictor:
     def mean(self, Z) -> np.ndarray:
         """Predictive mean, ``Z: (S, q)`` -> ``(S, D)``."""
         Z = self._check_Z(Z)
+        out = self._prepared.mean(Z)
+        out += self.mean_offset
+        return out
+
+    def mean_batch(self, Z: np.ndarray) -> np.ndarray:
+        """:meth:`mean` without the input checks, ``Z: (S, q)`` finite float64 -> ``(S, D)``
+        (the batched rollouts' path, whose states are checked once per step)."""
         out = self._prepared.mean(Z)
         out += self.mean_offset
         return out
