@@ -4,6 +4,13 @@ A 300-point exact GP over z = [x_{t-1}, x_t, u_t] (5-D latent state, 6-D control
 q = 16, D = 5; RBF-ARD + linear kernel), mean and variance; 1000 particles per call.
 Also reports the GP predictor's own ``mean_var`` time and the ``residual`` with
 Jacobians, to show where the time goes.
+
+    python benchmarks/factor_throughput.py [--quick] [--json PATH] [--particles S] [--threads N]
+
+Timed with ``--threads`` BLAS and torch threads (default 1, ``limited_threads``: on a
+machine whose cores other jobs share, a multi-threaded call waits for its slowest
+thread); ``log_potential`` is also timed with the process's default thread counts
+(``particle_evaluations_per_s_default_threads``).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from _harness import median_time, parse_args, print_table, write_json  # noqa: E
 
 from gpfactors.factors import GPDynamicsFactor  # noqa: E402
 from gpfactors.models.gp.regression import GPRegression  # noqa: E402
+from gpfactors.models.gp.threads import limited_threads  # noqa: E402
 from gpfactors.models.gp.kernels import LinearKernel, RBFKernel, SumKernel  # noqa: E402
 
 LATENT, CONTROL, N_TRAIN = 5, 6, 300
@@ -59,7 +67,12 @@ def bare_mean_var(X: np.ndarray, lengthscale: float = 2.0, noise: float = 1e-2, 
 
 def main() -> int:
     args = parse_args("factor_throughput", __doc__.splitlines()[0],
-                      extra=lambda p: p.add_argument("--particles", type=int, default=1000))
+                      extra=lambda p: (p.add_argument("--particles", type=int, default=1000),
+                                       p.add_argument("--threads", type=int, default=1,
+                                                      help="BLAS and torch threads of the timed calls (default 1)")))
+    if args.threads < 1 or args.particles < 1:
+        print("benchmarks/factor_throughput.py: --threads and --particles must be >= 1", file=sys.stderr)
+        return 2
     repeats = 3 if args.quick else 15
     n_train = 100 if args.quick else N_TRAIN
     S = args.particles
@@ -69,12 +82,14 @@ def main() -> int:
     batch = {k: rng.normal(size=(S, LATENT)) for k in factor.key_list}
     Z = factor.gp_inputs(factor.check_batch(batch))
 
-    t_logp = median_time(lambda: factor.log_potential(batch), repeats=repeats)
-    t_pred = median_time(lambda: predictor.mean_var(Z), repeats=repeats)
-    t_check = median_time(lambda: factor.check_batch(batch), repeats=repeats)
-    t_jac = median_time(lambda: factor.residual(batch, jacobians=True), repeats=max(3, repeats // 3))
-    floor = bare_mean_var(predictor.X)
-    t_floor = median_time(lambda: floor(Z), repeats=repeats)
+    t_default = median_time(lambda: factor.log_potential(batch), repeats=repeats)
+    with limited_threads(args.threads):
+        t_logp = median_time(lambda: factor.log_potential(batch), repeats=repeats)
+        t_pred = median_time(lambda: predictor.mean_var(Z), repeats=repeats)
+        t_check = median_time(lambda: factor.check_batch(batch), repeats=repeats)
+        t_jac = median_time(lambda: factor.residual(batch, jacobians=True), repeats=max(3, repeats // 3))
+        floor = bare_mean_var(predictor.X)
+        t_floor = median_time(lambda: floor(Z), repeats=repeats)
     rows = [
         {"what": "log_potential (checked batch, mean+var)", "seconds_per_call": t_logp, "particles_per_s": S / t_logp},
         {"what": "  of which predictor.mean_var", "seconds_per_call": t_pred, "particles_per_s": S / t_pred},
@@ -82,8 +97,11 @@ def main() -> int:
         {"what": "residual with Jacobians", "seconds_per_call": t_jac, "particles_per_s": S / t_jac},
         {"what": "reference: bare numpy RBF mean+var (GEMM, TRSM)", "seconds_per_call": t_floor,
          "particles_per_s": S / t_floor},
+        {"what": "log_potential, default thread counts", "seconds_per_call": t_default,
+         "particles_per_s": S / t_default},
     ]
-    print(f"GPDynamicsFactor, {n_train}-point GP, q = {2 * LATENT + CONTROL}, D = {LATENT}, {S} particles/call")
+    print(f"GPDynamicsFactor, {n_train}-point GP, q = {2 * LATENT + CONTROL}, D = {LATENT}, {S} particles/call, "
+          f"{args.threads} thread(s)")
     print_table(rows)
     rate = S / t_logp
     print(f"log_potential: {rate:.3g} particle-evaluations/s (target >= {TARGET:.0e}: "
@@ -91,7 +109,8 @@ def main() -> int:
     print(f"log_potential / bare-numpy floor time ratio: {t_logp / t_floor:.2f} (same run)")
     write_json(args.json, {"n_train": n_train, "particles": S, "rows": rows,
                            "particle_evaluations_per_s": rate, "target": TARGET,
-                           "ratio_to_bare_numpy_floor": t_logp / t_floor, "quick": args.quick})
+                           "ratio_to_bare_numpy_floor": t_logp / t_floor, "quick": args.quick,
+                           "threads": args.threads, "particle_evaluations_per_s_default_threads": S / t_default})
     return 0
 
 

@@ -168,3 +168,37 @@ def test_log_density_is_the_predictive_gaussian_logpdf():
     r, _ = f.residual(batch)
     np.testing.assert_allclose(f.log_potential(batch), -0.5 * (r**2).sum(1), rtol=1e-13)
     assert np.all(np.abs(f.log_density(batch) - f.log_potential(batch)) > 1e-3)
+
+
+@pytest.mark.parametrize("particles", [3, 700])
+def test_log_potential_of_a_trained_gp_equals_the_direct_formula(particles):
+    """An exact RBF + linear GP (the benchmarked kind, whose large batches take the fast
+    exponential and the triangular product): log_potential equals the predictive
+    formula written out with dense solves, to 1e-10 relative."""
+    from gpfactors.models.gp.numpy_kernels import NumpyLinear, NumpyRBF, NumpySum
+    from gpfactors.models.gp.predictor import ExactGPPredictor
+
+    rng = np.random.default_rng(4)
+    q, N = 2 * D + U_DIM, 60
+    Xtr = rng.normal(size=(N, q))
+    Ytr = np.tanh(Xtr[:, :D]) + 0.05 * rng.normal(size=(N, D))
+    ell, s2, w, b, noise = np.linspace(1.0, 2.0, q), 1.3, np.full(q, 0.1), 0.2, 0.01
+    scales = np.array([1.0, 2.0, 0.5])
+    kernel = NumpySum([NumpyRBF(ell, s2), NumpyLinear(np.append(w, b))])
+    predictor = ExactGPPredictor.from_data(kernel, Xtr, Ytr, noise, scales)
+    control = np.array([0.3, -0.2])
+    f = GPDynamicsFactor.second_order(predictor, X(0), X(1), X(2), control=control)
+    batch = {k: rng.normal(size=(particles, D)) for k in f.key_list}
+
+    def k(A, B):
+        d2 = (((A[:, None, :] - B[None, :, :]) / ell) ** 2).sum(2)
+        return s2 * np.exp(-0.5 * d2) + (A * w) @ B.T + b
+
+    Z = np.hstack([batch[X(0)], batch[X(1)], np.tile(control, (particles, 1))])
+    K = k(Xtr, Xtr) + noise * np.eye(N)
+    Ks = k(Z, Xtr)
+    mean = Ks @ np.linalg.solve(K, Ytr)
+    lat = s2 + (Z * Z) @ w + b - np.einsum("sn,sn->s", Ks, np.linalg.solve(K, Ks.T).T)
+    var = (lat + noise)[:, None] / scales ** 2
+    r = (batch[X(2)] - batch[X(1)] - mean) / np.sqrt(var)
+    np.testing.assert_allclose(f.log_potential(batch), -0.5 * (r * r).sum(1), rtol=1e-10)

@@ -7,6 +7,12 @@ precomputes its scaled, centred inputs so that one product gives every exponent;
 linear part folds ``k(Z, X) @ alpha`` into ``Z @ A + a0``. :class:`GenericPreparedKernel`
 serves any numpy kernel from its own ``__call__`` / ``diag`` / ``cross_grad`` /
 ``diag_grad``; :class:`PreparedSum` adds prepared parts.
+
+:func:`exp_inplace` is the exponential of the RBF kernel matrices (and of the mixture
+experts' and gates' exponents): torch's vectorised ``exp`` for arrays of at least
+``EXP_TORCH_MIN_SIZE`` entries, about 4x faster than numpy's float64 ``exp`` on CPUs
+without AVX-512 (BENCHMARKS.md, section factor_throughput), and numpy's below that or
+where torch is not importable; both are accurate to about one unit in the last place.
 """
 
 from __future__ import annotations
@@ -18,7 +24,38 @@ import scipy.linalg.blas as _blas
 
 from gpfactors.models.gp.kernel_parts import LinearPart, RBFPart
 
-__all__ = ["PreparedKernel", "GenericPreparedKernel", "PreparedSum", "prepare_part", "prepare_description"]
+__all__ = ["PreparedKernel", "GenericPreparedKernel", "PreparedSum", "prepare_part", "prepare_description",
+           "exp_inplace", "EXP_TORCH_MIN_SIZE"]
+
+#: arrays with at least this many entries take torch's ``exp`` in :func:`exp_inplace`
+EXP_TORCH_MIN_SIZE = 2048
+
+_TORCH: list = []
+
+
+def _torch():
+    """The torch module, imported on first use (None where it is not installed)."""
+    if not _TORCH:
+        try:
+            import torch
+        except ImportError:  # pragma: no cover - torch is a dependency of the package
+            torch = None
+        _TORCH.append(torch)
+    return _TORCH[0]
+
+
+def exp_inplace(a: np.ndarray) -> np.ndarray:
+    """``a = exp(a)`` in place for a writeable float64 array ``a`` (any shape); returns ``a``.
+
+    Large C-contiguous arrays take torch's vectorised ``exp`` (on ``a``'s own memory, with
+    torch's intra-op threads), the others numpy's."""
+    if a.size >= EXP_TORCH_MIN_SIZE and a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+        torch = _torch()
+        if torch is not None:
+            torch.from_numpy(a).exp_()
+            return a
+    np.exp(a, out=a)
+    return a
 
 
 class PreparedKernel:
@@ -131,8 +168,7 @@ class _PreparedRBF(PreparedKernel):
         return Za @ self.XaugT
 
     def cross(self, Z: np.ndarray, keep_cache: bool = True):
-        E = self._exponent(Z)
-        np.exp(E, out=E)
+        E = exp_inplace(self._exponent(Z))
         return E, (E if keep_cache else None)
 
     def diag(self, Z: np.ndarray) -> np.ndarray:
