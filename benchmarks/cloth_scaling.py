@@ -2,6 +2,7 @@
 
     python benchmarks/cloth_scaling.py [--quick] [--json PATH] [--sizes 1,2,5,10,15,20,30,40]
         [--predict-only] [--repeats R] [--dyn-segment-length L] [--trained-loops K] [--dense-cgpdm]
+        [--batches 256,1024]
 
 On the real large swings (8x8_rng_swing_60_deg, trajectories 0..n-1 of 102 steps, so
 N = 102 n training points), for each n:
@@ -19,6 +20,13 @@ N = 102 n training points), for each n:
 - ``*_predict_var_ms``: the same step with predictive variances too (``mean_var`` of
   both predictors at one point: the predictive distribution Eq. 20 combines, the path
   the GTSAM factors take) — the headline comparison;
+- ``*_batch{B}_step_ms``: one step of B rollouts at once (``rollout_batch``: one
+  batched dynamics mean per step, latent states only, no mapping), per step of all B,
+  CPU time, median over the repeats; B from ``--batches`` (default 256 and 1024; "0"
+  skips them). The B rollouts start from training trajectory 0's first two latent points
+  and follow its controls plus Gaussian noise (standard deviation 0.1 of each control's
+  spread), as a sampling controller's candidate rollouts do;
+  ``batch{B}_speedup`` = CGPDM / MoCGPDM;
 - ``*_cpu_ms``: the same in this process's CPU time; ``*_speedup``: CGPDM / MoCGPDM.
   Both models are timed interleaved (model after model in each of 5 repeats, medians),
   so the ratios come from the same moments of a shared machine's load (``load_avg_1min``).
@@ -166,6 +174,36 @@ def prediction_times(models: dict, repeats: int = 5, dense: tuple = ()) -> dict:
     return {name: {k: float(np.median(v)) for k, v in d.items() if v} for name, d in samples.items()}
 
 
+def batched_rollout_inputs(model, B: int, seed: int = 0):
+    """``x0, x1: (B, d)``, ``U: (B, T, c)``: B copies of training trajectory 0's first two
+    latent points and controls, the controls perturbed by Gaussian noise (0.1 of each
+    control column's standard deviation over the training set)."""
+    T = int(model.lengths[0])
+    U0 = model.train_U[:T]
+    spread = model.train_U.std(0)
+    noise = np.random.default_rng(seed).standard_normal((B, T, U0.shape[1])) * (0.1 * spread)
+    return np.repeat(model.X[0:1], B, 0), np.repeat(model.X[1:2], B, 0), U0[None] + noise
+
+
+def batched_step_times(models: dict, batches, repeats: int = 5) -> dict:
+    """Per-step CPU milliseconds of ``rollout_batch`` for B rollouts at once, every B in
+    ``batches``, models interleaved within each repeat: ``{name: {f"batch{B}_step_ms"}}``
+    (median over ``repeats``; one rollout of T steps is ``T - 2`` steps)."""
+    inputs = {(name, B): batched_rollout_inputs(m, B) for name, m in models.items() for B in batches}
+    samples = {name: {B: [] for B in batches} for name in models}
+    for name, m in models.items():  # warm-up
+        for B in batches:
+            m.rollout_batch(*inputs[name, B])
+    for _ in range(repeats):
+        for B in batches:
+            for name, m in models.items():
+                x0, x1, U = inputs[name, B]
+                c0 = time.process_time()
+                m.rollout_batch(x0, x1, U)
+                samples[name][B].append(1e3 * (time.process_time() - c0) / (U.shape[1] - 2))
+    return {name: {f"batch{B}_step_ms": float(np.median(v)) for B, v in d.items()} for name, d in samples.items()}
+
+
 def moe_step_seconds(objective: MixtureObjective, repeats: int) -> float:
     """Median seconds of one loss + gradient of Eq. 18 over every expert's parameters."""
     params = objective.parameters()
@@ -224,6 +262,8 @@ def main() -> int:
         p.add_argument("--trained-loops", type=int, default=0,
                        help="time MoCGPDM after fit(loops=K, adam_steps=30) instead of at initialization"),
         p.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the prediction timing"),
+        p.add_argument("--batches", default="256,1024",
+                       help="comma-separated numbers B of rollouts for the batched step timing (0: none)"),
         p.add_argument("--dense-cgpdm", action="store_true",
                        help="also time CGPDM's predict+var with the dense one-point variance product"),
         p.add_argument("--replot", action="store_true", help="only redraw the plot from the JSON at --json"),
@@ -247,6 +287,12 @@ def main() -> int:
                 return 2
     if args.trained_loops < 0 or args.repeats < 1:
         print("benchmarks/cloth_scaling.py: --trained-loops must be >= 0 and --repeats >= 1", file=sys.stderr)
+        return 2
+    try:
+        batches = [int(b) for b in args.batches.split(",") if int(b) > 0]
+    except ValueError:
+        print(f"benchmarks/cloth_scaling.py: --batches: expected comma-separated integers, got {args.batches!r}",
+              file=sys.stderr)
         return 2
     root = find_cloth_data()
     if root is None:
@@ -303,6 +349,16 @@ def main() -> int:
             if "cgpdm" in times:
                 for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms"):
                     row[f"{k[:-3]}_speedup"] = times["cgpdm"][k] / times["moe"][k]
+            if batches:
+                batched = batched_step_times({k: m for k, m in models.items() if k != "cgpdm_dense"}, batches,
+                                             repeats=args.repeats)
+                for name, t in batched.items():
+                    for k, v in t.items():
+                        row[f"{name}_{k}"] = v
+                if "cgpdm" in batched:
+                    for B in batches:
+                        row[f"batch{B}_speedup"] = batched["cgpdm"][f"batch{B}_step_ms"] / \
+                            batched["moe"][f"batch{B}_step_ms"]
             if "cgpdm_dense" in times:
                 for k in ("predict_var_ms", "predict_var_cpu_ms"):
                     row[f"dense_{k[:-3]}_speedup"] = times["cgpdm_dense"][k] / times["moe"][k]
@@ -316,7 +372,7 @@ def main() -> int:
                            "max_dyn_points": MoCGPDM(**moe_kw).max_dyn_points,
                            "dyn_segment_length": MoCGPDM(**moe_kw).dyn_segment_length,
                            "trained_loops": args.trained_loops,
-                           "repeats": args.repeats})
+                           "repeats": args.repeats, "batches": batches})
     plot(rows, Path(args.json).with_suffix(".png"))
     return 0
 

@@ -10,12 +10,17 @@ Jacobians, to show where the time goes.
 Timed with ``--threads`` BLAS and torch threads (default 1, ``limited_threads``: on a
 machine whose cores other jobs share, a multi-threaded call waits for its slowest
 thread); ``log_potential`` is also timed with the process's default thread counts
-(``particle_evaluations_per_s_default_threads``).
+(``particle_evaluations_per_s_default_threads``). With one thread the CPU time of a call
+is its work whatever else runs on the machine: ``particle_evaluations_per_cpu_s`` (median
+of this process's CPU time per call) is the figure to compare across runs on a shared
+machine; the wall-time figures are upper bounds there.
 """
 
 from __future__ import annotations
 
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import median_time, parse_args, print_table, write_json  # noqa: E402
 
+import gpfactors.models.gp.prepared as prepared  # noqa: E402
 from gpfactors.factors import GPDynamicsFactor  # noqa: E402
 from gpfactors.models.gp.regression import GPRegression  # noqa: E402
 from gpfactors.models.gp.threads import limited_threads  # noqa: E402
@@ -65,6 +71,17 @@ def bare_mean_var(X: np.ndarray, lengthscale: float = 2.0, noise: float = 1e-2, 
     return fn
 
 
+def median_cpu_time(fn, repeats: int) -> float:
+    """Median CPU seconds of this process per ``fn()`` call (one warm-up call)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        fn()
+        times.append(time.process_time() - c0)
+    return statistics.median(times)
+
+
 def main() -> int:
     args = parse_args("factor_throughput", __doc__.splitlines()[0],
                       extra=lambda p: (p.add_argument("--particles", type=int, default=1000),
@@ -85,6 +102,12 @@ def main() -> int:
     t_default = median_time(lambda: factor.log_potential(batch), repeats=repeats)
     with limited_threads(args.threads):
         t_logp = median_time(lambda: factor.log_potential(batch), repeats=repeats)
+        c_logp = median_cpu_time(lambda: factor.log_potential(batch), repeats=repeats)
+        saved, prepared.EXP_TORCH_MIN_SIZE = prepared.EXP_TORCH_MIN_SIZE, sys.maxsize
+        try:  # the same call with numpy's exp throughout
+            c_numpy_exp = median_cpu_time(lambda: factor.log_potential(batch), repeats=repeats)
+        finally:
+            prepared.EXP_TORCH_MIN_SIZE = saved
         t_pred = median_time(lambda: predictor.mean_var(Z), repeats=repeats)
         t_check = median_time(lambda: factor.check_batch(batch), repeats=repeats)
         t_jac = median_time(lambda: factor.residual(batch, jacobians=True), repeats=max(3, repeats // 3))
@@ -97,6 +120,9 @@ def main() -> int:
         {"what": "residual with Jacobians", "seconds_per_call": t_jac, "particles_per_s": S / t_jac},
         {"what": "reference: bare numpy RBF mean+var (GEMM, TRSM)", "seconds_per_call": t_floor,
          "particles_per_s": S / t_floor},
+        {"what": "log_potential, CPU time", "seconds_per_call": c_logp, "particles_per_s": S / c_logp},
+        {"what": "log_potential, CPU time, numpy's exp", "seconds_per_call": c_numpy_exp,
+         "particles_per_s": S / c_numpy_exp},
         {"what": "log_potential, default thread counts", "seconds_per_call": t_default,
          "particles_per_s": S / t_default},
     ]
@@ -106,11 +132,14 @@ def main() -> int:
     rate = S / t_logp
     print(f"log_potential: {rate:.3g} particle-evaluations/s (target >= {TARGET:.0e}: "
           f"{'met' if rate >= TARGET else 'NOT met'})")
+    print(f"log_potential per CPU second: {S / c_logp:.3g} ({c_numpy_exp / c_logp:.2f}x numpy's exp); with default thread counts: {S / t_default:.3g} per s")
     print(f"log_potential / bare-numpy floor time ratio: {t_logp / t_floor:.2f} (same run)")
     write_json(args.json, {"n_train": n_train, "particles": S, "rows": rows,
                            "particle_evaluations_per_s": rate, "target": TARGET,
                            "ratio_to_bare_numpy_floor": t_logp / t_floor, "quick": args.quick,
-                           "threads": args.threads, "particle_evaluations_per_s_default_threads": S / t_default})
+                           "threads": args.threads, "particle_evaluations_per_s_default_threads": S / t_default,
+                           "particle_evaluations_per_cpu_s": S / c_logp,
+                           "particle_evaluations_per_cpu_s_numpy_exp": S / c_numpy_exp})
     return 0
 
 

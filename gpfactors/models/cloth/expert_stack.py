@@ -54,6 +54,7 @@ import math
 import numpy as np
 
 from gpfactors.models.gp.kernel_parts import split_rbf_linear
+from gpfactors.models.gp.prepared import exp_inplace
 
 __all__ = ["ExpertStack", "stackable"]
 
@@ -214,6 +215,21 @@ class ExpertStack:
             self._Wj.append(self._W[j, :n + 1, :D + n])
             self._Wj_mean.append(self._W[j, :n + 1, :D])
         self._lin_mean_flat = lin_mean.reshape(J, (q + 1) * D)
+        # the mean-only path of expert j: f @ mhead_j = [kernel part (N_j + 1) | u, 1 (if split)], exp of the
+        # first N_j + 1 entries (with an RBF part), then one product with mW_j = [alpha_j; m_j; lin_mean_j]
+        self._mhead, self._mW = [], []
+        self._n_exp = [int(n) + 1 if self.has_rbf else 0 for n in sizes]
+        for j in range(J):
+            n = int(sizes[j])
+            head, W = self._head[j], self._Wj_mean[j]
+            if split:
+                selector = np.zeros((Fd, q + 1))
+                selector[np.arange(q), np.arange(q)] = 1.0  # f @ selector = [u, 1], exactly
+                selector[ONE, q] = 1.0
+                head = np.hstack([head, selector])
+                W = np.vstack([W, lin_mean[j]])
+            self._mhead.append(np.ascontiguousarray(head))
+            self._mW.append(np.ascontiguousarray(W))
         self._n = sizes.tolist()
         self._noise = self.noise_var.tolist()
 
@@ -258,6 +274,8 @@ class ExpertStack:
                 np.exp(E[:self._R], out=E[:self._R])
                 if with_var and self._split:
                     E[:self._R] += E[self._R:2 * self._R]
+        if not with_var and E is None:
+            return self.mean_one_selected(f, active, weights), None
         w = np.array(weights)
         if not with_var:
             rows = np.empty((len(active), self.output_dim))
@@ -302,6 +320,48 @@ class ExpertStack:
             lat[j] = wi * wi * ((lv if lv > 0.0 else 0.0) + noise[j])
         return w @ out[:, :D], np.array(lat) @ self.inv_w2
 
+    def mean_one_selected(self, f: np.ndarray, active, weights) -> np.ndarray:
+        """Eq. 20's mean at one query from its features ``f: (2q+1,)``, the selected experts
+        ``active`` (list of indices) and their gates ``weights`` (list, summing to 1) ->
+        ``(D,)``: per expert one product with its kernel and linear columns, one ``exp``
+        and one product with ``[alpha_j; m_j; linear mean]`` (the rollouts' path)."""
+        out = None
+        for j, w in zip(active, weights):
+            e = f @ self._mhead[j]
+            ne = self._n_exp[j]
+            if ne:
+                k = e[:ne]
+                np.exp(k, out=k)
+            if len(active) > 1:
+                e *= w
+            if out is None:
+                out = e @ self._mW[j]
+            else:
+                out += e @ self._mW[j]
+        return out
+
+    def predict_mean(self, F: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Eq. 20's mean from features ``F: (S, 2q+1)`` and gates ``P: (S, J)`` (rows summing
+        to 1, zeros where an expert is not selected) -> ``(S, D)``: each expert with a
+        non-zero gate somewhere is evaluated at the rows where its gate is non-zero only."""
+        S = F.shape[0]
+        mean = np.zeros((S, self.output_dim))
+        for j in np.flatnonzero(P.max(0) > 0).tolist():
+            col = P[:, j]
+            rows = np.flatnonzero(col > 0)
+            every = rows.size == S
+            E = (F if every else F[rows]) @ self._mhead[j]
+            ne = self._n_exp[j]
+            if ne:
+                exp_inplace(E[:, :ne])
+            M = E @ self._mW[j]
+            M *= (col if every else col[rows])[:, None]
+            if every:
+                mean += M
+            else:
+                mean[rows] += M
+        return mean
+
     def _predict_one_all(self, f, p, with_var):
         """:meth:`predict_one` with one product over every expert's columns, gates ``p: (J,)``."""
         J, D, R = self.n_experts, self.output_dim, self._R
@@ -338,19 +398,16 @@ class ExpertStack:
         (rows summing to 1, zeros where an expert is not selected) -> ``mean, var: (S, D)``
         (``var`` None with ``with_var=False``). Experts with a zero gate in every row are
         not evaluated; an expert evaluated for a row where its gate is 0 adds exactly 0."""
+        if not with_var:
+            return self.predict_mean(F, P), None
         S, D = F.shape[0], self.output_dim
         mean = np.zeros((S, D))
-        lat = np.zeros((S, self.n_experts)) if with_var else None
+        lat = np.zeros((S, self.n_experts))
         for j in np.flatnonzero(P.max(0) > 0).tolist():
             K1, kzz = self._rows(F, j)
-            if not with_var:
-                mean += (K1 @ self._Wj_mean[j]) * P[:, j:j + 1]
-                continue
             O = K1 @ self._Wj[j]
             mean += O[:, :D] * P[:, j:j + 1]
             lat[:, j] = kzz - np.vecdot(O[:, D:], O[:, D:])
-        if not with_var:
-            return mean, None
         np.maximum(lat, 0.0, out=lat)
         lat += self.noise_var
         lat *= P
@@ -364,7 +421,7 @@ class ExpertStack:
         E = F @ self._blocks[j]
         K = E[:, :n + 1]
         if self.has_rbf:
-            np.exp(K, out=K)
+            exp_inplace(K)
             if self._split:
                 K += E[:, n + 1:2 * n + 2]
         return K, E[:, -1]

@@ -52,6 +52,7 @@ import math
 import numpy as np
 
 from gpfactors.models.cloth.expert_stack import ExpertStack, stackable
+from gpfactors.models.gp.prepared import exp_inplace
 from gpfactors.models.gp.regression import check_inputs
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
@@ -182,28 +183,40 @@ class MixtureGPPredictor:
     #: the gates are recomputed with the max-shift (log-domain) instead
     _UNDERFLOW = 1e-280
 
-    def _point_weights_stacked(self, F: np.ndarray, shift: bool) -> np.ndarray:
-        """Unnormalized gates ``(S, K)`` from stack features ``F: (S, 2q+1)``."""
+    def _point_weights_stacked(self, F: np.ndarray) -> np.ndarray:
+        """Unnormalized gates ``(S, K)`` from stack features ``F: (S, 2q+1)`` (unshifted)."""
         g = F @ self._gate_cols
-        if shift:
-            g -= g.max(1, keepdims=True)
-        np.exp(g, out=g)
+        exp_inplace(g)
         return np.add.reduceat(g, self._starts, axis=1)  # gate columns are sorted by expert
 
+    def _gates_log_domain(self, Z: np.ndarray) -> np.ndarray:
+        """Normalized gates ``(S, K)`` by the max-shifted log-domain path (finite for every
+        finite ``Z``): the fallback where the unshifted stacked gates underflow."""
+        return self._point_weights(Z) @ self._onehot
+
+    def _stacked_gates(self, Z: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Normalized, truncated gates ``(S, K)`` of the stacked path at ``Z`` with features ``F``."""
+        P = self._point_weights_stacked(F)
+        total = P.sum(1)
+        low = ~(total >= self._UNDERFLOW)  # NaN included (features that overflowed)
+        if low.any():
+            total[low] = 1.0
+            P[low] = self._gates_log_domain(Z[low])
+        P /= total[:, None]
+        return self._truncate(P)
+
     def _fast(self, Z: np.ndarray, with_var: bool):
-        """The stacked path: gates first, then Eq. 20 from the selected experts (``Z`` checked)."""
-        stack = self._stack
-        F = stack.features(Z)
-        P = self._point_weights_stacked(F, shift=False)
-        if P.sum(1).min() < self._UNDERFLOW:
-            P = self._point_weights_stacked(F, shift=True)
-        P /= P.sum(1, keepdims=True)
-        self._truncate(P)
-        return stack.predict(F, P, with_var=with_var)
+        """The stacked path: gates first, then Eq. 20 from the selected experts (``Z``
+        checked). Queries whose features overflow (``|z|`` beyond about 1e154) take the
+        per-expert path."""
+        F = self._stack.features(Z)
+        if not np.isfinite(F[:, self.input_dim + 1:]).all():
+            return self._per_expert(Z, with_var)
+        return self._stack.predict(F, self._stacked_gates(Z, F), with_var=with_var)
 
     def _fast_one(self, z: np.ndarray, with_var: bool):
-        """:meth:`_fast` for one point ``z: (q,)`` -> ``mean, var: (D,)``: the gates, then
-        only the selected experts' kernel rows."""
+        """:meth:`_fast` for one point ``z: (q,)`` -> ``mean, var: (D,)`` (``var`` None
+        without ``with_var``): the gates, then only the selected experts' kernel rows."""
         stack = self._stack
         f = stack.features_one(z)
         g = f @ self._gate_cols
@@ -211,8 +224,11 @@ class MixtureGPPredictor:
         P = np.add.reduceat(g, self._starts)  # gate columns are sorted by expert
         p = P.tolist()
         total = sum(p)
-        if total < self._UNDERFLOW:
-            P = self._point_weights_stacked(f[None], shift=True)[0]
+        if not total >= self._UNDERFLOW:  # NaN included
+            if not np.isfinite(f).all():  # features overflowed: the per-expert path
+                m, v = self._per_expert(z[None], with_var)
+                return m[0], (None if v is None else v[0])
+            P = self._gates_log_domain(z[None])[0]
             p = P.tolist()
             total = sum(p)
         thr = min(self.min_gate * total, max(p))  # the largest gate is always kept
@@ -221,8 +237,14 @@ class MixtureGPPredictor:
             s = 1.0 / total
             P *= s
             return stack.predict_one(f, active, [pj * s for pj in p], P, with_var=with_var)
-        s = 1.0 / sum([p[j] for j in active])
-        return stack.predict_one(f, active, [p[j] * s for j in active], None, with_var=with_var)
+        if len(active) == 1:
+            weights = [1.0]
+        else:
+            s = 1.0 / sum([p[j] for j in active])
+            weights = [p[j] * s for j in active]
+        if not with_var and len(active) < stack.all_experts_fraction * stack.n_experts:
+            return stack.mean_one_selected(f, active, weights), None
+        return stack.predict_one(f, active, weights, None, with_var=with_var)
 
     def gates(self, Z, return_dropped: bool = False):
         """``P(j | z)``: ``Z: (S, q)`` -> ``(S, K)``, rows summing to 1, after dropping gates
@@ -256,6 +278,23 @@ class MixtureGPPredictor:
         dP = (dP - P[:, :, None] * ds[:, None, :]) / s[:, :, None]
         return P, dP
 
+    def _per_expert(self, Z: np.ndarray, with_var: bool):
+        """The reference path: the gates, then each selected expert's own predictor at the
+        rows where it is selected -> ``mean, var: (S, D)`` (``var`` None without ``with_var``)."""
+        P = self.gates(Z)
+        mean = np.zeros((Z.shape[0], self.output_dim))
+        var = np.zeros_like(mean) if with_var else None
+        for j in np.flatnonzero(P.max(0) > 0):
+            rows = np.flatnonzero(P[:, j] > 0)
+            p = P[rows, j][:, None]
+            if with_var:
+                m, v = self.experts[j].mean_var(Z[rows])
+                var[rows] += p * p * v
+            else:
+                m = self.experts[j].mean(Z[rows])
+            mean[rows] += p * m
+        return mean, var
+
     def mean_var(self, Z) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 20 at ``Z: (S, q)`` -> ``mean: (S, D)``, ``var: (S, D)``."""
         Z = self._check_Z(Z)
@@ -264,28 +303,14 @@ class MixtureGPPredictor:
                 m, v = self._fast_one(Z[0], True)
                 return m[None], v[None]
             return self._fast(Z, True)
-        P = self.gates(Z)
-        mean = np.zeros((Z.shape[0], self.output_dim))
-        var = np.zeros_like(mean)
-        for j in np.flatnonzero(P.max(0) > 0):
-            rows = np.flatnonzero(P[:, j] > 0)
-            m, v = self.experts[j].mean_var(Z[rows])
-            p = P[rows, j][:, None]
-            mean[rows] += p * m
-            var[rows] += p * p * v
-        return mean, var
+        return self._per_expert(Z, True)
 
     def mean(self, Z) -> np.ndarray:
         """Mixture mean, ``Z: (S, q)`` -> ``(S, D)``."""
         Z = self._check_Z(Z)
         if self._stack is not None:
             return self._fast(Z, False)[0]
-        P = self.gates(Z)
-        mean = np.zeros((Z.shape[0], self.output_dim))
-        for j in np.flatnonzero(P.max(0) > 0):
-            rows = np.flatnonzero(P[:, j] > 0)
-            mean[rows] += P[rows, j][:, None] * self.experts[j].mean(Z[rows])
-        return mean
+        return self._per_expert(Z, False)[0]
 
     def mean_batch(self, Z: np.ndarray) -> np.ndarray:
         """:meth:`mean` without the input checks, ``Z: (S, q)`` finite float64 -> ``(S, D)``

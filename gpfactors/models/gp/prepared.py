@@ -47,9 +47,9 @@ def _torch():
 def exp_inplace(a: np.ndarray) -> np.ndarray:
     """``a = exp(a)`` in place for a writeable float64 array ``a`` (any shape); returns ``a``.
 
-    Large C-contiguous arrays take torch's vectorised ``exp`` (on ``a``'s own memory, with
-    torch's intra-op threads), the others numpy's."""
-    if a.size >= EXP_TORCH_MIN_SIZE and a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+    Large arrays (views included) take torch's vectorised ``exp`` (on ``a``'s own memory,
+    with torch's intra-op threads), the others numpy's."""
+    if a.size >= EXP_TORCH_MIN_SIZE and a.dtype == np.float64 and a.flags.writeable and min(a.strides) >= 0:
         torch = _torch()
         if torch is not None:
             torch.from_numpy(a).exp_()

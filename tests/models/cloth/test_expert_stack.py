@@ -105,12 +105,12 @@ def test_a_min_gate_above_one_over_k_keeps_each_querys_largest_gate(min_gate):
             np.testing.assert_allclose(m_s[s], fast.experts[j].mean(Z[s:s + 1])[0], rtol=0, atol=1e-9)
 
 
-def test_gates_fall_back_to_the_shifted_exponent_where_every_term_underflows():
+def test_gates_fall_back_to_the_log_domain_where_every_term_underflows():
     rng = np.random.default_rng(8)
     fast, slow, X = _mixtures(rng, linear=True)
     far = X.mean(0) + np.array([[300.0, -200.0, 50.0]])  # |z - x|^2 / (2 phi^2) >> 745
     F = fast._stack.features(far)
-    assert fast._point_weights_stacked(F, shift=False).sum() < fast._UNDERFLOW
+    assert fast._point_weights_stacked(F).sum() < fast._UNDERFLOW
     m_f, v_f = fast.mean_var(far)
     m_s, v_s = slow.mean_var(far)
     assert np.isfinite(m_f).all() and np.isfinite(v_f).all()
@@ -119,6 +119,23 @@ def test_gates_fall_back_to_the_shifted_exponent_where_every_term_underflows():
     np.testing.assert_allclose(fast.mean_one(far[0]), m_s[0], rtol=0, atol=1e-9)
     m1, v1 = fast.mean_var(far)
     np.testing.assert_allclose(v1, v_s, rtol=1e-9, atol=1e-12)
+    # a batch mixing near and far queries: only the far row takes the fallback
+    both = np.vstack([X[:1] + 0.01, far])
+    np.testing.assert_allclose(fast.mean(both), slow.mean(both), rtol=0, atol=1e-9)
+
+
+def test_gates_of_queries_whose_features_overflow_fall_back_to_the_nearest_expert():
+    """|z| ~ 1e160: the stacked features' squares overflow; the gates come from the
+    log-domain path (the nearest training input's expert), never NaN or 0/0."""
+    rng = np.random.default_rng(8)
+    fast, slow, X = _mixtures(rng, linear=True)
+    huge = np.array([[1e160, -1e160, 1e159]])
+    m_s = slow.mean(huge)
+    assert np.isfinite(m_s).all()
+    with np.errstate(over="ignore"):  # the features' squares overflow, by design of the test
+        np.testing.assert_allclose(fast.mean(huge), m_s, rtol=1e-9)
+        np.testing.assert_allclose(fast.mean_one(huge[0]), m_s[0], rtol=1e-9)
+        np.testing.assert_allclose(fast.gates(huge), slow.gates(huge), rtol=0, atol=1e-12)
 
 
 def test_stack_means_and_variances_equal_each_expert():
