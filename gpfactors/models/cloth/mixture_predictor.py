@@ -219,8 +219,7 @@ class MixtureGPPredictor:
         without ``with_var``): the gates, then only the selected experts' kernel rows."""
         stack = self._stack
         f = stack.features_one(z)
-        g = f @ self._gate_cols
-        np.exp(g, out=g)
+        g = exp_inplace(f @ self._gate_cols)
         P = np.add.reduceat(g, self._starts)  # gate columns are sorted by expert
         p = P.tolist()
         total = sum(p)
