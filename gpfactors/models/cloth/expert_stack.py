@@ -26,7 +26,13 @@ exponentials are computed; with most experts selected one product over every exp
 columns replaces the per-expert ones, and with all selected one batched product over
 the padded ``W`` (``(J, M+1, D+M)``, ``M = max_j N_j``; padded entries are exactly 0).
 The mean-only path (rollouts) skips the linear kernel columns: their contribution to
-the mean is linear in ``[u, 1]`` and precomputed as a ``(q+1, D)`` matrix per expert.
+the mean is linear in ``[u, 1]`` and precomputed as a ``(q+1, D)`` matrix per expert,
+appended to ``[alpha_j; m_j]``, so that a selected expert's mean is ONE product
+``f @ [kernel columns_j | u, 1 selectors]``, one ``exp`` of its kernel entries and ONE
+product with ``[alpha_j; m_j; linear mean_j]`` (:meth:`ExpertStack.mean_one_selected`;
+for a batch, :meth:`ExpertStack.predict_mean`, at the rows where the expert is
+selected). Large arrays take torch's vectorised ``exp``
+(:func:`gpfactors.models.gp.prepared.exp_inplace`).
 
 The dense ``L_j^{-T}`` block is kept rather than a BLAS triangular product (``dtrmv``,
 half the memory): experts of a few hundred points are cache-resident and the product

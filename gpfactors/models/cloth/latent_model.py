@@ -35,7 +35,11 @@ import math
 import numpy as np
 
 from gpfactors.errors import NumericalError
-from gpfactors.models.cloth.baselines import check_batch_rollout_inputs, check_rollout_inputs, check_step_inputs
+from gpfactors.models.cloth.baselines import (
+    check_batch_rollout_inputs,
+    check_rollout_inputs,
+    check_step_inputs,
+)
 from gpfactors.models.cloth.trajectory_set import TrajectorySet
 from gpfactors.models.gp.pca import PCA
 

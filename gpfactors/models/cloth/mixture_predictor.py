@@ -34,12 +34,15 @@ kernel describes itself as one RBF part plus linear parts (the cloth models' exp
 Cholesky factors) and ``mean``, ``mean_var`` and ``mean_one`` first compute the gates —
 one product of the features ``[u, 1, u*u]`` with precomputed gate columns gives every
 training input's exponent ``-|z - x_i|^2 / (2 phi^2) <= 0`` (no max-shift needed: it
-cannot overflow; where every term underflows, below 1e-280 in total, the gates are
-recomputed with the max-shift), one ``exp``, one ``np.add.reduceat`` over label-sorted
-inputs — and then evaluate only the selected experts, with a few batched numpy calls
-each — the same numbers to round-off (tested at 1e-9 against the per-expert path,
-``stacked=False``). ``mean_var_jacobian`` (factor linearization) keeps the per-expert
-path.
+cannot overflow; for a query where every term underflows, below 1e-280 in total, its
+gates are recomputed in the max-shifted log domain, and a query whose features overflow,
+``|z|`` beyond about 1e154, takes the per-expert path), one ``exp``, one
+``np.add.reduceat`` over label-sorted inputs — and then evaluate only the selected
+experts, with a few batched numpy calls each (a batch: each expert at the rows where it
+is selected only) — the same numbers to round-off (tested at 1e-9 against the
+per-expert path, ``stacked=False``). ``mean_var_jacobian`` (factor linearization) keeps
+the per-expert path. :meth:`MixtureGPPredictor.mean_batch` is ``mean`` without the input
+checks (batched rollouts).
 
 :class:`MixtureGPPredictor` implements :class:`gpfactors.factors.protocols.GPPredictor`,
 so a trained mixture exports the same GTSAM factors as one GP.

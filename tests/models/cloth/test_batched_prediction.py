@@ -4,13 +4,13 @@ shapes, bad input and non-finite states."""
 
 import numpy as np
 import pytest
+from pendulum_data import driven_pendulum
 
 from gpfactors.errors import NumericalError
 from gpfactors.models.cloth.baselines import LinearLatent
 from gpfactors.models.cloth.cgpdm import CGPDM
 from gpfactors.models.cloth.mixture_predictor import MixtureGPPredictor
 from gpfactors.models.cloth.mocgpdm import MoCGPDM
-from pendulum_data import driven_pendulum
 
 
 def swing_data(n_traj=3, T=16, D=9, seed=0):
