@@ -96,8 +96,8 @@ def check_step_inputs(x_prev, x_curr, u, d: int, c: int) -> tuple[np.ndarray, np
             if a.shape != (n,):
                 raise ValueError(f"{name}: expected shape ({n},) (one state, as x_curr is 1-D), got {a.shape}")
         return x_prev[None], x_curr[None], u[None], True
-    if x_curr.ndim != 2 or x_curr.shape[1] != d:
-        raise ValueError(f"x_curr: expected shape ({d},) or (B, {d}), got {x_curr.shape}")
+    if x_curr.ndim != 2 or x_curr.shape[1] != d or x_curr.shape[0] < 1:
+        raise ValueError(f"x_curr: expected shape ({d},) or (B, {d}) with B >= 1, got {x_curr.shape}")
     B = x_curr.shape[0]
     for name, a, n in (("x_prev", x_prev, d), ("u", u, c)):
         if a.shape != (B, n):

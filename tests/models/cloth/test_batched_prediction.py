@@ -118,6 +118,8 @@ def test_bad_batched_inputs_name_the_argument(models, name):
         model.step(x0[0, :1], x1[0], U[0, 1])
     with pytest.raises(ValueError, match="x_curr"):
         model.step(x0, x1[:, :1], U[:, 1])
+    with pytest.raises(ValueError, match="x_curr"):
+        model.step(x0[:0], x1[:0], U[:0, 1])
     with pytest.raises(ValueError, match="x0"):
         model.rollout_batch(x0[0], x1, U)
     with pytest.raises(ValueError, match="x1"):
