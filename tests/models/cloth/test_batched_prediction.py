@@ -102,6 +102,9 @@ def test_mocgpdm_batched_rollout_matches_the_per_expert_path(models):
     x0, x1, U = batch_inputs(moe, B=6, T=10)
     np.testing.assert_allclose(moe.rollout_batch(x0, x1, U), ref.rollout_batch(x0, x1, U), rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(moe.step(x0, x1, U[:, 1]), ref.step(x0, x1, U[:, 1]), rtol=1e-9, atol=1e-10)
+    Z = moe.Z[::3]
+    for dyn in (moe.dynamics, ref.dynamics):  # the unchecked batched mean is the checked one
+        np.testing.assert_array_equal(dyn.mean_batch(Z), dyn.mean(Z))
 
 
 @pytest.mark.parametrize("name", ["cgpdm", "mocgpdm", "linear_latent"])
