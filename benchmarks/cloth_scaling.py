@@ -27,6 +27,10 @@ N = 102 n training points), for each n:
   and follow its controls plus Gaussian noise (standard deviation 0.1 of each control's
   spread), as a sampling controller's candidate rollouts do;
   ``batch{B}_speedup`` = CGPDM / MoCGPDM;
+- ``*_trajectory_step_ms``: the evaluation protocol's prediction
+  (``predict_trajectory``: latent rollout from the first two observations, then the
+  mapping of every state to all outputs) per predicted step, on held-out trajectories
+  41-43, CPU time, median over the repeats; ``trajectory_speedup`` = CGPDM / MoCGPDM;
 - ``*_cpu_ms``: the same in this process's CPU time; ``*_speedup``: CGPDM / MoCGPDM.
   Both models are timed interleaved (model after model in each of 5 repeats, medians),
   so the ratios come from the same moments of a shared machine's load (``load_avg_1min``).
@@ -204,6 +208,25 @@ def batched_step_times(models: dict, batches, repeats: int = 5) -> dict:
     return {name: {f"batch{B}_step_ms": float(np.median(v)) for B, v in d.items()} for name, d in samples.items()}
 
 
+def trajectory_step_times(models: dict, test, repeats: int = 5) -> dict:
+    """CPU milliseconds per predicted step of ``predict_trajectory`` on ``test`` (held-out
+    trajectories), models interleaved: ``{name: {"trajectory_step_ms"}}``."""
+    steps = sum(tr.states.shape[0] - 2 for tr in test)
+    samples = {name: [] for name in models}
+
+    def run(m):
+        for tr in test:
+            m.predict_trajectory(tr.states[:2], tr.controls)
+    for m in models.values():  # warm-up
+        run(m)
+    for _ in range(repeats):
+        for name, m in models.items():
+            c0 = time.process_time()
+            run(m)
+            samples[name].append(1e3 * (time.process_time() - c0) / steps)
+    return {name: {"trajectory_step_ms": float(np.median(v))} for name, v in samples.items()}
+
+
 def moe_step_seconds(objective: MixtureObjective, repeats: int) -> float:
     """Median seconds of one loss + gradient of Eq. 18 over every expert's parameters."""
     params = objective.parameters()
@@ -304,6 +327,7 @@ def main() -> int:
     rows = []
     with limited_threads(1):
         everything = load_cloth_dataset(root / SETTING, list(range(max(sizes))))
+        held_out = load_cloth_dataset(root / SETTING, [41, 42, 43])
         for n in sizes:
             train = everything[:n]
             N = 102 * n
@@ -349,6 +373,12 @@ def main() -> int:
             if "cgpdm" in times:
                 for k in ("predict_ms", "predict_var_ms", "predict_cpu_ms", "predict_var_cpu_ms"):
                     row[f"{k[:-3]}_speedup"] = times["cgpdm"][k] / times["moe"][k]
+            traj = trajectory_step_times({k: m for k, m in models.items() if k != "cgpdm_dense"}, held_out,
+                                         repeats=args.repeats)
+            for name, t in traj.items():
+                row[f"{name}_trajectory_step_ms"] = t["trajectory_step_ms"]
+            if "cgpdm" in traj:
+                row["trajectory_speedup"] = traj["cgpdm"]["trajectory_step_ms"] / traj["moe"]["trajectory_step_ms"]
             if batches:
                 batched = batched_step_times({k: m for k, m in models.items() if k != "cgpdm_dense"}, batches,
                                              repeats=args.repeats)
