@@ -270,12 +270,12 @@ def test_key_missing_from_initial_is_named():
         nbp(graph, initial, n_particles=10)
 
 
-def test_non_vector_initial_value_rejected():
+def test_unsupported_initial_value_type_rejected():
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+    graph.add(gtsam.PriorFactorRot2(X(0), gtsam.Rot2(0.0), gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))
     initial = gtsam.Values()
-    initial.insert(X(0), gtsam.Pose2())
-    with pytest.raises(ValueError, match="must be a vector"):
+    initial.insert(X(0), gtsam.Rot2(0.0))
+    with pytest.raises(ValueError, match="key x0 holds a Rot2, an unsupported value type"):
         nbp(graph, initial, n_particles=10)
 
 

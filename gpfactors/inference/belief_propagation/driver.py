@@ -15,13 +15,17 @@ from gpfactors.inference.belief_propagation.options import NBPOptions, resolve_o
 from gpfactors.inference.belief_propagation.problem import NBPProblem
 from gpfactors.inference.belief_propagation.results import Beliefs, NBPDiagnostics
 from gpfactors.inference.belief_propagation.step import NBPState, StepInfo, nbp_init, nbp_step
+from gpfactors.inference.manifold import ManifoldBelief
 
 
 def nbp_beliefs(problem: NBPProblem, state: NBPState) -> Beliefs:
-    """The ``Beliefs`` of ``state`` with its ``NBPDiagnostics``."""
+    """The ``Beliefs`` of ``state`` with its ``NBPDiagnostics`` (a Pose key's belief as a
+    ``ManifoldBelief`` over its chart)."""
     diag = NBPDiagnostics(state.iteration, tuple(state.changes), state.converged, problem.schedule, problem.tree,
                           state.message_count, tuple(state.seconds), dict(state.ess), state.fallbacks)
-    return Beliefs(state.beliefs, diag, problem.evidence)
+    beliefs = {k: ManifoldBelief(*problem.charts[k], b) if k in problem.charts else b
+               for k, b in state.beliefs.items()}
+    return Beliefs(beliefs, diag, problem.evidence)
 
 
 def nbp_run(problem: NBPProblem, rng) -> Beliefs:
@@ -47,11 +51,15 @@ def nbp(graph, initial, n_particles: int | None = None, iterations: int | None =
     Parameters
     ----------
     graph : gtsam.NonlinearFactorGraph
-        Any factors over vector-valued keys; ``BatchedFactor`` s use their batched fast
-        path, other factors ``error`` / ``linearize`` (vectorized when found linear).
+        Any factors over vector, ``Point2``/``Point3`` and ``Pose2``/``Pose3`` keys
+        (gtsam's own factors and ``CustomFactor`` s through ``error`` / ``linearize``,
+        vectorized when found linear; ``BatchedFactor`` s through their batched fast
+        path, vector keys only).
     initial : gtsam.Values
-        A vector for every unobserved key: its dimension and a starting point (used
-        for linearization starts where nothing else is known).
+        A value for every unobserved key: its type and dimension and a starting point
+        (used for linearization starts where nothing else is known). A Pose key is
+        inferred in the chart ``xi -> retract(initial[k], xi)``; another type than
+        those is a ValueError naming the key and its type.
     n_particles, iterations, schedule : optional
         Override these fields of ``options`` (see ``NBPOptions``).
     seed : int or numpy Generator
@@ -68,7 +76,10 @@ def nbp(graph, initial, n_particles: int | None = None, iterations: int | None =
     Returns
     -------
     Beliefs mapping each unobserved key to a ``GaussianMixture`` (``mean``,
-    ``covariance``, ``sample``, ``logpdf``, ``mode``), with ``.diagnostics``.
+    ``covariance``, ``sample``, ``logpdf``, ``mode``), with ``.diagnostics``; a Pose
+    key to a ``gpfactors.inference.manifold.ManifoldBelief`` (``mean()`` the gtsam
+    type, ``sample(n, rng)`` a list of them, ``covariance()`` in the tangent space at
+    the mean, as ``gtsam.Marginals.marginalCovariance`` reports it).
 
     ``nbp`` is ``nbp_run(NBPProblem(graph, initial, options, evidence=..., ordering=...),
     seed)``; build the problem yourself to drive ``nbp_init`` / ``nbp_step``.

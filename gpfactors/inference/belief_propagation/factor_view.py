@@ -15,6 +15,10 @@ factors, plus the key-dependent log normaliser for a factor that declares one
 (``has_log_normalizer``: the GP factors, ``-0.5 log det(2 pi V(z))``), a conditional
 density whose gtsam error leaves that term out.
 
+A Pose key (``charts``) is evaluated at ``retract(base, xi)`` for its chart coordinates
+``xi``; its Jacobian block from ``linearize`` (tangent space at that value) is carried
+to the chart by ``ValueSpace.chart_jacobian``.
+
 ``KernelIntegratedView`` wraps a view with one other key integrated over the Gaussian
 kernel of its message.
 """
@@ -44,10 +48,13 @@ class FactorView:
     point : mapping key -> (dim,) array
         A value for every key of the factor (the initial estimate), used for the
         linearity probe and the generic path.
+    charts : mapping key -> (ValueSpace, base), optional
+        The Pose keys: their arrays are chart coordinates ``xi`` of
+        ``space.retract(base, xi)``.
     """
 
     def __init__(self, factor, index: int, dims: Mapping[int, int], evidence: Mapping[int, np.ndarray],
-                 point: Mapping[int, np.ndarray]):
+                 point: Mapping[int, np.ndarray], charts: Mapping | None = None):
         self.factor = factor
         self.index = int(index)
         self.keys: list[int] = [int(k) for k in factor.keys()]
@@ -63,9 +70,17 @@ class FactorView:
             self.sample_targets = ()
         names = ", ".join(key_name(k) for k in self.keys)
         self.name = f"factor {index} ({type(factor).__name__} on {names})"
+        self.charts = {k: charts[k] for k in self.keys if k in charts} if charts else {}
+        if self.charts and self.batched:
+            raise ValueError(f"{self.name}: a BatchedFactor over a Pose key is not supported (its batched "
+                             "residual takes vectors)")
         self._values = gtsam.Values()
         for k in self.keys:
-            self._values.insert(k, np.asarray(point[k], dtype=np.float64))
+            if k in self.charts:
+                space, base = self.charts[k]
+                space.insert(self._values, k, space.retract(base, point[k]))
+            else:
+                self._values.insert(k, np.asarray(point[k], dtype=np.float64))
         self._linear_cache = None
         self._affine = None
         self._point = {k: np.asarray(point[k], dtype=np.float64) for k in self.keys}
@@ -141,13 +156,21 @@ class FactorView:
             return r, {k: np.broadcast_to(blocks[k], (s, *blocks[k].shape)) for k in self.free}
         return self._generic(full, jacobians)
 
+    def _set(self, k: int, x: np.ndarray) -> None:
+        """Put key k's coordinates ``x: (dim,)`` into the working values."""
+        if k in self.charts:
+            space, base = self.charts[k]
+            self._values.update(k, space.retract(base, x))
+        else:
+            self._values.update(k, x)
+
     def _generic(self, full, jacobians):
         s = next(iter(full.values())).shape[0]
         rs, js = [], {k: [] for k in self.free}
         vals = self._values
         for i in range(s):
             for k in self.free:
-                vals.update(k, full[k][i])
+                self._set(k, full[k][i])
             A, b = self.factor.linearize(vals).jacobian()
             rs.append(-b)
             if jacobians:
@@ -160,7 +183,11 @@ class FactorView:
         r = np.array(rs)
         if not jacobians:
             return r, None
-        return r, {k: np.array(v) for k, v in js.items()}
+        out = {k: np.array(v) for k, v in js.items()}
+        for k in out:
+            if k in self.charts:
+                out[k] = out[k] @ self.charts[k][0].chart_jacobian(self.charts[k][1], full[k])
+        return r, out
 
     def log_potential(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
         """``-error`` per particle: ``(S,)``."""
@@ -170,7 +197,7 @@ class FactorView:
             out = np.empty(s)
             for i in range(s):
                 for k in self.free:
-                    self._values.update(k, full[k][i])
+                    self._set(k, full[k][i])
                 out[i] = -self.factor.error(self._values)
             return out
         r, _ = self.residual(batch)
@@ -220,7 +247,7 @@ class FactorView:
         same_j = all(np.allclose(j0[k], j1[k], rtol=1e-9, atol=1e-12) for k in self.free)
         pred = r0 + sum(np.einsum("smd,sd->sm", j0[k], x1[k] - x0[k]) for k in self.free)
         for k in self.free:
-            self._values.update(k, x1[k][0])
+            self._set(k, x1[k][0])
         err1 = self.factor.error(self._values)
         linear = bool(same_j and np.allclose(pred, r1, rtol=1e-9, atol=1e-9)
                       and np.isclose(err1, 0.5 * float(r1[0] @ r1[0]), rtol=1e-9, atol=1e-12))
@@ -239,7 +266,7 @@ class FactorView:
 
     def _whitened_jacobian(self, full):
         for k in self.free:
-            self._values.update(k, full[k][0])
+            self._set(k, full[k][0])
         A, b = self.factor.linearize(self._values).jacobian()
         return A, b
 

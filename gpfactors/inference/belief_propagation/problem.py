@@ -16,6 +16,7 @@ import numpy as np
 from gpfactors.factors.base import key_name
 from gpfactors.inference.belief_propagation.factor_view import FactorView
 from gpfactors.inference.belief_propagation.options import NBPOptions
+from gpfactors.inference.manifold import ValueSpace, space_of
 from gpfactors.inference.mixture import GaussianMixture
 
 #: evidence-only densities of variables with nonlinear evidence use this many times n kernels
@@ -28,14 +29,18 @@ class NBPProblem:
     Parameters
     ----------
     graph : gtsam.NonlinearFactorGraph
-        Any factors over vector-valued keys; ``BatchedFactor`` s use their batched fast
-        path, other factors ``error`` / ``linearize`` (vectorized when found linear).
+        Any factors over vector, ``Point2``/``Point3`` and ``Pose2``/``Pose3`` keys;
+        ``BatchedFactor`` s use their batched fast path, other factors ``error`` /
+        ``linearize`` (vectorized when found linear).
     initial : gtsam.Values
-        A vector for every unobserved key: its dimension and a starting point (used
-        for linearization starts where nothing else is known).
+        A value for every unobserved key: its type and dimension and a starting point
+        (used for linearization starts where nothing else is known). A Pose key is
+        inferred in the chart ``xi -> retract(initial[k], xi)`` (gtsam's retract and
+        localCoordinates); any other type than those above is a ValueError naming the
+        key and its type.
     options : NBPOptions, optional
         The algorithm settings (default ``NBPOptions()``).
-    evidence : mapping key -> (dim,) array, optional
+    evidence : mapping key -> (dim,) array (a Pose key: its gtsam value), optional
         Observed keys, clamped in every factor (they get no belief).
     ordering : sequence of keys, optional
         Order of the variables for the sweeps and the tree root (its last key); default:
@@ -45,8 +50,13 @@ class NBPProblem:
     ----------
     options : NBPOptions
     evidence : dict key -> (dim,) observed value
-    dims : dict key -> dimension, every key of the graph
-    point : dict key -> (dim,) initial value, every unobserved key
+    dims : dict key -> dimension (tangent dimension), every key of the graph
+    point : dict key -> (dim,) initial value, every unobserved key (a Pose key: its chart
+        coordinates, zero)
+    spaces : dict key -> ``ValueSpace`` of every key
+    charts : dict key -> ``(ValueSpace, base)``, the Pose keys: the key's value is
+        ``space.retract(base, xi)`` for its coordinates ``xi`` (messages and beliefs are
+        mixtures over ``xi``)
     views : dict factor index -> FactorView, the factors with two or more free keys
     unary : dict variable -> list of FactorView, its evidence (factors with it as only free key)
     neighbours : dict variable -> indices of the ``views`` it belongs to
@@ -68,8 +78,8 @@ class NBPProblem:
         if not isinstance(initial, gtsam.Values):
             raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
         self.options = options
-        self.evidence = _check_evidence(evidence)
-        self.dims, self.point = _read_initial(graph, initial, self.evidence)
+        self.evidence, self.charts = _check_evidence(evidence)
+        self.dims, self.point, self.spaces = _read_initial(graph, initial, self.evidence, self.charts)
         self.views: dict[int, FactorView] = {}
         self.unary: dict[int, list[FactorView]] = {}
         self.neighbours: dict[int, list[int]] = {}
@@ -78,7 +88,7 @@ class NBPProblem:
             f = graph.at(i)
             if f is None:
                 continue
-            view = FactorView(f, i, dims, evidence, {**point, **evidence})
+            view = FactorView(f, i, dims, evidence, {**point, **evidence}, charts=self.charts)
             if not np.all(np.isfinite(view.log_potential({k: point[k][None, :] for k in view.free}))):
                 raise ValueError(f"{view.name} has a non-finite error at the initial values and evidence")
             if len(view.free) == 0:
@@ -165,16 +175,21 @@ class NBPProblem:
         return list(self._sweeps)
 
 
-def _check_evidence(evidence) -> dict[int, np.ndarray]:
-    ev = {}
+def _check_evidence(evidence) -> tuple[dict[int, np.ndarray], dict[int, tuple[ValueSpace, object]]]:
+    ev, charts = {}, {}
     for k, val in (evidence or {}).items():
+        if isinstance(val, (gtsam.Pose2, gtsam.Pose3)):
+            space = ValueSpace(type(val).__name__, 3 if isinstance(val, gtsam.Pose2) else 6)
+            charts[int(k)] = (space, val)
+            ev[int(k)] = np.zeros(space.dim)
+            continue
         arr = np.atleast_1d(np.asarray(val, dtype=np.float64))
         if arr.ndim != 1:
             raise ValueError(f"evidence[{key_name(int(k))}] must be a vector, got shape {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"evidence[{key_name(int(k))}] contains NaN or infinite values")
         ev[int(k)] = arr
-    return ev
+    return ev, charts
 
 
 def _time_major(key: int) -> tuple:
@@ -186,8 +201,10 @@ def _time_major(key: int) -> tuple:
     return (1, key)
 
 
-def _read_initial(graph, initial, evidence):
-    dims, point = {}, {}
+def _read_initial(graph, initial, evidence, charts):
+    """Dimensions, starting points and spaces of the graph's keys; fills ``charts`` with the
+    Pose keys (base: the initial value)."""
+    dims, point, spaces = {}, {}, {}
     keys_needed = []
     for i in range(graph.size()):
         f = graph.at(i)
@@ -198,11 +215,18 @@ def _read_initial(graph, initial, evidence):
             if k not in evidence and not initial.exists(k):
                 raise ValueError(
                     f"factor {i} ({type(f).__name__}) involves key {key_name(k)}, which initial does not give: "
-                    "every unobserved key needs an initial vector value (its dimension and a starting point)")
+                    "every unobserved key needs an initial value (its type, dimension and a starting point)")
             keys_needed.append(k)
     for k in dict.fromkeys(keys_needed):
         if k in evidence:
             dims[k] = evidence[k].shape[0]
+            if k in charts:
+                spaces[k] = charts[k][0]
+                if initial.exists(k) and space_of(initial, k) != spaces[k]:
+                    raise ValueError(f"evidence[{key_name(k)}] is a {spaces[k].name}, initial holds a "
+                                     f"{space_of(initial, k).name}")
+                continue
+            spaces[k] = ValueSpace("vector", dims[k])
             if initial.exists(k):
                 try:
                     d0 = initial.atVector(k).shape[0]
@@ -211,15 +235,19 @@ def _read_initial(graph, initial, evidence):
                 if d0 is not None and d0 != dims[k]:
                     raise ValueError(f"evidence[{key_name(k)}] has dimension {dims[k]}, initial has {d0}")
             continue
-        try:
-            vec = np.atleast_1d(np.asarray(initial.atVector(k), dtype=np.float64))
-        except RuntimeError:
-            raise ValueError(f"initial value of key {key_name(k)} must be a vector (NBP works on vector-valued keys)") from None
-        if not np.all(np.isfinite(vec)):
-            raise ValueError(f"initial value of key {key_name(k)} contains NaN or infinite values")
+        space = space_of(initial, k)
+        value = space.read(initial, k)
+        if space.is_vector:
+            vec = value
+            if not np.all(np.isfinite(vec)):
+                raise ValueError(f"initial value of key {key_name(k)} contains NaN or infinite values")
+        else:
+            vec = np.zeros(space.dim)
+            charts[k] = (space, value)
         dims[k] = vec.shape[0]
         point[k] = vec
-    return dims, point
+        spaces[k] = space
+    return dims, point, spaces
 
 
 def _is_forest(variables, views) -> bool:

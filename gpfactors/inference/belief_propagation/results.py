@@ -50,7 +50,8 @@ class NBPDiagnostics(NamedTuple):
 
 
 class Beliefs(Mapping):
-    """Marginal beliefs per key (``beliefs[key]`` is a ``GaussianMixture``) and diagnostics.
+    """Marginal beliefs per key (``beliefs[key]`` is a ``GaussianMixture``; a Pose key's a
+    ``ManifoldBelief``) and diagnostics.
 
     Observed (evidence) keys have no belief. ``diagnostics`` is an ``NBPDiagnostics``;
     ``iterations``, ``changes`` and ``converged`` are shortcuts to it.
