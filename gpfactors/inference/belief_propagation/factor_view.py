@@ -64,13 +64,16 @@ class FactorView:
         self.batched = isinstance(factor, BatchedFactor)
         # a conditional density with an input-dependent normaliser (the GP factors)
         self.has_density = self.batched and bool(factor.has_log_normalizer)
+        self.charts = {k: charts[k] for k in self.keys if k in charts} if charts else {}
+        self._ring = None
         if self.batched:
             self.sample_targets = tuple(k for k in factor.sample_targets if k in self.free)
         else:
-            self.sample_targets = ()
+            self._ring = _range_ring(factor, self.keys, self.dims, self.charts)
+            targets = () if self._ring is None else self._ring[3]
+            self.sample_targets = tuple(k for k in targets if k in self.free)
         names = ", ".join(key_name(k) for k in self.keys)
         self.name = f"factor {index} ({type(factor).__name__} on {names})"
-        self.charts = {k: charts[k] for k in self.keys if k in charts} if charts else {}
         if self.charts and self.batched:
             raise ValueError(f"{self.name}: a BatchedFactor over a Pose key is not supported (its batched "
                              "residual takes vectors)")
@@ -218,10 +221,33 @@ class FactorView:
         return -e if norm is None else norm - e
 
     def sample(self, target: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
-        """Draw the target given the other keys (factor must list it in sample_targets)."""
+        """Draw the target given the other keys (factor must list it in sample_targets).
+
+        A gtsam range factor with isotropic Gaussian noise samples a point key on the
+        ring (sphere) around the other key's position: radius ``rho`` from
+        ``rho^(d-1) N(rho; measured, sigma^2)`` (drawn from the Gaussian and resampled by
+        ``rho^(d-1)``), direction uniform: the normalised factor in the point.
+        """
         full = self._full_batch(batch)
         full.pop(target, None)
+        if self._ring is not None:
+            return self._ring_sample(target, full, rng)
         return np.asarray(self.factor.sample(target, full, rng), dtype=np.float64)
+
+    def _ring_sample(self, target, full, rng) -> np.ndarray:
+        measured, sigma, d, _ = self._ring
+        (centre_key,) = [k for k in self.keys if k != target]
+        x = full[centre_key]
+        if centre_key in self.charts:
+            space, base = self.charts[centre_key]
+            x = np.array([np.asarray(p.translation(), dtype=np.float64)[:d] for p in space.retract_many(base, x)])
+        s = x.shape[0]
+        rho = np.abs(measured + sigma * rng.standard_normal(2 * s))
+        w = rho ** (d - 1)
+        pick = rng.choice(2 * s, size=s, p=w / w.sum())
+        u = rng.standard_normal((s, d))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        return x + rho[pick, None] * u
 
     # ---- setup --------------------------------------------------------------------------
     def _probe_linear(self, point) -> bool:
@@ -269,6 +295,27 @@ class FactorView:
             self._set(k, full[k][0])
         A, b = self.factor.linearize(self._values).jacobian()
         return A, b
+
+
+_RANGE_TYPES = tuple(getattr(gtsam, n) for n in ("RangeFactor2", "RangeFactor3", "RangeFactor2D", "RangeFactor3D")
+                     if hasattr(gtsam, n))
+
+
+def _range_ring(factor, keys, dims, charts) -> tuple[float, float, int, tuple[int, ...]] | None:
+    """``(measured, sigma, d, point keys)`` for a gtsam point-to-point or pose-to-point range
+    factor with an isotropic Gaussian noise model over d-vector points (d = 2, 3); else None."""
+    if not isinstance(factor, _RANGE_TYPES) or len(keys) != 2 or keys[1] in charts:
+        return None
+    noise = factor.noiseModel()
+    if not isinstance(noise, (gtsam.noiseModel.Isotropic, gtsam.noiseModel.Unit)):
+        return None
+    d = int(dims[keys[1]])
+    if d not in (2, 3):
+        return None
+    points = tuple(k for k in keys if k not in charts)
+    if keys[0] not in charts and int(dims[keys[0]]) != d:
+        return None
+    return float(factor.measured()), float(noise.sigmas()[0]), d, points
 
 
 class KernelIntegratedView:
