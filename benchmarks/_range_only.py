@@ -122,3 +122,123 @@ def run_range_only(n_particles: int = 500, seed: int = 0, grid: int = 401, optio
             "reference_mass_upper": ru, "reference_mass_lower": rl, "mass_upper": bu, "mass_lower": bl,
             "mass_error": max(abs(bu - ru), abs(bl - rl)), "kl": kl_divergence(ref, q), "seconds": seconds,
             "xs": xs, "ys": ys, "reference": ref, "belief_grid": q, "belief": beliefs[P(0)]}
+
+
+# ---- Plaza2 ----------------------------------------------------------------------------------
+#: gtsam's RangeISAMExample_plaza2 noise: prior on the first pose, odometry per step, ranges
+#: (sigma 100 under a Tukey(15) robust kernel)
+PLAZA_PRIOR_SIGMAS = (1.0, 1.0, np.pi)
+PLAZA_ODOMETRY_SIGMAS = (0.05, 0.01, 0.2)
+PLAZA_RANGE_SIGMA, PLAZA_TUKEY = 100.0, 15.0
+#: the example's beacon start when it does not use the true beacons (drawn near the origin)
+PLAZA_NAIVE_BEACONS = {1: (3.5784, 2.76944), 6: (-1.34989, 3.03492), 0: (0.725404, -0.0630549),
+                       5: (0.714743, -0.204966)}
+
+
+def plaza_graph(data, n_steps: int | None = None):
+    """The example's factor graph over the first ``n_steps`` odometry steps (default all):
+    ``(graph, poses)``, poses ``X(i)`` (dead-reckoning start) and beacons ``L(id)``."""
+    from gtsam.symbol_shorthand import L, X
+
+    poses = data.dead_reckoning(n_steps)
+    m = len(poses) - 1
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(X(0), data.start, gtsam.noiseModel.Diagonal.Sigmas(np.array(PLAZA_PRIOR_SIGMAS))))
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array(PLAZA_ODOMETRY_SIGMAS))
+    for i, step in enumerate(data.steps()[:m]):
+        graph.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), step, odo))
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Tukey.Create(PLAZA_TUKEY),
+                                           gtsam.noiseModel.Isotropic.Sigma(1, PLAZA_RANGE_SIGMA))
+    for (_t, b, r), i in zip(data.ranges, data.range_pose_index()):
+        if i <= m:
+            graph.add(gtsam.RangeFactor2D(X(int(i)), L(int(b)), float(r), noise))
+    return graph, poses
+
+
+def plaza_errors(data, values, n_poses: int) -> dict:
+    """Beacon errors against TL (m, per id) and the path RMS (positions against GT, m)."""
+    from gtsam.symbol_shorthand import L, X
+
+    beacons = {int(b): float(np.linalg.norm(values.atVector(L(b)) - xy)) for b, xy in data.beacons.items()
+               if values.exists(L(b))}
+    xy = np.array([values.atPose2(X(i)).translation() for i in range(n_poses)])
+    rms = float(np.sqrt(np.mean(np.sum((xy - data.ground_truth[:n_poses, 1:3]) ** 2, 1))))
+    return {"beacon_error": beacons, "path_rms": rms}
+
+
+def _values(poses, beacons) -> gtsam.Values:
+    from gtsam.symbol_shorthand import L, X
+
+    v = gtsam.Values()
+    for i, p in enumerate(poses):
+        v.insert(X(i), p)
+    for b, xy in beacons.items():
+        v.insert(L(int(b)), np.asarray(xy, dtype=np.float64))
+    return v
+
+
+def _lm(graph, initial, max_iterations: int = 100) -> gtsam.Values:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
+def plaza_beacon_beliefs(data, n_ranges: int = 150, range_sigma: float = 2.0, n_particles: int = 500,
+                         seed: int = 0, options: NBPOptions | None = None):
+    """NBP over the four beacons from the first ``n_ranges`` ranges, the poses they are taken
+    at clamped (evidence) at dead reckoning: each beacon's belief is the product of the
+    rings of its ranges (``RangeFactor2D`` with Gaussian noise ``range_sigma``, which
+    also covers the dead-reckoning drift over that stretch). Returns ``Beliefs`` (keys
+    ``L(id)``) and the ranges used."""
+    from gtsam.symbol_shorthand import L, X
+
+    idx = data.range_pose_index()[:n_ranges]
+    poses = data.dead_reckoning(int(idx.max()))
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, range_sigma)
+    evidence = {}
+    for (_t, b, r), i in zip(data.ranges[:n_ranges], idx):
+        graph.add(gtsam.RangeFactor2D(X(int(i)), L(int(b)), float(r), noise))
+        evidence[X(int(i))] = poses[int(i)]
+        if not initial.exists(L(int(b))):
+            initial.insert(L(int(b)), np.zeros(2))
+    opts = (options or NBPOptions(iterations=1)).replace(n_particles=n_particles)
+    return nbp(graph, initial, options=opts, evidence=evidence, seed=seed), data.ranges[:n_ranges]
+
+
+def run_plaza(n_steps: int | None = None, n_ranges: int = 150, n_particles: int = 500, seed: int = 0,
+              lm_baselines: bool = True) -> dict:
+    """Plaza2 range-only SLAM over the first ``n_steps`` odometry steps (default all).
+
+    - ``lm_naive``: gtsam LM on the example's graph from dead reckoning and the example's
+      naive beacons (near the origin); ``lm_truth``: from the true beacons (the best case);
+    - ``nbp``: the beacons from NBP alone (``plaza_beacon_beliefs``: rings of the first
+      ``n_ranges`` ranges, each beacon at its belief's mode), then the Laplace
+      treatment of the whole graph -- poses and beacons Gaussian, gtsam LM from dead
+      reckoning and the NBP beacons.
+
+    Returns a dict of ``{"beacon_error": {id: m}, "path_rms": m, "seconds": s}`` per method
+    and ``nbp_beacons`` (the NBP beacon estimates, before the Laplace pass).
+    """
+    from gtsam.symbol_shorthand import L
+
+    from gpfactors.datasets import plaza
+
+    data = plaza("Plaza2")
+    graph, poses = plaza_graph(data, n_steps)
+    out = {"n_poses": len(poses), "n_factors": int(graph.size())}
+    if lm_baselines:
+        for name, start in (("lm_naive", PLAZA_NAIVE_BEACONS), ("lm_truth", data.beacons)):
+            t0 = time.perf_counter()
+            res = _lm(graph, _values(poses, start))
+            out[name] = {**plaza_errors(data, res, len(poses)), "seconds": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    beliefs, _used = plaza_beacon_beliefs(data, n_ranges, n_particles=n_particles, seed=seed)
+    t_nbp = time.perf_counter() - t0
+    start = {b: beliefs[L(b)].mode() for b in data.beacons if L(b) in beliefs}
+    out["nbp_beacons"] = {b: [float(v) for v in xy] for b, xy in start.items()}
+    out["nbp_beacon_error"] = {b: float(np.linalg.norm(xy - data.beacons[b])) for b, xy in start.items()}
+    res = _lm(graph, _values(poses, start))
+    out["nbp"] = {**plaza_errors(data, res, len(poses)), "seconds": time.perf_counter() - t0, "nbp_seconds": t_nbp}
+    return out
