@@ -82,9 +82,11 @@ nav:
       - notebooks/05_mocgpdm.ipynb
       - notebooks/06_dynamic_imitation.ipynb
       - notebooks/07_torch_factors.ipynb
+      - notebooks/09_range_only_slam.ipynb
   - Benchmarks: BENCHMARKS.md
   - API reference:
       - api/index.md
+      - gpfactors.datasets: api/gpfactors.datasets.md
       - gpfactors.errors: api/gpfactors.errors.md
       - gpfactors.factors: api/gpfactors.factors.md
       - gpfactors.inference: api/gpfactors.inference.md
