@@ -101,27 +101,35 @@ def kl_divergence(p: np.ndarray, q: np.ndarray) -> float:
     return float(np.sum(p[m] * (np.log(p[m]) - np.log(np.maximum(q[m], 1e-300)))))
 
 
-def run_range_only(n_particles: int = 500, seed: int = 0, grid: int = 401, options: NBPOptions | None = None,
-                   schedule: str | None = None) -> dict:
+def run_range_only(quick: bool = False, *, n_particles: int | None = None, seed: int = 0, grid: int | None = None,
+                   options: NBPOptions | None = None, arrays: bool = False) -> dict:
     """NBP on the synthetic problem against the grid reference: a dict of figures
     (``mass_upper``/``mass_lower`` of belief and reference, ``mass_error`` (the larger
-    difference), ``kl`` (nats), ``seconds``), and the arrays ``xs``, ``ys``, ``reference``,
-    ``belief_grid`` and the ``belief`` itself for plots."""
+    difference), ``kl`` (nats), ``seconds``); with ``arrays``, also ``xs``, ``ys``,
+    ``reference``, ``belief_grid`` and the ``belief`` itself, for plots.
+
+    Defaults: 1000 particles on a 201 x 201 grid (``quick``: 300 on 121 x 121), sampled
+    ring messages with kernel bandwidth 0.05 (``NBPOptions(bandwidth=0.05)``).
+    """
+    n_particles = n_particles or (300 if quick else 1000)
+    grid = grid or (121 if quick else 201)
+    options = options or NBPOptions(bandwidth=0.05)
     graph, initial, _truth = range_only_problem()
     xs, ys, ref = reference_grid(n=grid)
     opts = (options or NBPOptions()).replace(n_particles=n_particles)
-    if schedule is not None:
-        opts = opts.replace(schedule=schedule)
     t0 = time.perf_counter()
     beliefs = nbp(graph, initial, options=opts, seed=seed)
     seconds = time.perf_counter() - t0
     q = belief_on_grid(beliefs[P(0)], xs, ys)
     ru, rl = mode_masses(ref, ys)
     bu, bl = mode_masses(q, ys)
-    return {"n_particles": n_particles, "seed": seed, "schedule": beliefs.diagnostics.schedule,
-            "reference_mass_upper": ru, "reference_mass_lower": rl, "mass_upper": bu, "mass_lower": bl,
-            "mass_error": max(abs(bu - ru), abs(bl - rl)), "kl": kl_divergence(ref, q), "seconds": seconds,
-            "xs": xs, "ys": ys, "reference": ref, "belief_grid": q, "belief": beliefs[P(0)]}
+    out = {"n_particles": n_particles, "grid": grid, "seed": seed, "schedule": beliefs.diagnostics.schedule,
+           "bandwidth": opts.bandwidth, "reference_mass_upper": ru, "reference_mass_lower": rl, "mass_upper": bu,
+           "mass_lower": bl, "mass_error": max(abs(bu - ru), abs(bl - rl)), "kl": kl_divergence(ref, q),
+           "seconds": seconds}
+    if arrays:
+        out.update(xs=xs, ys=ys, reference=ref, belief_grid=q, belief=beliefs[P(0)])
+    return out
 
 
 # ---- Plaza2 ----------------------------------------------------------------------------------
@@ -207,9 +215,10 @@ def plaza_beacon_beliefs(data, n_ranges: int = 150, range_sigma: float = 2.0, n_
     return nbp(graph, initial, options=opts, evidence=evidence, seed=seed), data.ranges[:n_ranges]
 
 
-def run_plaza(n_steps: int | None = None, n_ranges: int = 150, n_particles: int = 500, seed: int = 0,
-              lm_baselines: bool = True) -> dict:
-    """Plaza2 range-only SLAM over the first ``n_steps`` odometry steps (default all).
+def run_plaza(quick: bool = False, *, n_steps: int | None = None, n_ranges: int = 150, n_particles: int | None = None,
+              seed: int = 0, lm_baselines: bool = True) -> dict:
+    """Plaza2 range-only SLAM over the first ``n_steps`` odometry steps (default all;
+    ``quick``: 1500), ``n_particles`` per message (default 300; ``quick``: 200).
 
     - ``lm_naive``: gtsam LM on the example's graph from dead reckoning and the example's
       naive beacons (near the origin); ``lm_truth``: from the true beacons (the best case);
@@ -225,9 +234,12 @@ def run_plaza(n_steps: int | None = None, n_ranges: int = 150, n_particles: int 
 
     from gpfactors.datasets import plaza
 
+    if n_steps is None and quick:
+        n_steps = 1500
+    n_particles = n_particles or (200 if quick else 300)
     data = plaza("Plaza2")
     graph, poses = plaza_graph(data, n_steps)
-    out = {"n_poses": len(poses), "n_factors": int(graph.size())}
+    out = {"n_poses": len(poses), "n_factors": int(graph.size()), "n_ranges": n_ranges, "n_particles": n_particles}
     if lm_baselines:
         for name, start in (("lm_naive", PLAZA_NAIVE_BEACONS), ("lm_truth", data.beacons)):
             t0 = time.perf_counter()

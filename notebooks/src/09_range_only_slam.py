@@ -65,7 +65,7 @@ N_RANGES = 30 if CI else 150         # Plaza2 ranges the beacon beliefs use
 
 # %%
 t0 = time.perf_counter()
-syn = ro.run_range_only(n_particles=N_PARTICLES, seed=0, grid=GRID, options=NBPOptions(bandwidth=0.05))
+syn = ro.run_range_only(n_particles=N_PARTICLES, seed=0, grid=GRID, options=NBPOptions(bandwidth=0.05), arrays=True)
 print(f"mode masses: belief {syn['mass_upper']:.3f} / {syn['mass_lower']:.3f}, "
       f"reference {syn['reference_mass_upper']:.3f} / {syn['reference_mass_lower']:.3f}; "
       f"KL(reference || belief) = {syn['kl']:.3f} nats; NBP {syn['seconds']:.2f} s")
