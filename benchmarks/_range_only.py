@@ -191,13 +191,18 @@ def _lm(graph, initial, max_iterations: int = 100) -> gtsam.Values:
     return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
 
 
-def plaza_beacon_beliefs(data, n_ranges: int = 150, range_sigma: float = 2.0, n_particles: int = 500,
-                         seed: int = 0, options: NBPOptions | None = None):
-    """NBP over the four beacons from the first ``n_ranges`` ranges, the poses they are taken
-    at clamped (evidence) at dead reckoning: each beacon's belief is the product of the
-    rings of its ranges (``RangeFactor2D`` with Gaussian noise ``range_sigma``, which
-    also covers the dead-reckoning drift over that stretch). Returns ``Beliefs`` (keys
-    ``L(id)``) and the ranges used."""
+def plaza_beacon_beliefs(data, n_ranges: int = 150, range_sigma: float = 1.0, pose_sigma: float = 1.0,
+                         n_particles: int = 300, seed: int = 0, options: NBPOptions | None = None):
+    """NBP over the four beacons and the poses of the first ``n_ranges`` ranges.
+
+    Each pose the ranges are taken at is a ``Pose2`` key with a ``PriorFactorPose2`` at
+    dead reckoning (``pose_sigma`` m in position, 0.1 rad in heading: the drift over
+    that stretch); each range a ``RangeFactor2D`` (Gaussian, ``range_sigma``). A beacon
+    starts from nothing: its belief is the product of the rings its ranges send it
+    (``FactorView`` samples a range factor's message to a point on the ring around the
+    pose's draws). Returns ``Beliefs`` (beacons ``L(id)``, poses ``X(i)``) and the
+    ranges used.
+    """
     from gtsam.symbol_shorthand import L, X
 
     idx = data.range_pose_index()[:n_ranges]
@@ -205,20 +210,24 @@ def plaza_beacon_beliefs(data, n_ranges: int = 150, range_sigma: float = 2.0, n_
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
     noise = gtsam.noiseModel.Isotropic.Sigma(1, range_sigma)
-    evidence = {}
+    prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([pose_sigma, pose_sigma, 0.1]))
     for (_t, b, r), i in zip(data.ranges[:n_ranges], idx):
-        graph.add(gtsam.RangeFactor2D(X(int(i)), L(int(b)), float(r), noise))
-        evidence[X(int(i))] = poses[int(i)]
-        if not initial.exists(L(int(b))):
-            initial.insert(L(int(b)), np.zeros(2))
-    opts = (options or NBPOptions(iterations=1)).replace(n_particles=n_particles)
-    return nbp(graph, initial, options=opts, evidence=evidence, seed=seed), data.ranges[:n_ranges]
+        i, b = int(i), int(b)
+        if not initial.exists(X(i)):
+            initial.insert(X(i), poses[i])
+            graph.add(gtsam.PriorFactorPose2(X(i), poses[i], prior))
+        graph.add(gtsam.RangeFactor2D(X(i), L(b), float(r), noise))
+        if not initial.exists(L(b)):
+            initial.insert(L(b), np.zeros(2))
+    opts = (options or NBPOptions(iterations=1, schedule="forward-backward")).replace(n_particles=n_particles)
+    return nbp(graph, initial, options=opts, seed=seed), data.ranges[:n_ranges]
 
 
-def run_plaza(quick: bool = False, *, n_steps: int | None = None, n_ranges: int = 150, n_particles: int | None = None,
+def run_plaza(quick: bool = False, *, n_steps: int | None = None, n_ranges: int | None = None, n_particles: int | None = None,
               seed: int = 0, lm_baselines: bool = True) -> dict:
     """Plaza2 range-only SLAM over the first ``n_steps`` odometry steps (default all;
-    ``quick``: 1500), ``n_particles`` per message (default 300; ``quick``: 200).
+    ``quick``: 1500), ``n_particles`` per message (default 200; ``quick``: 100), the beacons
+    from the first ``n_ranges`` ranges (default 300; ``quick``: 150).
 
     - ``lm_naive``: gtsam LM on the example's graph from dead reckoning and the example's
       naive beacons (near the origin); ``lm_truth``: from the true beacons (the best case);
@@ -236,7 +245,8 @@ def run_plaza(quick: bool = False, *, n_steps: int | None = None, n_ranges: int 
 
     if n_steps is None and quick:
         n_steps = 1500
-    n_particles = n_particles or (200 if quick else 300)
+    n_particles = n_particles or (100 if quick else 200)
+    n_ranges = n_ranges or (150 if quick else 300)
     data = plaza("Plaza2")
     graph, poses = plaza_graph(data, n_steps)
     out = {"n_poses": len(poses), "n_factors": int(graph.size()), "n_ranges": n_ranges, "n_particles": n_particles}

@@ -47,7 +47,7 @@ class PlazaData:
     @property
     def start(self) -> gtsam.Pose2:
         """The first pose in the odometry's frame: ``Pose2(x0, y0, pi + GT heading0)``."""
-        t, x, y, h = self.ground_truth[0]
+        _t, x, y, h = self.ground_truth[0]
         return gtsam.Pose2(float(x), float(y), math.pi + float(h))
 
     def steps(self) -> list[gtsam.Pose2]:

@@ -40,19 +40,19 @@ from pathlib import Path
 import gtsam
 import matplotlib.pyplot as plt
 import numpy as np
-from gtsam.symbol_shorthand import L, P
+from gtsam.symbol_shorthand import L
 
 from gpfactors.datasets import plaza
-from gpfactors.inference.belief_propagation import NBPOptions
 
 sys.path.insert(0, str(Path.cwd().parent / "benchmarks" if Path.cwd().name == "notebooks" else Path("benchmarks")))
-import _range_only as ro  # noqa: E402
+import _range_only as ro
 
 CI = os.environ.get("GPFACTORS_NOTEBOOK_CI") == "1"
-N_PARTICLES = 100 if CI else 500     # particles per message
-GRID = 81 if CI else 201             # grid points per axis of the reference
+N_PARTICLES = 100 if CI else 500     # particles per message, synthetic problem
+GRID = 81 if CI else 161             # grid points per axis of the reference
+PLAZA_PARTICLES = 50 if CI else 150  # particles per message, Plaza2
 N_STEPS = 300 if CI else 1500        # Plaza2 odometry steps used (of 4090)
-N_RANGES = 30 if CI else 150         # Plaza2 ranges the beacon beliefs use
+N_RANGES = 30 if CI else 200         # Plaza2 ranges the beacon beliefs use
 
 # %% [markdown]
 # ## Two beacons, two mirrored modes
@@ -65,7 +65,7 @@ N_RANGES = 30 if CI else 150         # Plaza2 ranges the beacon beliefs use
 
 # %%
 t0 = time.perf_counter()
-syn = ro.run_range_only(n_particles=N_PARTICLES, seed=0, grid=GRID, options=NBPOptions(bandwidth=0.05), arrays=True)
+syn = ro.run_range_only(n_particles=N_PARTICLES, seed=0, grid=GRID, arrays=True)
 print(f"mode masses: belief {syn['mass_upper']:.3f} / {syn['mass_lower']:.3f}, "
       f"reference {syn['reference_mass_upper']:.3f} / {syn['reference_mass_lower']:.3f}; "
       f"KL(reference || belief) = {syn['kl']:.3f} nats; NBP {syn['seconds']:.2f} s")
@@ -83,10 +83,12 @@ plt.show()
 # %% [markdown]
 # ## Plaza2: beacons from nothing but the ranges
 #
-# The poses are clamped at dead reckoning (`PlazaData.dead_reckoning`: the odometry
-# composed from `Pose2(x0, y0, pi + GT heading0)`), and each beacon's belief is the
-# product of the rings of its ranges. After a handful of ranges a beacon is a ring or a
-# pair of arcs; after more, as the path turns, one blob.
+# Each pose a range is taken at is a `Pose2` key with a prior at dead reckoning
+# (`PlazaData.dead_reckoning`: the odometry composed from `Pose2(x0, y0, pi + GT
+# heading0)`), 1 m and 0.1 rad for the drift; the beacons start from nothing. A range
+# factor's message to its beacon is a ring around the pose's draws, and the beacon's
+# belief the product of its rings: after a handful of ranges a ring or a pair of arcs;
+# after more, as the path turns, one blob.
 
 # %%
 data = plaza("Plaza2")
@@ -94,7 +96,7 @@ fig, axes = plt.subplots(1, 3, figsize=(14, 4.8), sharex=True, sharey=True)
 rng = np.random.default_rng(0)
 for ax, n_r in zip(axes, (4, 12, N_RANGES)):
     t0 = time.perf_counter()
-    beliefs, used = ro.plaza_beacon_beliefs(data, n_r, n_particles=N_PARTICLES, seed=0)
+    beliefs, used = ro.plaza_beacon_beliefs(data, n_r, n_particles=PLAZA_PARTICLES, seed=0)
     path = np.array([p.translation() for p in data.dead_reckoning(int(data.range_pose_index()[:n_r].max()))])
     ax.plot(*path.T, "k-", lw=1, label="dead reckoning")
     for b in sorted(data.beacons):
@@ -110,34 +112,36 @@ plt.show()
 # %% [markdown]
 # ## The whole path: NBP beacons, then the Laplace treatment of the poses
 #
-# With each beacon at its NBP belief's mode, the path and beacons are solved jointly with
-# the poses Gaussian (gtsam's LM on GTSAM's RangeISAMExample_plaza2 graph: its noise
-# models, robust ranges). Beside it, LM from the example's naive beacons (near the
-# origin) and from the true beacons (the best case).
-
-# %%
-t0 = time.perf_counter()
-res = ro.run_plaza(n_steps=N_STEPS, n_ranges=N_RANGES, n_particles=N_PARTICLES, seed=0)
-print(f"{res['n_poses']} poses, {res['n_factors']} factors, {time.perf_counter() - t0:.0f} s in all")
-for name in ("lm_naive", "lm_truth", "nbp"):
-    errs = ", ".join(f"L{b}: {e:.2f}" for b, e in sorted(res[name]["beacon_error"].items()))
-    print(f"{name:9s} beacons [m] {errs}; path RMS {res[name]['path_rms']:.2f} m; {res[name]['seconds']:.1f} s")
-print("NBP beacons alone [m]:", {b: round(e, 2) for b, e in sorted(res["nbp_beacon_error"].items())})
+# With each beacon at its NBP belief's mode (the last panel), the path and beacons are
+# solved jointly with the poses Gaussian (gtsam's LM on GTSAM's RangeISAMExample_plaza2
+# graph: its noise models, robust ranges), here over the first `N_STEPS` steps. Beside
+# it, LM from the example's naive beacons (near the origin) and from the true beacons
+# (the best case). `python benchmarks/nbp_loopy.py` reports the whole data set.
 
 # %%
 graph, poses = ro.plaza_graph(data, N_STEPS)
-start = {b: np.array(xy) for b, xy in res["nbp_beacons"].items()}
-solved = ro._lm(graph, ro._values(poses, start))
-xy = np.array([solved.atPose2(gtsam.symbol("x", i)).translation() for i in range(len(poses))])
-dr = np.array([p.translation() for p in poses])
+starts = {"LM, naive beacons": ro.PLAZA_NAIVE_BEACONS, "LM, true beacons": data.beacons,
+          "NBP beacons + Laplace": {b: beliefs[L(b)].mode() for b in data.beacons if L(b) in beliefs}}
+solved = {}
+for name, start in starts.items():
+    t0 = time.perf_counter()
+    solved[name] = ro._lm(graph, ro._values(poses, start))
+    err = ro.plaza_errors(data, solved[name], len(poses))
+    beacon = ", ".join(f"L{b}: {e:.2f}" for b, e in sorted(err["beacon_error"].items()))
+    print(f"{name:22s} beacons [m] {beacon}; path RMS {err['path_rms']:.2f} m; {time.perf_counter() - t0:.1f} s")
+
+# %%
 fig, ax = plt.subplots(figsize=(7, 6))
 ax.plot(*data.ground_truth[:len(poses), 1:3].T, "k-", lw=2, label="ground truth")
-ax.plot(*dr.T, "C1--", lw=1, label="dead reckoning")
-ax.plot(*xy.T, "C0-", lw=1, label="NBP beacons + Laplace")
+ax.plot(*np.array([p.translation() for p in poses]).T, "C1--", lw=1, label="dead reckoning")
+best = solved["NBP beacons + Laplace"]
+ax.plot(*np.array([best.atPose2(gtsam.symbol("x", i)).translation() for i in range(len(poses))]).T, "C0-", lw=1,
+        label="NBP beacons + Laplace")
 for b in sorted(data.beacons):
     ax.plot(*data.beacons[b], "r*", ms=12)
-    ax.plot(*start[b], "C2o", ms=7)
-    ax.plot(*solved.atVector(L(b)), "C0x", ms=9)
+    if b in starts["NBP beacons + Laplace"]:
+        ax.plot(*starts["NBP beacons + Laplace"][b], "C2o", ms=7)
+        ax.plot(*best.atVector(L(b)), "C0x", ms=9)
 ax.set_aspect("equal")
 ax.legend()
 plt.show()

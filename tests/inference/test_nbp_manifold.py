@@ -15,7 +15,7 @@ from gpfactors.inference.belief_propagation import NBPOptions
 from gpfactors.inference.manifold import ManifoldBelief, space_named, space_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-import _range_only  # noqa: E402
+import _range_only
 
 PRIOR = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.1, 0.05]))
 ODO = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.05, 0.03]))
