@@ -60,7 +60,8 @@ def nbp(graph, initial, n_particles: int | None = None, iterations: int | None =
         Observed keys, clamped in every factor (they get no belief).
     ordering : sequence of keys, optional
         Order of the variables for the sweeps and the tree root (its last key); default:
-        time-major (gtsam symbols by index, then letter: ``a0, s0, a1, s1, ...``).
+        time-major (gtsam symbols by index, then letter: ``a0, s0, a1, s1, ...``). For
+        ``schedule="bayes_tree"``: the elimination ordering (default COLAMD).
     options : NBPOptions, optional
         Every algorithm setting (default ``NBPOptions()``). The settings' own keywords
         (``damping=``, ``message_mode=``, ...) still work here but are deprecated.
@@ -76,6 +77,14 @@ def nbp(graph, initial, n_particles: int | None = None, iterations: int | None =
     options = resolve_options(options, dict(n_particles=n_particles, iterations=iterations, schedule=schedule),
                               settings, "nbp")
     rng = as_generator(seed)
+    if options.schedule in ("auto", "bayes_tree"):
+        from gpfactors.inference.belief_propagation.bayes_tree import BayesTreeProblem, choose_schedule
+
+        if options.schedule == "bayes_tree":
+            return BayesTreeProblem(graph, initial, options, evidence=evidence, ordering=ordering).run(rng)
+        chosen, tree_problem = choose_schedule(graph, initial, options, evidence=evidence, ordering=ordering)
+        if chosen == "bayes_tree":
+            return tree_problem.run(rng)
     return nbp_run(NBPProblem(graph, initial, options, evidence=evidence, ordering=ordering), rng)
 
 

@@ -14,7 +14,9 @@ from gpfactors.inference.belief_propagation.messages import MESSAGE_MODES
 from gpfactors.inference.kernel_density import BANDWIDTH_RULES
 from gpfactors.inference.products import DEFAULT_PRODUCT_METHOD, PRODUCT_METHODS
 
-SCHEDULES = ("auto", "forward-backward", "synchronous", "residual")
+SCHEDULES = ("auto", "forward-backward", "synchronous", "residual", "bayes_tree")
+#: how ``schedule="bayes_tree"`` treats a clique with a factor that is not linear-Gaussian
+CLIQUE_MODES = ("auto", "laplace")
 
 
 def _integer(name: str, value, minimum: int) -> int:
@@ -87,6 +89,14 @@ class NBPOptions:
         GP factor's output: less weight noise, but each component's Laplace shape
         changes, so the beliefs move from the point-draw answer; see BENCHMARKS.md,
         section nbp_chain); False: never.
+    clique_mode : ``"auto"`` or ``"laplace"`` (``schedule="bayes_tree"``): ``"auto"``
+        keeps a clique Gaussian (exact) where all its factors are linear-Gaussian and
+        samples it with particles otherwise; ``"laplace"`` linearizes every factor at
+        the MAP estimate (gtsam's Levenberg-Marquardt from ``initial``) and keeps every
+        clique Gaussian (``gtsam.Marginals``' approximation; no evidence).
+    clique_dim_limit : int >= 1
+        ``schedule="auto"`` runs ``"bayes_tree"`` on a graph with loops when its
+        particle cliques have at most this many dimensions (Gaussian cliques: any).
     """
 
     n_particles: int = 500
@@ -103,6 +113,8 @@ class NBPOptions:
     belief_particles: int | None = None
     max_step: float | None = 3.0
     integrate_kernels: bool | str = "linear"
+    clique_mode: str = "auto"
+    clique_dim_limit: int = 4
 
     def __post_init__(self):
         def put(name, value):
@@ -156,6 +168,10 @@ class NBPOptions:
             put("integrate_kernels", bool(self.integrate_kernels))
         else:
             raise ValueError(f"integrate_kernels must be True, False or 'linear', got {self.integrate_kernels!r}")
+
+        if self.clique_mode not in CLIQUE_MODES:
+            raise ValueError(f"clique_mode must be one of {CLIQUE_MODES}, got {self.clique_mode!r}")
+        put("clique_dim_limit", _integer("clique_dim_limit", self.clique_dim_limit, 1))
 
     @property
     def belief_components(self) -> int:

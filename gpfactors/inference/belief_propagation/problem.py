@@ -67,6 +67,9 @@ class NBPProblem:
             raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
         if not isinstance(initial, gtsam.Values):
             raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
+        if options.schedule == "bayes_tree":
+            raise ValueError("schedule='bayes_tree' runs in one pass through nbp(...) (or "
+                             "BayesTreeProblem(...).run(rng)), not through NBPProblem and nbp_step")
         self.options = options
         self.evidence = _check_evidence(evidence)
         self.dims, self.point = _read_initial(graph, initial, self.evidence)

@@ -32,6 +32,9 @@ class NBPDiagnostics(NamedTuple):
     fallbacks : how many times a factor message drew one of its other keys from that
         key's fallback density (no other message and no evidence had reached it yet;
         see ``NBPOptions.prior_scale``).
+    cliques : ``schedule="bayes_tree"``: one ``bayes_tree.CliqueInfo`` per clique of the
+        Bayes tree (keys, dimension, Gaussian or particles, effective sample sizes);
+        empty for the other schedules.
     """
 
     iterations: int
@@ -43,6 +46,7 @@ class NBPDiagnostics(NamedTuple):
     seconds: tuple[float, ...]
     ess: Mapping[tuple[int, int], float] = {}
     fallbacks: int = 0
+    cliques: tuple = ()
 
     def min_ess(self) -> float:
         """The smallest message ESS (inf when no message was computed)."""
