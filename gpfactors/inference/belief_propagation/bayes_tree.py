@@ -64,15 +64,16 @@ from gpfactors.inference.mixture import GaussianMixture
 
 class CliqueInfo(NamedTuple):
     """One clique of a Bayes-tree run: its keys, dimension, kind (``"gaussian"`` or
-    ``"particles"``) and, for particle cliques, the effective sample sizes of the upward
-    and downward weights (out of ``4 n_particles`` draws) and the Metropolis acceptance."""
+    ``"particles"``) and, for particle cliques, the effective sample size of the upward
+    weights (out of ``4 n_particles`` draws), how many distinct upward draws started the
+    downward chains (out of ``n_particles``) and their Metropolis acceptance rate."""
 
     frontals: tuple[int, ...]
     separator: tuple[int, ...]
     dim: int
     kind: str
     ess_up: float = float("nan")
-    ess_down: float = float("nan")
+    distinct: int = 0
     acceptance: float = float("nan")
 
 
@@ -270,7 +271,7 @@ class BayesTreeProblem:
             pc = samplers.get(c.index)
             infos.append(CliqueInfo(c.frontals, c.separator, self.clique_dim(c),
                                     "particles" if pc is not None else "gaussian",
-                                    *((pc.ess_up, pc.ess_down, pc.acceptance) if pc is not None else ())))
+                                    *((pc.ess_up, pc.distinct, pc.acceptance) if pc is not None else ())))
         dt = time.perf_counter() - t0
         n_messages = sum(1 for c in self.cliques if c.parent is not None)
         diag = NBPDiagnostics(1, (0.0,), True, "bayes_tree", not self.loopy, n_messages, (dt,), {}, 0,

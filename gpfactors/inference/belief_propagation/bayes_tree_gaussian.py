@@ -99,6 +99,15 @@ class JointMixture:
         return JointMixture(Layout(keys, self.layout.dims), self.means[:, idx], covs, self.log_weights,
                             None if self.particles is None else self.particles[:, idx])
 
+    def sample(self, n: int, rng) -> np.ndarray:
+        """``n`` draws ``(n, D)``: the particles themselves when the mixture is their KDE and
+        holds ``n`` of them, else draws from the mixture."""
+        if self.particles is not None and self.particles.shape[0] == n:
+            return rng.permutation(self.particles)
+        from gpfactors.inference.mixture import GaussianMixture
+
+        return GaussianMixture(self.means, self.covs, log_weights=self.log_weights).sample(n, rng)
+
     def logpdf(self, z: np.ndarray) -> np.ndarray:
         """Log density at ``z: (M, D)``: ``(M,)`` (chunked over points)."""
         from gpfactors.inference.mixture import GaussianMixture

@@ -14,10 +14,12 @@ q0``. Draws are weighted by ``pi(z) rho(s) / q(z)``, where ``rho`` is ``q0``'s
 the message to the parent is ``KDE_S(s) / rho(s)`` (``ParticleMessage``), proper or not.
 
 Downward (``ParticleClique.downward``): the clique's joint belief is
-``pi(z) p(s) / m(s)`` with ``p`` the separator's belief from the parent. The last
-upward draws are re-weighted by ``p(s) / KDE_S(s)``, resampled to ``n_particles`` and
-moved by random-walk Metropolis steps on that target, then kept as a variance-preserving
-KDE (``JointMixture`` with one shared kernel).
+``p(s) pi(F | s)`` with ``p`` the separator's belief from the parent (its joint
+marginal, drawn ``n_particles`` times) and ``pi(F | s)`` the clique's own conditional.
+Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
+``w_j K(s_i - s_j)`` (the separator KDE's kernel), which a few random-walk Metropolis
+steps on ``pi(F, s_i)`` then correct; at a root every variable moves. The draws are kept
+as a variance-preserving KDE (``JointMixture`` with one shared kernel).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ from scipy.special import logsumexp
 from gpfactors.errors import NumericalError
 from gpfactors.factors.base import key_name
 from gpfactors.inference.belief_propagation.bayes_tree_gaussian import GaussianMessage, JointMixture, Layout
-from gpfactors.inference.kernel_density import (bandwidth_factor, effective_sample_size, floor_covariance,
-                                                 systematic_indices, weighted_moments)
+from gpfactors.inference.kernel_density import (effective_sample_size, floor_covariance, systematic_indices,
+                                                 weighted_moments)
 from gpfactors.inference.mixture import GaussianMixture
 
 #: draws per population Monte-Carlo round, as a multiple of ``n_particles``
@@ -136,7 +138,8 @@ class ParticleClique:
         self.ridge = ridge  # (D, D) weak precision added where the linear part leaves a direction free
         self.max_newton = max_newton
         self.sep_index = self.layout.index(self.separator)
-        self.ess_up = self.ess_down = float("nan")
+        self.ess_up = float("nan")
+        self.distinct = 0
         self.acceptance = float("nan")
 
     @property
@@ -201,7 +204,7 @@ class ParticleClique:
             w = _normalized(log_w, self.name)
             if r + 1 < ROUNDS:
                 keep = z[systematic_indices(w, self.n, rng)]
-                q = GaussianMixture.combine([GaussianMixture.kde(keep), q0], [1.0 - DEFENSIVE, DEFENSIVE])
+                q = _Defensive(GaussianMixture.kde(keep), q0)
         self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
         self.ess_up = effective_sample_size(w)
         if self.reference is None:
@@ -212,32 +215,32 @@ class ParticleClique:
         return ParticleMessage(Layout(self.separator, self.layout.dims), self.kde_sep, self.reference)
 
     # ---- downward ---------------------------------------------------------------------
-    def _down_log_target(self, z, separator_belief: JointMixture | None):
-        out = self.target.log_density(z)
-        if separator_belief is not None:
-            s = z[:, self.sep_index]
-            out = out + separator_belief.logpdf(s) + self.reference.logpdf(s) - self.kde_sep.logpdf(s)
-        return out
-
     def downward(self, separator_belief: JointMixture | None, rng) -> JointMixture:
-        log_w = self.log_w
-        if separator_belief is not None:
-            s = self.z[:, self.sep_index]
-            log_w = log_w + separator_belief.logpdf(s) - self.kde_sep.logpdf(s)
-        w = _normalized(log_w, self.name)
-        self.ess_down = effective_sample_size(w)
-        z = self.z[systematic_indices(w, self.n, rng)]
-        kernel = kde(z).shared_covariance
-        D = z.shape[1]
+        """The clique's joint belief: ``s ~ p(S)`` from the parent, then ``F | s`` by Metropolis
+        on ``pi(F, s)`` started from upward draws near ``s`` (at a root: every variable moves)."""
+        w = np.exp(self.log_w - logsumexp(self.log_w))
+        if separator_belief is None:
+            start = systematic_indices(w, self.n, rng)
+            z = self.z[start].copy()
+            moving = np.arange(self.layout.size)
+        else:
+            s = separator_belief.sample(self.n, rng)
+            start = self._near(s, w, rng)
+            z = self.z[start].copy()
+            z[:, self.sep_index] = s
+            moving = self.layout.index(self.frontals)
+        self.distinct = int(np.unique(start).size)
+        kernel = kde(self.z[systematic_indices(w, self.n, rng)][:, moving]).shared_covariance
+        d = moving.size
         # random-walk steps on the scale of the local spread (the KDE kernel), not the global one
-        step = np.linalg.cholesky(kernel * (2.38**2 / D) + 1e-12 * np.eye(D) * (1.0 + np.trace(kernel)))
-        logt = self._down_log_target(z, separator_belief)
+        step = np.linalg.cholesky(kernel * (2.38**2 / d) + 1e-12 * np.eye(d) * (1.0 + np.trace(kernel)))
+        logt = self.target.log_density(z)
         accepted = 0
         for _ in range(MOVES):
-            prop = z + rng.standard_normal(z.shape) @ step.T
-            logp = self._down_log_target(prop, separator_belief)
-            ok = np.log(rng.random(z.shape[0])) < logp - logt
-            ok &= np.isfinite(logp)
+            prop = z.copy()
+            prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
+            logp = self.target.log_density(prop)
+            ok = (np.log(rng.random(z.shape[0])) < logp - logt) & np.isfinite(logp)
             z = np.where(ok[:, None], prop, z)
             logt = np.where(ok, logp, logt)
             accepted += int(ok.sum())
@@ -245,14 +248,71 @@ class ParticleClique:
         joint = kde(z)
         return JointMixture(self.layout, joint.means, joint.shared_covariance, joint.log_weights, particles=z)
 
+    def _near(self, s: np.ndarray, w: np.ndarray, rng) -> np.ndarray:
+        """For each separator draw ``s_i``, an upward draw j with probability ``w_j K(s_i - s_j)``
+        (``K`` the separator KDE's kernel): ``(n,)`` indices."""
+        Linv = np.linalg.inv(np.linalg.cholesky(self.kde_sep.shared_covariance))
+        a = s @ Linv.T
+        b = self.z[:, self.sep_index] @ Linv.T
+        d2 = np.maximum((a**2).sum(1)[:, None] + (b**2).sum(1)[None, :] - 2.0 * a @ b.T, 0.0)
+        with np.errstate(divide="ignore"):
+            logits = np.log(w)[None, :] - 0.5 * d2
+        gumbel = -np.log(-np.log(rng.random(logits.shape)))
+        return np.argmax(logits + gumbel, axis=1)
+
+
+class _Defensive:
+    """``(1 - DEFENSIVE) main + DEFENSIVE fallback``: two mixtures kept apart (each evaluated
+    with its own shared or per-component kernels)."""
+
+    def __init__(self, main: GaussianMixture, fallback: GaussianMixture):
+        self.main, self.fallback = main, fallback
+
+    def sample(self, m: int, rng) -> np.ndarray:
+        k = int(rng.binomial(m, DEFENSIVE))
+        return rng.permutation(np.vstack([self.main.sample(m - k, rng), self.fallback.sample(max(k, 1), rng)[:k]]))
+
+    def logpdf(self, z: np.ndarray) -> np.ndarray:
+        return np.logaddexp(np.log1p(-DEFENSIVE) + self.main.logpdf(z), np.log(DEFENSIVE) + self.fallback.logpdf(z))
+
 
 def kde(z: np.ndarray) -> GaussianMixture:
     """Variance-preserving KDE of equally weighted (shuffled) draws ``z: (n, d)``, leave-one-out bandwidth."""
     n, d = z.shape
     m = min(n, LOO_DRAWS)
     cov = floor_covariance(weighted_moments(z)[1], 1e-12)
-    h = bandwidth_factor(z[:m], rule="loo", cov=cov) * (m / n) ** (1.0 / (d + 4.0))
+    h = _loo_factor(z[:m], cov) * (m / n) ** (1.0 / (d + 4.0))
     return GaussianMixture.kde(z, bandwidth=h)
+
+
+def _loo_factor(x: np.ndarray, cov: np.ndarray) -> float:
+    """The relative bandwidth h maximizing the leave-one-out log likelihood of equally
+    weighted ``x: (m, d)`` (kernel ``h^2 cov``): a grid over log h in [log 0.02, log 2],
+    then golden-section refinement."""
+    m, d = x.shape
+    z = np.linalg.solve(np.linalg.cholesky(cov), x.T).T
+    sq = (z**2).sum(1)
+    dist = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
+    np.fill_diagonal(dist, np.inf)
+    nearest = dist.min(1)
+
+    def score(log_h: float) -> float:
+        h2 = np.exp(2.0 * log_h)
+        top = -0.5 * nearest / h2
+        s = np.exp(-0.5 * dist / h2 - top[:, None]).sum(1)
+        return float(np.mean(top + np.log(s)) - d * log_h)
+
+    grid = np.linspace(np.log(0.02), np.log(2.0), 25)
+    i = int(np.argmax([score(g) for g in grid]))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(20):
+        a, b = hi - phi * (hi - lo), lo + phi * (hi - lo)
+        if score(a) > score(b):
+            hi = b
+        else:
+            lo = a
+    return float(np.exp(0.5 * (lo + hi)))
 
 
 def _normalized(log_w: np.ndarray, name: str) -> np.ndarray:
