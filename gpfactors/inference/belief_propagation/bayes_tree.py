@@ -340,6 +340,8 @@ def choose_schedule(graph, initial, options: NBPOptions, evidence=None, ordering
     loops: ``"bayes_tree"`` when its particle cliques have at most
     ``options.clique_dim_limit`` dimensions, else ``"forward-backward"``.
     """
+    if not isinstance(graph, gtsam.NonlinearFactorGraph) or not isinstance(initial, gtsam.Values):
+        return "forward-backward", None  # NBPProblem names the bad argument
     ev = _check_evidence(evidence)
     if not is_loopy(factor_free_keys(graph, ev)):
         return "forward-backward", None
