@@ -408,7 +408,7 @@ def test_keys_awaiting_their_first_message_get_fallback_draws():
     # the fallback only starts the loop: the run settles on gtsam's means (loopy Gaussian BP
     # has exact means at its fixed point, not exact variances, so only means are compared)
     exact = exact_marginals(graph, initial, keys)
-    beliefs = nbp(graph, initial, n_particles=1000, iterations=5, seed=0,
+    beliefs = nbp(graph, initial, n_particles=1000, iterations=5, seed=0, schedule="forward-backward",
                   options=NBPOptions(tol=0.0, message_mode="laplace"))
     assert beliefs.diagnostics.fallbacks > 0
     for k, (mean, cov) in exact.items():
@@ -447,7 +447,7 @@ def test_message_effective_sample_sizes_are_reported():
     graph, initial, keys = linear_dbn(T=4)
     mean_ess = {}
     for integrate in (False, "linear"):
-        d = nbp(graph, initial, n_particles=n, iterations=1, seed=0,
+        d = nbp(graph, initial, n_particles=n, iterations=1, seed=0, schedule="forward-backward",
                 options=NBPOptions(message_mode="laplace", integrate_kernels=integrate)).diagnostics
         to_actions = [v for (f, k), v in d.ess.items()
                       if gtsam.Symbol(k).chr() == ord("a") and isinstance(graph.at(f), LinearTransition)]
