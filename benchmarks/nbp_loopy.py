@@ -93,7 +93,11 @@ def pose2_chain(n: int = 50, closures: int = 5, seed: int = 0):
 
 
 def exact(graph, initial, keys):
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    params.setMaxIterations(200)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
     marginals = gtsam.Marginals(graph, result)
     return result, {k: marginals.marginalCovariance(k) for k in keys}
 

@@ -220,3 +220,57 @@ def test_same_seed_same_beliefs():
         np.testing.assert_array_equal(a[k].means, b[k].means)
         np.testing.assert_array_equal(a[k].covariance(), b[k].covariance())
     assert any(not np.array_equal(a[k].means, c[k].means) for k in keys)
+
+
+# ---- Pose2 keys ---------------------------------------------------------------------------------
+def pose2_triangle():
+    """Three Pose2 keys in a loop (prior on the first, small noise), initial values off the MAP."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.1, 0.05]))
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0.0, 0.0, 0.0), noise))
+    graph.add(gtsam.BetweenFactorPose2(X(0), X(1), gtsam.Pose2(1.0, 0.0, np.pi / 2), noise))
+    graph.add(gtsam.BetweenFactorPose2(X(1), X(2), gtsam.Pose2(1.0, 0.0, np.pi / 2), noise))
+    graph.add(gtsam.BetweenFactorPose2(X(2), X(0), gtsam.Pose2(1.4, -1.4, -3 * np.pi / 4 + 0.05), noise))
+    initial.insert(X(0), gtsam.Pose2(0.1, -0.1, 0.05))
+    initial.insert(X(1), gtsam.Pose2(1.1, 0.1, 1.5))
+    initial.insert(X(2), gtsam.Pose2(0.9, 1.1, 3.0))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    marginals = gtsam.Marginals(graph, result)
+    keys = [X(0), X(1), X(2)]
+    return graph, initial, keys, result, {k: marginals.marginalCovariance(k) for k in keys}
+
+
+def test_pose2_triangle_laplace_matches_marginals_exactly():
+    graph, initial, keys, result, covs = pose2_triangle()
+    beliefs = nbp(graph, initial, schedule="bayes_tree", options=NBPOptions(clique_mode="laplace"))
+    for k in keys:
+        b = beliefs[k]
+        assert isinstance(b.mean(), gtsam.Pose2)
+        # LM stops within its tolerance of the MAP; the clique's Gauss-Newton mean is that close
+        np.testing.assert_allclose(result.atPose2(k).localCoordinates(b.mean()), 0.0, atol=1e-6)
+        np.testing.assert_allclose(b.covariance(), covs[k], atol=EXACT)
+        draws = b.sample(5, np.random.default_rng(0))
+        assert len(draws) == 5 and all(isinstance(p, gtsam.Pose2) for p in draws)
+
+
+def test_pose2_triangle_particles_match_marginals():
+    """``clique_mode="auto"``: the Pose2 factors are not linear, so the clique is sampled
+    (9-D, on the manifold); with small noise the posterior is nearly Gaussian."""
+    graph, initial, keys, result, covs = pose2_triangle()
+    beliefs = nbp(graph, initial, n_particles=400, seed=0, schedule="bayes_tree")
+    assert [c.kind for c in beliefs.diagnostics.cliques] == ["particles"]
+    for k in keys:
+        sd = np.sqrt(np.diag(covs[k]))
+        z = np.abs(result.atPose2(k).localCoordinates(beliefs[k].mean())) / sd
+        rel = np.abs(np.diag(beliefs[k].covariance()) / np.diag(covs[k]) - 1.0)
+        assert z.max() < 0.15 and rel.max() < 0.2, (gtsam.DefaultKeyFormatter(k), z, rel)
+
+
+def test_laplace_takes_no_evidence():
+    graph, initial, keys = point_grid(2)
+    with pytest.raises(ValueError, match="laplace"):
+        nbp(graph, initial, schedule="bayes_tree", evidence={keys[1]: np.zeros(2)},
+            options=NBPOptions(clique_mode="laplace"))

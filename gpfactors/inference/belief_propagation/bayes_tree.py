@@ -19,7 +19,8 @@ Inside a clique:
   clique's variables with the factors' densities (``FactorView.log_density``; gtsam's
   ``error`` for a gtsam factor), messages kept as kernel density estimates.
 - ``NBPOptions.clique_mode="laplace"`` linearizes every factor at the MAP estimate
-  (gtsam's Levenberg-Marquardt from ``initial``) and keeps every clique Gaussian: the
+  (gtsam's Levenberg-Marquardt from ``initial``, relative and absolute error tolerances
+  1e-14) and keeps every clique Gaussian: the
   Laplace approximation, exact where the factors are linear, and ``gtsam.Marginals``'
   own answer for nonlinear factors (small-noise pose graphs).
 
@@ -54,7 +55,7 @@ from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
 )
 from gpfactors.inference.belief_propagation.bayes_tree_particles import CliqueTarget, ParticleClique, kde
 from gpfactors.inference.belief_propagation.bayes_tree_structure import Clique, build_cliques
-from gpfactors.inference.belief_propagation.bayes_tree_values import belief_of, space_of
+from gpfactors.inference.belief_propagation.bayes_tree_values import belief_of, chart_offset, space_of
 from gpfactors.inference.belief_propagation.factor_view import FactorView
 from gpfactors.inference.belief_propagation.options import NBPOptions
 from gpfactors.inference.belief_propagation.problem import _check_evidence
@@ -124,7 +125,7 @@ class BayesTreeProblem:
         ``clique_mode="laplace"``).
     linear : factor index -> ``({key: A (m, d)}, b (m,))`` of each factor treated as
         linear-Gaussian, ``-0.5 ||sum_k A_k delta_k - b||^2``.
-    nonlinear : factor index -> its term for particle cliques.
+    nonlinear : factor index -> its ``ViewTerm`` for particle cliques.
     cliques : the ``Clique`` s, post-order; ``particle[i]`` whether clique i is sampled.
     loopy : whether the graph (unary factors left out) has a cycle.
     """
@@ -139,7 +140,7 @@ class BayesTreeProblem:
         if not isinstance(initial, gtsam.Values):
             raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
         self.options = options
-        self.evidence = _check_evidence(evidence)
+        self.evidence, self.evidence_charts = _check_evidence(evidence)
         self.factor_keys = factor_free_keys(graph, self.evidence)
         self.variables = sorted({k for keys in self.factor_keys.values() for k in keys})
         if not self.variables:
@@ -164,15 +165,11 @@ class BayesTreeProblem:
         self.nonlinear: dict[int, object] = {}
         for i in self.factor_keys:
             f = graph.at(i)
-            view = None
-            if options.clique_mode != "laplace" and all(self.spaces[k].name == "vector" for k in self.factor_keys[i]):
-                view = self._view(f, i)
-            if options.clique_mode == "laplace" or (view is not None and view.linear):
+            view = None if options.clique_mode == "laplace" else self._view(f, i)
+            if view is None or view.linear:
                 self.linear[i] = self._linearized(f, i)
-            elif view is not None:
-                self.nonlinear[i] = VectorTerm(view, self.base)
             else:
-                self.nonlinear[i] = GenericTerm(f, self.factor_keys[i], self.spaces, self.base, self.values)
+                self.nonlinear[i] = ViewTerm(view, {k: chart_offset(self.spaces[k], self.base[k]) for k in view.free})
         self.cliques: list[Clique] = build_cliques(self.factor_keys, self.variables, ordering)
         self.particle = []
         for c in self.cliques:
@@ -196,12 +193,24 @@ class BayesTreeProblem:
         for k in self.variables:
             self.spaces[k].insert(vals, k, self.base[k])
         for k, v in self.evidence.items():
-            vals.insert(k, v)
+            if k in self.evidence_charts:
+                space, value = self.evidence_charts[k]
+                space.insert(vals, k, value)
+            else:
+                vals.insert(k, v)
         return vals
 
     def _view(self, f, i: int) -> FactorView:
+        """The factor seen by particle cliques: a Pose key in the chart at its base."""
         dims = {**{k: v.shape[0] for k, v in self.evidence.items()}, **self.dims}
-        return FactorView(f, i, dims, self.evidence, {**self.base, **self.evidence})
+        charts = dict(self.evidence_charts)
+        point = dict(self.evidence)
+        for k in self.factor_keys[i]:
+            space = self.spaces[k]
+            point[k] = chart_offset(space, self.base[k])
+            if not space.is_vector:
+                charts[k] = (space, self.base[k])
+        return FactorView(f, i, dims, self.evidence, point, charts=charts)
 
     def _linearized(self, f, i: int) -> tuple[dict[int, np.ndarray], np.ndarray]:
         """``({free key: A (m, d)}, b (m,))`` of ``f`` linearized at ``values`` (whitened)."""
@@ -222,7 +231,11 @@ class BayesTreeProblem:
         start = gtsam.Values()
         for k in self.variables:
             self.spaces[k].insert(start, k, self.base[k])
-        result = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-14)
+        params.setAbsoluteErrorTol(1e-14)
+        params.setMaxIterations(200)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
         for k in self.variables:
             self.base[k] = self.spaces[k].read(result, k)
 
@@ -279,58 +292,21 @@ class BayesTreeProblem:
         return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence)
 
 
-class VectorTerm:
-    """A nonlinear factor over vector keys as a particle-clique term (tangent offsets at ``base``)."""
+class ViewTerm:
+    """A factor that is not linear-Gaussian as a particle-clique term: its ``FactorView`` at
+    the keys' offsets ``delta`` (coordinates ``offset + delta``, see ``chart_offset``)."""
 
-    def __init__(self, view: FactorView, base: Mapping[int, np.ndarray]):
+    def __init__(self, view: FactorView, offsets: Mapping[int, np.ndarray]):
         self.view = view
         self.keys = list(view.free)
-        self.base = {k: base[k] for k in self.keys}
+        self.offsets = dict(offsets)
 
     def log_density(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
-        return self.view.log_density({k: self.base[k] + batch[k] for k in self.keys})
+        return self.view.log_density({k: self.offsets[k] + batch[k] for k in self.keys})
 
     def residual_jacobian(self, point: Mapping[int, np.ndarray]):
-        r, jac = self.view.residual({k: (self.base[k] + point[k])[None, :] for k in self.keys}, jacobians=True)
+        r, jac = self.view.residual({k: (self.offsets[k] + point[k])[None, :] for k in self.keys}, jacobians=True)
         return r[0], {k: jac[k][0] for k in self.keys}
-
-
-class GenericTerm:
-    """Any gtsam factor over keys of any supported space, one particle at a time (``error``,
-    ``linearize``); Jacobians are taken in the tangent space at each particle."""
-
-    def __init__(self, factor, keys: Sequence[int], spaces, base, values: gtsam.Values):
-        self.factor = factor
-        self.keys = list(keys)
-        self.spaces = {k: spaces[k] for k in self.keys}
-        self.base = {k: base[k] for k in self.keys}
-        self.values = gtsam.Values(values)
-
-    def _set(self, point: Mapping[int, np.ndarray]) -> None:
-        for k in self.keys:
-            value = self.spaces[k].retract(self.base[k], point[k])
-            self.values.erase(k)
-            self.spaces[k].insert(self.values, k, value)
-
-    def log_density(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
-        m = next(iter(batch.values())).shape[0]
-        out = np.empty(m)
-        for s in range(m):
-            self._set({k: batch[k][s] for k in self.keys})
-            out[s] = -self.factor.error(self.values)
-        return out
-
-    def residual_jacobian(self, point: Mapping[int, np.ndarray]):
-        self._set(point)
-        A, b = self.factor.linearize(self.values).jacobian()
-        jac, col = {}, 0
-        for k in self.factor.keys():
-            k = int(k)
-            d = self.spaces[k].dim if k in self.spaces else int(np.atleast_1d(self.values.atVector(k)).shape[0])
-            if k in self.spaces:
-                jac[k] = np.array(A[:, col:col + d])
-            col += d
-        return -np.array(b), jac
 
 
 def choose_schedule(graph, initial, options: NBPOptions, evidence=None, ordering=None):
@@ -342,7 +318,7 @@ def choose_schedule(graph, initial, options: NBPOptions, evidence=None, ordering
     """
     if not isinstance(graph, gtsam.NonlinearFactorGraph) or not isinstance(initial, gtsam.Values):
         return "forward-backward", None  # NBPProblem names the bad argument
-    ev = _check_evidence(evidence)
+    ev, _ = _check_evidence(evidence)
     if not is_loopy(factor_free_keys(graph, ev)):
         return "forward-backward", None
     problem = BayesTreeProblem(graph, initial, options, evidence=evidence, ordering=ordering)
