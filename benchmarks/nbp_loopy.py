@@ -3,7 +3,9 @@
 Linear-Gaussian loopy graphs: n x n grids of 2-D points (n = 3, 6, 10; a prior at a
 corner, sigma 0.3; ``BetweenFactorVector`` to the right and lower neighbours, sigma
 0.2) and a ``Pose2`` chain of 50 poses with 5 loop closures (small noise; needs the
-manifold keys of ``gpfactors.inference.manifold``, run with ``clique_mode="laplace"``).
+manifold keys of ``gpfactors.inference.manifold``, run with ``clique_mode="laplace"``;
+the full run adds a 20-pose chain with particle cliques, ``clique_mode="auto"``, which
+is not a target row).
 For every marginal: ``|mean - gtsam mean| / gtsam sd`` (largest over keys and
 coordinates) and ``|var / gtsam var - 1|`` (diagonal of the covariance, largest), for
 ``schedule="bayes_tree"`` and for the loopy ``"forward-backward"`` schedule (10
@@ -25,6 +27,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import sys  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import gtsam  # noqa: E402
@@ -162,6 +165,11 @@ def main() -> int:
         graph, initial, keys = pose2_chain(20 if args.quick else 50, 2 if args.quick else 5)
         rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True,
                          options=NBPOptions(clique_mode="laplace"))
+        if not args.quick:  # particle cliques on poses, for the record (see BENCHMARKS.md)
+            graph, initial, keys = pose2_chain(20, 2)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True)
     else:
         extra_cases["pose2_chain"] = {"status": "skipped: needs gpfactors.inference.manifold (Pose2 keys)"}
     try:
@@ -175,7 +183,7 @@ def main() -> int:
     print_table(rows)
     for name, figures in extra_cases.items():
         print(name, figures)
-    bt = [r for r in rows if r["schedule"] == "bayes_tree"]
+    bt = [r for r in rows if r["schedule"] == "bayes_tree" and not r["problem"].startswith("Pose2 chain 20")]
     largest = [r for r in bt if r["problem"].startswith("grid") and r["keys"] == max(s * s for s in sizes)]
     summary = {"particles": n, "mean_target_sd": MEAN_TARGET, "var_target_rel": VAR_TARGET,
                "bayes_tree_meets_accuracy": all(r["meets"] for r in bt),

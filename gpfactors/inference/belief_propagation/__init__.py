@@ -29,8 +29,19 @@ Schedules (``NBPOptions.schedule``):
     Each iteration updates, in order of decreasing residual, the half of the messages
     whose inputs changed most (a message's residual is the Hellinger distance between
     its successive moment-matched Gaussians, passed on to the messages it feeds).
+``"bayes_tree"``
+    One upward and one downward pass over the cliques of the graph's Bayes tree (GTSAM's
+    symbolic elimination, COLAMD or ``ordering``), the mm-iSAM design: exact Gaussian
+    algebra in cliques of linear-Gaussian factors (beliefs equal ``gtsam.Marginals``),
+    importance sampling over the clique's variables elsewhere, or every clique Gaussian
+    at the MAP estimate with ``NBPOptions(clique_mode="laplace")``. Exact on loopy
+    Gaussian graphs, where the loopy schedules under-estimate variances (module
+    ``bayes_tree``; ``nbp`` only, not ``nbp_step``).
 ``"auto"``
-    ``"forward-backward"``.
+    ``"bayes_tree"`` on a graph with loops whose particle cliques have at most
+    ``NBPOptions.clique_dim_limit`` dimensions, else ``"forward-backward"``
+    (``beliefs.diagnostics.schedule`` says which ran; ``NBPProblem`` resolves it to
+    ``"forward-backward"``).
 
 ``damping`` in [0, 1) mixes each new message with the old one (``(1 - damping) new +
 damping old``, re-estimated as a kernel density estimate of n draws).
@@ -50,9 +61,13 @@ runs it.
 Modules: ``options`` (``NBPOptions``), ``problem`` (``NBPProblem``), ``step``
 (``NBPState``, ``nbp_init``, ``nbp_step``), ``driver`` (``nbp``, ``nbp_run``), ``results``
 (``Beliefs``, ``NBPDiagnostics``); the messages themselves in ``factor_view``,
-``gauss_newton``, ``messages`` and ``evidence``.
+``gauss_newton``, ``messages`` and ``evidence``; the Bayes-tree schedule in
+``bayes_tree`` (``BayesTreeProblem``), ``bayes_tree_structure`` (cliques),
+``bayes_tree_gaussian`` (exact cliques), ``bayes_tree_particles`` (sampled cliques) and
+``bayes_tree_values`` (key spaces and beliefs).
 """
 
+from gpfactors.inference.belief_propagation.bayes_tree import BayesTreeProblem, CliqueInfo
 from gpfactors.inference.belief_propagation.driver import nbp, nbp_beliefs, nbp_run, state_beliefs
 from gpfactors.inference.belief_propagation.messages import MESSAGE_MODES
 from gpfactors.inference.belief_propagation.options import SCHEDULES, NBPOptions
@@ -60,6 +75,6 @@ from gpfactors.inference.belief_propagation.problem import NBPProblem
 from gpfactors.inference.belief_propagation.results import Beliefs, NBPDiagnostics, gaussian_hellinger
 from gpfactors.inference.belief_propagation.step import NBPState, StepInfo, nbp_init, nbp_step
 
-__all__ = ["MESSAGE_MODES", "SCHEDULES", "Beliefs", "NBPDiagnostics", "NBPOptions", "NBPProblem", "NBPState",
+__all__ = ["MESSAGE_MODES", "SCHEDULES", "BayesTreeProblem", "Beliefs", "CliqueInfo", "NBPDiagnostics", "NBPOptions", "NBPProblem", "NBPState",
            "StepInfo", "gaussian_hellinger", "nbp", "nbp_beliefs", "nbp_init", "nbp_run", "nbp_step",
            "state_beliefs"]

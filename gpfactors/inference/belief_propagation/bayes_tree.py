@@ -46,16 +46,26 @@ import numpy as np
 
 from gpfactors.factors.base import key_name
 from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
-    GaussianMessage,
     Layout,
     add_factor_information,
     add_message_information,
     eliminate,
     extend_down,
 )
-from gpfactors.inference.belief_propagation.bayes_tree_particles import CliqueTarget, ParticleClique, kde
-from gpfactors.inference.belief_propagation.bayes_tree_structure import Clique, build_cliques
-from gpfactors.inference.belief_propagation.bayes_tree_values import belief_of, chart_offset, space_of
+from gpfactors.inference.belief_propagation.bayes_tree_particles import (
+    CliqueTarget,
+    ParticleClique,
+    kde,
+)
+from gpfactors.inference.belief_propagation.bayes_tree_structure import (
+    Clique,
+    build_cliques,
+)
+from gpfactors.inference.belief_propagation.bayes_tree_values import (
+    belief_of,
+    chart_offset,
+    space_of,
+)
 from gpfactors.inference.belief_propagation.factor_view import FactorView
 from gpfactors.inference.belief_propagation.options import NBPOptions
 from gpfactors.inference.belief_propagation.problem import _check_evidence
@@ -327,4 +337,4 @@ def choose_schedule(graph, initial, options: NBPOptions, evidence=None, ordering
     return "forward-backward", None
 
 
-__all__ = ["BayesTreeProblem", "CliqueInfo", "GaussianMessage", "choose_schedule", "is_loopy"]
+__all__ = ["BayesTreeProblem", "CliqueInfo", "choose_schedule", "is_loopy"]

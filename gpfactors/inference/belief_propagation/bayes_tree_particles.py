@@ -24,6 +24,7 @@ as a variance-preserving KDE (``JointMixture`` with one shared kernel).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -32,9 +33,17 @@ from scipy.special import logsumexp
 
 from gpfactors.errors import NumericalError
 from gpfactors.factors.base import key_name
-from gpfactors.inference.belief_propagation.bayes_tree_gaussian import GaussianMessage, JointMixture, Layout
-from gpfactors.inference.kernel_density import (effective_sample_size, floor_covariance, systematic_indices,
-                                                 weighted_moments)
+from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
+    GaussianMessage,
+    JointMixture,
+    Layout,
+)
+from gpfactors.inference.kernel_density import (
+    effective_sample_size,
+    floor_covariance,
+    systematic_indices,
+    weighted_moments,
+)
 from gpfactors.inference.mixture import GaussianMixture
 
 #: draws per population Monte-Carlo round, as a multiple of ``n_particles``
@@ -43,6 +52,8 @@ OVERSAMPLE = 4
 ROUNDS = 3
 #: random-walk Metropolis sweeps of the downward pass
 MOVES = 5
+#: an upward effective sample size below this share of the draws warns (RuntimeWarning)
+DEGENERATE = 0.01
 #: share of the first proposal kept in every later proposal (defensive mixture)
 DEFENSIVE = 0.2
 #: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
@@ -207,6 +218,10 @@ class ParticleClique:
                 q = _Defensive(GaussianMixture.kde(keep), q0)
         self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
         self.ess_up = effective_sample_size(w)
+        if self.ess_up < DEGENERATE * m:
+            warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
+                          f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
+                          "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
         if self.reference is None:
             self.kde_sep = None
             return None
@@ -289,7 +304,7 @@ def _loo_factor(x: np.ndarray, cov: np.ndarray) -> float:
     """The relative bandwidth h maximizing the leave-one-out log likelihood of equally
     weighted ``x: (m, d)`` (kernel ``h^2 cov``): a grid over log h in [log 0.02, log 2],
     then golden-section refinement."""
-    m, d = x.shape
+    d = x.shape[1]
     z = np.linalg.solve(np.linalg.cholesky(cov), x.T).T
     sq = (z**2).sum(1)
     dist = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
