@@ -97,6 +97,9 @@ def test_key_without_factor_gets_no_belief_and_an_improper_key_is_named():
     with pytest.raises(ValueError, match="improper") as err:
         nbp(graph2, initial2, schedule="bayes_tree")
     assert "l1" in str(err.value) or "l2" in str(err.value)
+    # "auto" leaves such a graph to the loopy schedule (its weak reference prior holds l1, l2)
+    graph2.add(gtsam.BetweenFactorVector(L(1), L(2), np.ones(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.4)))
+    assert nbp(graph2, initial2, n_particles=50, iterations=2).diagnostics.schedule == "forward-backward"
 
 
 def test_evidence_is_clamped_like_a_conditioned_gaussian():

@@ -27,7 +27,9 @@ Inside a clique:
 Keys are read through ``bayes_tree_values.space_of`` (tangent offsets at each key's
 linearization point). A key of ``initial`` that no factor involves gets no belief
 (``beliefs[key]`` raises KeyError, as for every schedule); a key whose posterior is
-improper (no prior or chain of factors fixes it) is a ValueError naming it.
+improper (no prior or chain of factors fixes it) is an ``ImproperPosteriorError`` (a
+ValueError) naming it; ``"auto"`` then runs ``"forward-backward"``, whose weak reference
+prior (``NBPOptions.prior_scale``) holds such directions.
 
 ``"auto"`` (``choose_schedule``) runs this schedule on a graph with loops whose
 particle cliques have at most ``NBPOptions.clique_dim_limit`` dimensions (Gaussian

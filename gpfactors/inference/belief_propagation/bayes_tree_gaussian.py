@@ -26,6 +26,10 @@ from scipy.linalg import cho_factor, cho_solve
 from gpfactors.factors.base import key_name
 
 
+class ImproperPosteriorError(ValueError):
+    """A Gaussian clique whose frontal keys no prior, evidence or chain of factors fixes."""
+
+
 class Layout:
     """Where each key's block lies in a stacked vector: ``keys`` in order, ``dims`` per key."""
 
@@ -136,7 +140,8 @@ def eliminate(layout: Layout, frontals: Sequence[int], separator: Sequence[int],
               eta: np.ndarray) -> tuple[GaussianConditional, GaussianMessage | None]:
     """Split a Gaussian clique into ``p(F | S)`` and its message over S (None at a root).
 
-    ValueError naming the frontal keys when ``L_FF`` is not positive definite: the
+    ``ImproperPosteriorError`` (a ValueError) naming the frontal keys when ``L_FF`` is not
+    positive definite: the
     posterior of those keys is improper (no prior, evidence or chain of factors fixes
     every direction of them).
     """
@@ -148,7 +153,7 @@ def eliminate(layout: Layout, frontals: Sequence[int], separator: Sequence[int],
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
         names = ", ".join(key_name(k) for k in frontals)
-        raise ValueError(f"the posterior of {names} is improper: no prior, evidence or chain of factors fixes "
+        raise ImproperPosteriorError(f"the posterior of {names} is improper: no prior, evidence or chain of factors fixes "
                          "every direction of it (add a prior factor)") from None
     cov = cho_solve(chol, np.eye(len(fi)))
     cov = 0.5 * (cov + cov.T)

@@ -90,12 +90,16 @@ def nbp(graph, initial, n_particles: int | None = None, iterations: int | None =
     rng = as_generator(seed)
     if options.schedule in ("auto", "bayes_tree"):
         from gpfactors.inference.belief_propagation.bayes_tree import BayesTreeProblem, choose_schedule
+        from gpfactors.inference.belief_propagation.bayes_tree_gaussian import ImproperPosteriorError
 
         if options.schedule == "bayes_tree":
             return BayesTreeProblem(graph, initial, options, evidence=evidence, ordering=ordering).run(rng)
         chosen, tree_problem = choose_schedule(graph, initial, options, evidence=evidence, ordering=ordering)
         if chosen == "bayes_tree":
-            return tree_problem.run(rng)
+            try:
+                return tree_problem.run(rng)
+            except ImproperPosteriorError:  # a free direction: the loopy schedule's weak reference prior
+                rng = as_generator(seed)
     return nbp_run(NBPProblem(graph, initial, options, evidence=evidence, ordering=ordering), rng)
 
 
