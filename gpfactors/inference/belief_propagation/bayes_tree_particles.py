@@ -119,7 +119,9 @@ class CliqueTarget:
                 eta[idx] += msg.eta
             else:
                 mean, cov = msg.moments()
-                prec = np.linalg.inv(cov)
+                vals, vecs = np.linalg.eigh(cov)
+                vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
+                prec = (vecs / vals) @ vecs.T
                 info[np.ix_(idx, idx)] += prec
                 eta[idx] += prec @ mean
         return info, eta
@@ -160,10 +162,11 @@ class ParticleClique:
     # ---- the first proposal ------------------------------------------------------------
     def _first_proposal(self) -> GaussianMixture:
         info, eta = self.target.linear_part()
-        vals = np.linalg.eigvalsh(info) if info.size else np.zeros(0)
-        ridge_scale = np.linalg.eigvalsh(self.ridge)
-        if vals.size and vals.min() < ridge_scale.min():
-            info = info + self.ridge
+        info = 0.5 * (info + info.T)
+        vals, vecs = np.linalg.eigh(info)
+        floor = float(np.linalg.eigvalsh(self.ridge).min())
+        if vals.min() < floor:  # directions nothing below constrains get the weak ridge
+            info = (vecs * np.maximum(vals, 0.0)) @ vecs.T + self.ridge
         cov_lin = _inverse(info, self.name)
         mean_lin = cov_lin @ eta
         parts, weights = [GaussianMixture.gaussian(mean_lin, 1.5**2 * cov_lin)], [1.0]
