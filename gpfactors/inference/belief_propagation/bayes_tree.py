@@ -17,12 +17,15 @@ Inside a clique:
   every belief equals ``gtsam.Marginals`` to rounding.
 - *Particles* otherwise (``bayes_tree_particles``): importance sampling over the
   clique's variables with the factors' densities (``FactorView.log_density``; gtsam's
-  ``error`` for a gtsam factor), messages kept as kernel density estimates.
+  ``error`` for a gtsam factor), messages kept as kernel density estimates. They suit
+  small non-Gaussian cliques (a bimodal or ring-shaped key among a few others); on a pose
+  graph the weights of its 6-D and 9-D cliques degenerate (a RuntimeWarning says so; see
+  BENCHMARKS.md, section nbp_loopy): use ``clique_mode="laplace"`` there.
 - ``NBPOptions.clique_mode="laplace"`` linearizes every factor at the MAP estimate
   (gtsam's Levenberg-Marquardt from ``initial``, relative and absolute error tolerances
-  1e-14) and keeps every clique Gaussian: the
-  Laplace approximation, exact where the factors are linear, and ``gtsam.Marginals``'
-  own answer for nonlinear factors (small-noise pose graphs).
+  1e-14) and keeps every clique Gaussian: the Laplace approximation, exact where the
+  factors are linear, and ``gtsam.Marginals``' own answer for nonlinear factors
+  (small-noise pose graphs).
 
 Keys are read through ``bayes_tree_values.space_of`` (tangent offsets at each key's
 linearization point). A key of ``initial`` that no factor involves gets no belief
