@@ -13,7 +13,8 @@ iterations), with wall times; 500 particles. Targets (issue 15): every mean with
 sd, every variance within 10 %, the 10 x 10 grid in <= 10 s.
 
 The multimodal range-only problem and Plaza2 come from ``benchmarks/_range_only.py``
-(``run_range_only(quick)``, ``run_plaza(quick)``) where that module is present.
+(``run_range_only(n_particles=...)``, ``run_plaza(n_particles=...)``, Plaza2 not in
+``--quick``) where that module is present.
 
     python benchmarks/nbp_loopy.py [--quick] [--json PATH] [--particles N]
 """
@@ -178,8 +179,8 @@ def main() -> int:
         extra_cases["range_only"] = {"status": "not available: benchmarks/_range_only.py"}
         extra_cases["plaza2"] = {"status": "not available: benchmarks/_range_only.py"}
     else:
-        extra_cases["range_only"] = run_range_only(args.quick)
-        extra_cases["plaza2"] = run_plaza(args.quick)
+        extra_cases["range_only"] = run_range_only(n_particles=n)
+        extra_cases["plaza2"] = ({"status": "skipped in --quick"} if args.quick else run_plaza(n_particles=n))
     print_table(rows)
     for name, figures in extra_cases.items():
         print(name, figures)
