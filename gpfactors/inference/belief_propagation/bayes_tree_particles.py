@@ -1,0 +1,349 @@
+"""Particle cliques of Bayes-tree NBP: importance sampling over a clique's variables.
+
+A clique with a factor that is not linear-Gaussian (or a child whose message is a
+particle message) is sampled jointly over its stacked tangent coordinates ``z = [F; S]``.
+Its upward target is ``pi(z) = prod_factors f(z) prod_children m_c(s_c)``.
+
+Upward (``ParticleClique.upward``): population Monte Carlo. The first proposal ``q0``
+mixes two Gaussians, the *linear part* (linear factors, Gaussian messages, the moments of
+particle messages, a weak ridge where nothing constrains a direction) widened 1.5x, and
+the Laplace approximation of the whole target (damped Gauss-Newton from the linear
+part's mean) widened 2x; each later round proposes from ``0.8 KDE(resampled draws) + 0.2
+q0``. Draws are weighted by ``pi(z) rho(s) / q(z)``, where ``rho`` is ``q0``'s
+(broad) separator marginal, so the weighted separator draws estimate ``m(s) rho(s)``:
+the message to the parent is ``KDE_S(s) / rho(s)`` (``ParticleMessage``), proper or not.
+
+Downward (``ParticleClique.downward``): the clique's joint belief is
+``p(s) pi(F | s)`` with ``p`` the separator's belief from the parent (its joint
+marginal, drawn ``n_particles`` times) and ``pi(F | s)`` the clique's own conditional.
+Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
+``w_j K(s_i - s_j)`` (the separator KDE's kernel), which a few random-walk Metropolis
+steps on ``pi(F, s_i)`` then correct; at a root every variable moves. The draws are kept
+as a variance-preserving KDE (``JointMixture`` with one shared kernel).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+from gpfactors.errors import NumericalError
+from gpfactors.factors.base import key_name
+from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
+    GaussianMessage,
+    JointMixture,
+    Layout,
+)
+from gpfactors.inference.kernel_density import (
+    effective_sample_size,
+    floor_covariance,
+    systematic_indices,
+    weighted_moments,
+)
+from gpfactors.inference.mixture import GaussianMixture
+
+#: draws per population Monte-Carlo round, as a multiple of ``n_particles``
+OVERSAMPLE = 4
+#: population Monte-Carlo rounds of the upward pass
+ROUNDS = 3
+#: random-walk Metropolis sweeps of the downward pass
+MOVES = 5
+#: an upward effective sample size below this share of the draws warns (RuntimeWarning)
+DEGENERATE = 0.01
+#: share of the first proposal kept in every later proposal (defensive mixture)
+DEFENSIVE = 0.2
+#: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
+#: modes apart) on at most this many of the draws, scaled to their number by Silverman's n^(-1/(d+4))
+LOO_DRAWS = 250
+
+
+@dataclass
+class ParticleMessage:
+    """A message ``m(s) = KDE(s) / rho(s)`` over ``layout`` (``kde``, ``reference`` GaussianMixtures)."""
+
+    layout: Layout
+    kde: GaussianMixture
+    reference: GaussianMixture
+
+    def log_potential(self, z: np.ndarray) -> np.ndarray:
+        return self.kde.logpdf(z) - self.reference.logpdf(z)
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.kde.mean(), self.kde.covariance()
+
+
+class CliqueTarget:
+    """``log pi(z)`` of a clique over ``layout``, and its Gauss-Newton terms at one point.
+
+    linear : list of ``(blocks {key: A (m, d)}, b (m,))``, each ``-0.5 ||A z - b||^2``.
+    nonlinear : terms with ``keys``, ``log_density({key: (M, d)}) -> (M,)`` and
+        ``residual_jacobian({key: (d,)}) -> (r (m,), {key: J (m, d)})`` (tangent offsets).
+    messages : ``GaussianMessage`` / ``ParticleMessage`` over subsets of the layout.
+    """
+
+    def __init__(self, layout: Layout, linear, nonlinear, messages):
+        self.layout, self.linear, self.nonlinear, self.messages = layout, list(linear), list(nonlinear), list(messages)
+
+    def _split(self, z, keys):
+        return {k: z[:, self.layout.slice(k)] for k in keys}
+
+    def log_density(self, z: np.ndarray) -> np.ndarray:
+        out = np.zeros(z.shape[0])
+        for blocks, b in self.linear:
+            r = sum(z[:, self.layout.slice(k)] @ A.T for k, A in blocks.items()) - b
+            out -= 0.5 * np.einsum("mi,mi->m", r, r)
+        for term in self.nonlinear:
+            out += term.log_density(self._split(z, term.keys))
+        for msg in self.messages:
+            out += msg.log_potential(z[:, self.layout.index(msg.layout.keys)])
+        return out
+
+    def linear_part(self) -> tuple[np.ndarray, np.ndarray]:
+        """Information ``(L (D, D), eta (D,))`` of the linear factors and messages (particle
+        messages by their moments)."""
+        D = self.layout.size
+        info, eta = np.zeros((D, D)), np.zeros(D)
+        for blocks, b in self.linear:
+            idx = self.layout.index(list(blocks))
+            A = np.hstack(list(blocks.values()))
+            info[np.ix_(idx, idx)] += A.T @ A
+            eta[idx] += A.T @ b
+        for msg in self.messages:
+            idx = self.layout.index(msg.layout.keys)
+            if isinstance(msg, GaussianMessage):
+                info[np.ix_(idx, idx)] += msg.info
+                eta[idx] += msg.eta
+            else:
+                mean, cov = msg.moments()
+                vals, vecs = np.linalg.eigh(cov)
+                vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
+                prec = (vecs / vals) @ vecs.T
+                info[np.ix_(idx, idx)] += prec
+                eta[idx] += prec @ mean
+        return info, eta
+
+    def nonlinear_terms(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton ``(J'J (D, D), J'r (D,))`` of the nonlinear terms at ``z: (D,)``."""
+        D = self.layout.size
+        H, g = np.zeros((D, D)), np.zeros(D)
+        for term in self.nonlinear:
+            r, jac = term.residual_jacobian({k: z[self.layout.slice(k)] for k in term.keys})
+            idx = self.layout.index(list(jac))
+            J = np.hstack([jac[k] for k in jac])
+            H[np.ix_(idx, idx)] += J.T @ J
+            g[idx] += J.T @ r
+        return H, g
+
+
+class ParticleClique:
+    """The particles of one clique: ``upward`` then ``downward`` (see the module docstring)."""
+
+    def __init__(self, target: CliqueTarget, frontals: Sequence[int], separator: Sequence[int], n: int,
+                 ridge: np.ndarray, max_newton: int):
+        self.target = target
+        self.layout = target.layout
+        self.frontals, self.separator = tuple(frontals), tuple(separator)
+        self.n = n
+        self.ridge = ridge  # (D, D) weak precision added where the linear part leaves a direction free
+        self.max_newton = max_newton
+        self.sep_index = self.layout.index(self.separator)
+        self.ess_up = float("nan")
+        self.distinct = 0
+        self.acceptance = float("nan")
+
+    @property
+    def name(self) -> str:
+        return ", ".join(key_name(k) for k in self.frontals)
+
+    # ---- the first proposal ------------------------------------------------------------
+    def _first_proposal(self) -> GaussianMixture:
+        info, eta = self.target.linear_part()
+        info = 0.5 * (info + info.T)
+        vals, vecs = np.linalg.eigh(info)
+        floor = float(np.linalg.eigvalsh(self.ridge).min())
+        if vals.min() < floor:  # directions nothing below constrains get the weak ridge
+            info = (vecs * np.maximum(vals, 0.0)) @ vecs.T + self.ridge
+        cov_lin = _inverse(info, self.name)
+        mean_lin = cov_lin @ eta
+        parts, weights = [GaussianMixture.gaussian(mean_lin, 1.5**2 * cov_lin)], [1.0]
+        lap = self._laplace(mean_lin, info, eta)
+        if lap is not None:
+            parts.append(GaussianMixture.gaussian(lap[0], 2.0**2 * lap[1]))
+            weights.append(1.0)
+        return GaussianMixture.combine(parts, np.asarray(weights) / sum(weights))
+
+    def _laplace(self, z, info, eta):
+        """Damped Gauss-Newton on ``-log pi`` (linear part plus nonlinear residuals) from ``z``."""
+        if not self.target.nonlinear:
+            return None
+        f = -self.target.log_density(z[None])[0]
+        lam = 1e-3
+        try:
+            for _ in range(max(8, self.max_newton)):
+                Hn, gn = self.target.nonlinear_terms(z)
+                H = info + Hn
+                g = info @ z - eta + gn
+                step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
+                z_new = z + step
+                f_new = -self.target.log_density(z_new[None])[0]
+                if np.isfinite(f_new) and f_new <= f:
+                    z, f, lam = z_new, f_new, lam * 0.3
+                    if np.linalg.norm(step) < 1e-9 * (1.0 + np.linalg.norm(z)):
+                        break
+                else:
+                    lam *= 10.0
+            Hn, _ = self.target.nonlinear_terms(z)
+            return z, _inverse(info + Hn, self.name)
+        except (np.linalg.LinAlgError, ValueError, RuntimeError, FloatingPointError):
+            return None
+
+    # ---- upward -----------------------------------------------------------------------
+    def upward(self, rng) -> ParticleMessage | None:
+        q0 = self._first_proposal()
+        self.reference = None
+        if len(self.sep_index):
+            idx = self.sep_index
+            self.reference = GaussianMixture.gaussian(q0.mean()[idx], q0.covariance()[np.ix_(idx, idx)])
+        q = q0
+        m = OVERSAMPLE * self.n
+        for r in range(ROUNDS):
+            z = q.sample(m, rng)
+            log_w = self.target.log_density(z) - q.logpdf(z)
+            if self.reference is not None:
+                log_w = log_w + self.reference.logpdf(z[:, self.sep_index])
+            w = _normalized(log_w, self.name)
+            if r + 1 < ROUNDS:
+                keep = z[systematic_indices(w, self.n, rng)]
+                q = _Defensive(GaussianMixture.kde(keep), q0)
+        self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
+        self.ess_up = effective_sample_size(w)
+        if self.ess_up < DEGENERATE * m:
+            warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
+                          f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
+                          "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
+        if self.reference is None:
+            self.kde_sep = None
+            return None
+        s = z[systematic_indices(w, self.n, rng)][:, self.sep_index]
+        self.kde_sep = kde(s)
+        return ParticleMessage(Layout(self.separator, self.layout.dims), self.kde_sep, self.reference)
+
+    # ---- downward ---------------------------------------------------------------------
+    def downward(self, separator_belief: JointMixture | None, rng) -> JointMixture:
+        """The clique's joint belief: ``s ~ p(S)`` from the parent, then ``F | s`` by Metropolis
+        on ``pi(F, s)`` started from upward draws near ``s`` (at a root: every variable moves)."""
+        w = np.exp(self.log_w - logsumexp(self.log_w))
+        if separator_belief is None:
+            start = systematic_indices(w, self.n, rng)
+            z = self.z[start].copy()
+            moving = np.arange(self.layout.size)
+        else:
+            s = separator_belief.sample(self.n, rng)
+            start = self._near(s, w, rng)
+            z = self.z[start].copy()
+            z[:, self.sep_index] = s
+            moving = self.layout.index(self.frontals)
+        self.distinct = int(np.unique(start).size)
+        kernel = kde(self.z[systematic_indices(w, self.n, rng)][:, moving]).shared_covariance
+        d = moving.size
+        # random-walk steps on the scale of the local spread (the KDE kernel), not the global one
+        step = np.linalg.cholesky(kernel * (2.38**2 / d) + 1e-12 * np.eye(d) * (1.0 + np.trace(kernel)))
+        logt = self.target.log_density(z)
+        accepted = 0
+        for _ in range(MOVES):
+            prop = z.copy()
+            prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
+            logp = self.target.log_density(prop)
+            ok = (np.log(rng.random(z.shape[0])) < logp - logt) & np.isfinite(logp)
+            z = np.where(ok[:, None], prop, z)
+            logt = np.where(ok, logp, logt)
+            accepted += int(ok.sum())
+        self.acceptance = accepted / (MOVES * z.shape[0])
+        joint = kde(z)
+        return JointMixture(self.layout, joint.means, joint.shared_covariance, joint.log_weights, particles=z)
+
+    def _near(self, s: np.ndarray, w: np.ndarray, rng) -> np.ndarray:
+        """For each separator draw ``s_i``, an upward draw j with probability ``w_j K(s_i - s_j)``
+        (``K`` the separator KDE's kernel): ``(n,)`` indices."""
+        Linv = np.linalg.inv(np.linalg.cholesky(self.kde_sep.shared_covariance))
+        a = s @ Linv.T
+        b = self.z[:, self.sep_index] @ Linv.T
+        d2 = np.maximum((a**2).sum(1)[:, None] + (b**2).sum(1)[None, :] - 2.0 * a @ b.T, 0.0)
+        with np.errstate(divide="ignore"):
+            logits = np.log(w)[None, :] - 0.5 * d2
+        gumbel = -np.log(-np.log(rng.random(logits.shape)))
+        return np.argmax(logits + gumbel, axis=1)
+
+
+class _Defensive:
+    """``(1 - DEFENSIVE) main + DEFENSIVE fallback``: two mixtures kept apart (each evaluated
+    with its own shared or per-component kernels)."""
+
+    def __init__(self, main: GaussianMixture, fallback: GaussianMixture):
+        self.main, self.fallback = main, fallback
+
+    def sample(self, m: int, rng) -> np.ndarray:
+        k = int(rng.binomial(m, DEFENSIVE))
+        return rng.permutation(np.vstack([self.main.sample(m - k, rng), self.fallback.sample(max(k, 1), rng)[:k]]))
+
+    def logpdf(self, z: np.ndarray) -> np.ndarray:
+        return np.logaddexp(np.log1p(-DEFENSIVE) + self.main.logpdf(z), np.log(DEFENSIVE) + self.fallback.logpdf(z))
+
+
+def kde(z: np.ndarray) -> GaussianMixture:
+    """Variance-preserving KDE of equally weighted (shuffled) draws ``z: (n, d)``, leave-one-out bandwidth."""
+    n, d = z.shape
+    m = min(n, LOO_DRAWS)
+    cov = floor_covariance(weighted_moments(z)[1], 1e-12)
+    h = _loo_factor(z[:m], cov) * (m / n) ** (1.0 / (d + 4.0))
+    return GaussianMixture.kde(z, bandwidth=h)
+
+
+def _loo_factor(x: np.ndarray, cov: np.ndarray) -> float:
+    """The relative bandwidth h maximizing the leave-one-out log likelihood of equally
+    weighted ``x: (m, d)`` (kernel ``h^2 cov``): a grid over log h in [log 0.02, log 2],
+    then golden-section refinement."""
+    d = x.shape[1]
+    z = np.linalg.solve(np.linalg.cholesky(cov), x.T).T
+    sq = (z**2).sum(1)
+    dist = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
+    np.fill_diagonal(dist, np.inf)
+    nearest = dist.min(1)
+
+    def score(log_h: float) -> float:
+        h2 = np.exp(2.0 * log_h)
+        top = -0.5 * nearest / h2
+        s = np.exp(-0.5 * dist / h2 - top[:, None]).sum(1)
+        return float(np.mean(top + np.log(s)) - d * log_h)
+
+    grid = np.linspace(np.log(0.02), np.log(2.0), 25)
+    i = int(np.argmax([score(g) for g in grid]))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(20):
+        a, b = hi - phi * (hi - lo), lo + phi * (hi - lo)
+        if score(a) > score(b):
+            hi = b
+        else:
+            lo = a
+    return float(np.exp(0.5 * (lo + hi)))
+
+
+def _normalized(log_w: np.ndarray, name: str) -> np.ndarray:
+    log_w = np.where(np.isfinite(log_w), log_w, -np.inf)
+    if not np.any(np.isfinite(log_w)):
+        raise NumericalError(f"clique of {name}: every importance weight is zero")
+    return np.exp(log_w - logsumexp(log_w))
+
+
+def _inverse(info: np.ndarray, name: str) -> np.ndarray:
+    try:
+        L = np.linalg.cholesky(0.5 * (info + info.T))
+    except np.linalg.LinAlgError:
+        raise NumericalError(f"clique of {name}: the proposal's precision is not positive definite") from None
+    Li = np.linalg.inv(L)
+    return Li.T @ Li
