@@ -35,13 +35,13 @@ def pose2_chain(T: int = 4):
     return graph, initial
 
 
-def check_against_marginals(graph, initial, beliefs, keys, mean_sd: float, var_rel: float):
+def check_against_marginals(graph, initial, beliefs, keys, mean_sd: float, var_rel: float, pose: str = "Pose2"):
     solution = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
     marginals = gtsam.Marginals(graph, solution)
     for k in keys:
         cov = marginals.marginalCovariance(k)
         sd = np.sqrt(np.diag(cov))
-        err = solution.atPose2(k).localCoordinates(beliefs[k].mean())
+        err = getattr(solution, f"at{pose}")(k).localCoordinates(beliefs[k].mean())
         assert np.all(np.abs(err) < mean_sd * sd), (gtsam.DefaultKeyFormatter(k), err / sd)
         ratio = np.diag(beliefs[k].covariance()) / np.diag(cov)
         assert np.all(np.abs(ratio - 1.0) < var_rel), (gtsam.DefaultKeyFormatter(k), ratio)
@@ -52,6 +52,22 @@ def test_pose2_chain_matches_marginals():
     graph, initial = pose2_chain()
     beliefs = nbp(graph, initial, options=NBPOptions(n_particles=1000, iterations=2), seed=0)
     check_against_marginals(graph, initial, beliefs, [X(i) for i in range(5)], 0.25, 0.2)
+
+
+def test_pose3_prior_between_matches_marginals():
+    # 6-D tangent spaces, 1000 particles, seed 0: means within 0.2 sd; variances within 40%
+    # (the importance-sampled 6-D prior's kernels widen them: measured 1.05-1.29)
+    sigmas = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.02, 0.02, 0.02, 0.1, 0.1, 0.1]))
+    p0 = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.1, 0.2, 0.3), np.array([1.0, 2.0, 3.0]))
+    step = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.05, -0.1, 0.2), np.array([1.0, 0.2, 0.0]))
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(X(0), p0, sigmas))
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), step, sigmas))
+    initial.insert(X(0), p0.retract(0.01 * np.ones(6)))
+    initial.insert(X(1), p0.compose(step).retract(-0.01 * np.ones(6)))
+    beliefs = nbp(graph, initial, options=NBPOptions(n_particles=1000, iterations=2), seed=0)
+    assert isinstance(beliefs[X(1)].mean(), gtsam.Pose3)
+    check_against_marginals(graph, initial, beliefs, [X(0), X(1)], 0.2, 0.4, pose="Pose3")
 
 
 def test_pose2_belief_types():
