@@ -43,6 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L
 
 from gpfactors.datasets import plaza
+from gpfactors.inference.belief_propagation import NBPOptions
 
 sys.path.insert(0, str(Path.cwd().parent / "benchmarks" if Path.cwd().name == "notebooks" else Path("benchmarks")))
 import _range_only as ro
@@ -88,15 +89,18 @@ plt.show()
 # heading0)`), 1 m and 0.1 rad for the drift; the beacons start from nothing. A range
 # factor's message to its beacon is a ring around the pose's draws, and the beacon's
 # belief the product of its rings: after a handful of ranges a ring or a pair of arcs;
-# after more, as the path turns, one blob.
+# after more, as the path turns, one blob. The ring messages' kernels are 0.05 of the
+# rings' spread (`NBPOptions(bandwidth=0.05)`, as in the synthetic problem), so the rings
+# stay thin.
 
 # %%
 data = plaza("Plaza2")
+RINGS = NBPOptions(iterations=1, schedule="forward-backward", bandwidth=0.05)
 fig, axes = plt.subplots(1, 3, figsize=(14, 4.8), sharex=True, sharey=True)
 rng = np.random.default_rng(0)
 for ax, n_r in zip(axes, (4, 12, N_RANGES)):
     t0 = time.perf_counter()
-    beliefs, used = ro.plaza_beacon_beliefs(data, n_r, n_particles=PLAZA_PARTICLES, seed=0)
+    beliefs, used = ro.plaza_beacon_beliefs(data, n_r, n_particles=PLAZA_PARTICLES, seed=0, options=RINGS)
     path = np.array([p.translation() for p in data.dead_reckoning(int(data.range_pose_index()[:n_r].max()))])
     ax.plot(*path.T, "k-", lw=1, label="dead reckoning")
     for b in sorted(data.beacons):
