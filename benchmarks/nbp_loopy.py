@@ -3,7 +3,7 @@
 Linear-Gaussian loopy graphs: n x n grids of 2-D points (n = 3, 6, 10; a prior at a
 corner, sigma 0.3; ``BetweenFactorVector`` to the right and lower neighbours, sigma
 0.2) and a ``Pose2`` chain of 50 poses with 5 loop closures (small noise; needs the
-manifold keys of ``gpfactors.inference.manifold``, run with ``clique_mode="laplace"``;
+``clique_mode="laplace"``;
 the full run adds a 20-pose chain with particle cliques, ``clique_mode="auto"``, which
 is not a target row).
 For every marginal: ``|mean - gtsam mean| / gtsam sd`` (largest over keys and
@@ -13,8 +13,8 @@ iterations), with wall times; 500 particles. Targets (issue 15): every mean with
 sd, every variance within 10 %, the 10 x 10 grid in <= 10 s.
 
 The multimodal range-only problem and Plaza2 come from ``benchmarks/_range_only.py``
-(``run_range_only(n_particles=...)``, ``run_plaza(n_particles=...)``, Plaza2 not in
-``--quick``) where that module is present.
+(``run_range_only(n_particles=...)``, and ``run_plaza()`` at its own defaults, 200
+particles; Plaza2 not in ``--quick``).
 
     python benchmarks/nbp_loopy.py [--quick] [--json PATH] [--particles N]
 """
@@ -37,6 +37,7 @@ from gtsam.symbol_shorthand import X  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _harness import parse_args, print_table, write_json  # noqa: E402
+from _range_only import run_plaza, run_range_only  # noqa: E402
 
 from gpfactors.inference import NBPOptions, nbp  # noqa: E402
 
@@ -142,14 +143,6 @@ def run_case(name, graph, initial, keys, n, schedules, pose=False, options=None)
     return rows
 
 
-def manifold_available() -> bool:
-    try:
-        import gpfactors.inference.manifold  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def main() -> int:
     def extra(p):
         p.add_argument("--particles", type=int, default=500)
@@ -161,26 +154,16 @@ def main() -> int:
     for size in sizes:
         graph, initial, keys = point_grid(size)
         rows += run_case(f"grid {size}x{size}", graph, initial, keys, n, ("bayes_tree", "forward-backward"))
-    extra_cases = {}
-    if manifold_available():
-        graph, initial, keys = pose2_chain(20 if args.quick else 50, 2 if args.quick else 5)
-        rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True,
-                         options=NBPOptions(clique_mode="laplace"))
-        if not args.quick:  # particle cliques on poses, for the record (see BENCHMARKS.md)
-            graph, initial, keys = pose2_chain(20, 2)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True)
-    else:
-        extra_cases["pose2_chain"] = {"status": "skipped: needs gpfactors.inference.manifold (Pose2 keys)"}
-    try:
-        from _range_only import run_plaza, run_range_only
-    except ImportError:
-        extra_cases["range_only"] = {"status": "not available: benchmarks/_range_only.py"}
-        extra_cases["plaza2"] = {"status": "not available: benchmarks/_range_only.py"}
-    else:
-        extra_cases["range_only"] = run_range_only(n_particles=n)
-        extra_cases["plaza2"] = ({"status": "skipped in --quick"} if args.quick else run_plaza(n_particles=n))
+    graph, initial, keys = pose2_chain(20 if args.quick else 50, 2 if args.quick else 5)
+    rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True,
+                     options=NBPOptions(clique_mode="laplace"))
+    if not args.quick:  # particle cliques on poses, for the record (see BENCHMARKS.md)
+        graph, initial, keys = pose2_chain(20, 2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True)
+    extra_cases = {"range_only": run_range_only(n_particles=n),
+                   "plaza2": {"status": "skipped in --quick"} if args.quick else run_plaza()}
     print_table(rows)
     for name, figures in extra_cases.items():
         print(name, figures)
