@@ -13,7 +13,13 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    exceed ``forward_model.max_points``.
 4. Constrained trials: inference in the full DBN with the balance evidence b_t = 1 added
    (``gpfactors.models.imitation.planning.infer_actions``: MAP by default, NBP with
-   ``inference="nbp"``), execute the actions, add the data, refit, repeat.
+   ``inference="nbp"``), execute the actions, add the data, refit, repeat. Closed loop
+   (``LoopSettings(mode="closed")``, the default) re-infers the remaining slices from the
+   measured state while the trial runs (``gpfactors.control.closed_loop``); open loop
+   executes the plan as it is (the paper's).
+5. After the trials (``run_imitation``): the forward model's k-slice prediction error on
+   the last trials, refitted without them (``forward_model_error``), and the final motion
+   under a fixed set of torso pushes in both loop modes (``push_test``).
 
 The parts: settings in ``gpfactors.models.imitation.config`` (``ImitationConfig``), trial
 records and data in ``...records``, the GPs in ``...forward_models``, the inference in
@@ -33,12 +39,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from gpfactors.control.closed_loop import push_test as run_push_test
+from gpfactors.control.closed_loop import run_closed_loop
 from gpfactors.control.imitation_trials import execute, kinematic_replay, trial_seed
 from gpfactors.models.imitation.action_space import ActionSpace
-from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, MAPSettings, NBPSettings,
-                                               SequenceSelection, TrialSettings, motion_preset)
+from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, MAPSettings,
+                                               NBPSettings, SequenceSelection, TrialSettings, motion_preset)
 from gpfactors.models.imitation.dbn import DYNAMICS_DIM, kinematic_posterior, sample_kinematic_posterior
-from gpfactors.models.imitation.forward_models import ForwardModels
+from gpfactors.models.imitation.forward_models import ForwardModels, k_slice_errors
 from gpfactors.models.imitation.planning import best_trial, infer_actions
 from gpfactors.models.imitation.records import (PHASES, TransitionData, TrialRecord, balance_loglik, human_motion,
                                                 slice_targets, training_subset, trial_states, trial_transitions)
@@ -60,6 +68,7 @@ __all__ = [
     "run_imitation",
     # the parts, importable from here too
     "ForwardModelSettings",
+    "LoopSettings",
     "MAPSettings",
     "NBPSettings",
     "PHASES",
@@ -69,6 +78,7 @@ __all__ = [
     "action_candidates",
     "choose_final",
     "execute",
+    "held_out_error",
     "infer_actions",
     "kinematic_replay",
     "select_action_sequence",
@@ -91,7 +101,8 @@ class ImitationState:
     first fit); start_state : (n,) s_0 measured in the first trial; start_joints : (D,)
     its joint angles; trials, targets, actions : per trial, the TrialRecord, the executed
     joint targets (T_c, D) and the slice actions (T, d); fits : model fits so far;
-    fit_failures : hyperparameter fits that failed (they kept the previous ones).
+    fit_failures : hyperparameter fits that failed (they kept the previous ones);
+    replan_times : wall time of every closed-loop re-inference so far (s).
     """
 
     config: ImitationConfig
@@ -111,6 +122,7 @@ class ImitationState:
     actions: list[np.ndarray] = field(default_factory=list)
     fits: int = 0
     fit_failures: list[str] = field(default_factory=list)
+    replan_times: list[float] = field(default_factory=list)
 
     @property
     def motion_length(self) -> int:
@@ -151,7 +163,8 @@ def _rms(a, b) -> float:
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else float("nan")
 
 
-def _record(state: ImitationState, index: int, phase: str, result, actions, targets, seconds) -> TrialRecord:
+def _record(state: ImitationState, index: int, phase: str, result, actions, targets, seconds,
+            replan_seconds: Sequence[float] = ()) -> TrialRecord:
     """Add one executed trial to the state: its transitions, its record, targets, actions."""
     cfg = state.config
     T = state.motion_length
@@ -166,7 +179,8 @@ def _record(state: ImitationState, index: int, phase: str, result, actions, targ
         balance_loglik=balance_loglik(result.d, cfg.noise.balance, T),
         rms_joint_error=_rms(result.q[1:n_ok + 1], state.motion[:n_ok]),
         rms_command_error=_rms(targets, state.motion), fell=bool(result.fell), fall_cause=result.fall_cause,
-        inference_seconds=float(seconds), data_points=len(state.data))
+        inference_seconds=float(seconds), data_points=len(state.data), replans=len(replan_seconds),
+        replan_seconds=float(np.median(replan_seconds)) if len(replan_seconds) else None)
     state.trials.append(rec)
     state.targets.append(np.asarray(targets))
     state.actions.append(np.asarray(actions))
@@ -209,8 +223,13 @@ def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None
     index = done + 1
     rng = np.random.default_rng(np.random.SeedSequence([state.seed, 5, index]))
     actions, seconds, _ = infer_actions(state, rng)
-    targets, results = execute(state, [actions], [index])
-    rec = _record(state, index, "constrained", results[0], actions, targets[0], seconds)
+    if cfg.loop.mode == "closed":
+        run = run_closed_loop(state, actions, index, closed=True, rng=rng)
+        rec = _record(state, index, "constrained", run.result, run.actions, run.targets, seconds, run.replan_seconds)
+        state.replan_times.extend(run.replan_seconds)
+    else:
+        targets, results = execute(state, [actions], [index])
+        rec = _record(state, index, "constrained", results[0], actions, targets[0], seconds)
     _refit(state)
     if progress is not None:
         progress(rec)
@@ -229,7 +248,9 @@ class ImitationResult:
     final_targets : (T, 21) joint targets of the chosen final motion (the full-balance trial
     with the smallest RMS joint error, else the longest-balanced trial); final_trial : its index;
     variance_explained : of the action space; state : the loop's final ``ImitationState``
-    (data, GP models, every trial's actions and targets).
+    (data, GP models, every trial's actions and targets); forward_model_error :
+    ``{"1": e1, "5": e5, "10": e10}`` (``held_out_error``, None where not computed);
+    push_test : the ``closed_loop.push_test`` summary (None when skipped).
     """
 
     trials: list[TrialRecord]
@@ -246,10 +267,14 @@ class ImitationResult:
     human_motion: np.ndarray
     wall_seconds: float
     state: "ImitationState | None" = None
+    forward_model_error: dict | None = None
+    push_test: dict | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trial log, no arrays)."""
         inf = [t.inference_seconds for t in self.trials if t.phase == "constrained"]
+        con = [t for t in self.trials if t.phase == "constrained"]
+        replans = self.state.replan_times if self.state is not None else []
         return {
             "trials": [t.to_dict() for t in self.trials],
             "motion_length": self.motion_length,
@@ -265,6 +290,11 @@ class ImitationResult:
             "wall_seconds": self.wall_seconds,
             "median_inference_seconds": float(np.median(inf)) if inf else None,
             "inference": self.state.config.inference if self.state is not None else None,
+            "loop": self.state.config.loop.mode if self.state is not None else None,
+            "constrained_full_balances": sum(t.balance_duration >= self.motion_length for t in con),
+            "median_replan_seconds": float(np.median(replans)) if len(replans) else None,
+            "forward_model_error": self.forward_model_error,
+            "push_test": self.push_test,
         }
 
 
@@ -278,13 +308,40 @@ def choose_final(state: ImitationState) -> int:
     return best_trial(state.trials)
 
 
+def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> dict:
+    """The forward model's k-slice prediction error (``k_slice_errors``) on the last
+    ``held_out`` trials (at most a quarter of them, at least one), with the GPs refitted to
+    the other trials' data (the final hyperparameters, a training subset of at most
+    ``forward_model.max_points``). Returns ``{str(k): rms}``."""
+    if state.models is None or len(state.trials) < 2:
+        raise ValueError("state: the held-out error needs a fitted model and at least 2 trials")
+    h = max(1, min(int(held_out), len(state.trials) // 4))
+    last = [t.index for t in state.trials[-h:]]
+    keep = np.nonzero(~np.isin(state.data.trial, last))[0]
+    fm = state.config.forward_model
+    rng = np.random.default_rng(np.random.SeedSequence([state.seed, 17]))
+    train = training_subset(state.data.subset(keep), fm.max_points, rng)
+    saved = torch.get_num_threads()
+    try:
+        models = ForwardModels.fit(train, state.config.n_components, state.models, False, 0,
+                                   fm.separate_dynamics_gps)
+    finally:
+        torch.set_num_threads(saved)
+    return k_slice_errors(models, state.data, last, ks)
+
+
 def run_imitation(demonstrations: Sequence[np.ndarray], config: ImitationConfig = ImitationConfig(), seed: int = 0,
-                  progress: Callable[[TrialRecord], None] | None = None) -> ImitationResult:
+                  progress: Callable[[TrialRecord], None] | None = None, push_test: int = 0,
+                  forward_model_error: bool = True) -> ImitationResult:
     """Run the whole loop (kinematic replay, bootstrap, constrained trials) and summarise it.
 
     demonstrations: sequence of ``(T_i, 21)`` joint-angle arrays (rad); progress: called
-    with each new ``TrialRecord``.
+    with each new ``TrialRecord``; push_test: pushes of the final push test (0: none,
+    ``gpfactors.control.closed_loop.push_test``); forward_model_error: compute
+    ``held_out_error`` (needs at least 2 trials).
     """
+    if isinstance(push_test, bool) or int(push_test) != push_test or push_test < 0:
+        raise ValueError(f"push_test: expected a non-negative integer, got {push_test!r}")
     t0 = time.perf_counter()
     state = imitation_init(demonstrations, config, seed)
     replay = kinematic_replay(state)
@@ -293,10 +350,15 @@ def run_imitation(demonstrations: Sequence[np.ndarray], config: ImitationConfig 
     T = state.motion_length
     first = next((t.index for t in state.trials if t.balance_duration >= T), None)
     k = choose_final(state)
+    fm_error = held_out_error(state) if forward_model_error and state.models is not None and \
+        len(state.trials) >= 2 else None
+    pushes = None
+    if push_test > 0 and state.models is not None:
+        pushes = run_push_test(state, state.actions[k], state.targets[k], int(push_test))
     return ImitationResult(
         trials=state.trials, motion_length=T, kinematic_replay_duration=int(replay.balance_duration),
         kinematic_replay_loglik=balance_loglik(replay.d, config.noise.balance, T),
         first_full_balance_trial=first, final_targets=state.targets[k], final_trial=state.trials[k].index,
         variance_explained=state.space.variance_explained, n_components=config.n_components,
         stride=config.stride, seed=int(seed), human_motion=state.motion, wall_seconds=time.perf_counter() - t0,
-        state=state)
+        state=state, forward_model_error=fm_error, push_test=pushes)

@@ -14,6 +14,7 @@ inference method (``inference``) and one small frozen dataclass per concern::
                         state_draws=16, selection="sequence"),
         sequence=SequenceSelection(candidates=100, anchor=True, rounds=3, variance_weight=4.0,
                                    beam=None),
+        loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None),
     )
 
 Every group checks its fields on construction (``ValueError`` naming the field), so a
@@ -34,8 +35,11 @@ import numpy as np
 
 from gpfactors.models.imitation.dbn import ImitationNoise
 
-__all__ = ["FLAT_NAMES", "ForwardModelSettings", "ImitationConfig", "MAPSettings", "NBPSettings",
-           "SequenceSelection", "TrialSettings", "motion_preset"]
+__all__ = ["FLAT_NAMES", "LOOP_MODES", "ForwardModelSettings", "ImitationConfig", "LoopSettings", "MAPSettings",
+           "NBPSettings", "SequenceSelection", "TrialSettings", "motion_preset"]
+
+#: how a constrained trial is executed (``LoopSettings.mode``)
+LOOP_MODES = ("closed", "open")
 
 
 def _int(name: str, v, minimum: int) -> None:
@@ -201,6 +205,36 @@ class SequenceSelection:
             _int("beam", self.beam, 1)
 
 
+@dataclass(frozen=True)
+class LoopSettings:
+    """How a constrained trial's plan is executed: open loop (the paper's) or re-inferred
+    from the measured state while it runs (receding horizon,
+    ``gpfactors.control.closed_loop``).
+
+    mode : "closed" (the default) or "open". "open": the plan inferred before the trial
+        is executed as it is. "closed": every ``replan_every`` slices the measured state
+        (joint angles, gyro, foot pressures) conditions the DBN's remaining slices and
+        their actions are inferred again (MAP warm-started from the current plan; NBP
+        with ``ImitationConfig.inference="nbp"``) before the next slice is executed.
+    replan_every : slices executed between two re-inferences (>= 1).
+    max_iterations : Levenberg-Marquardt iterations of one MAP re-inference (>= 1).
+    horizon : slices planned by one re-inference (None: all remaining slices; else at
+        most this many, the plan beyond them kept).
+    """
+
+    mode: str = "closed"
+    replan_every: int = 1
+    max_iterations: int = 8
+    horizon: int | None = None
+
+    def __post_init__(self):
+        _choice("mode", self.mode, LOOP_MODES)
+        _int("replan_every", self.replan_every, 1)
+        _int("max_iterations", self.max_iterations, 1)
+        if self.horizon is not None:
+            _int("horizon", self.horizon, 1)
+
+
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``
 FLAT_NAMES = {
     "bootstrap_trials": ("trials", "bootstrap"),
@@ -228,7 +262,7 @@ FLAT_NAMES = {
 }
 
 _GROUPS = {"trials": TrialSettings, "forward_model": ForwardModelSettings, "map": MAPSettings,
-           "nbp": NBPSettings, "sequence": SequenceSelection}
+           "nbp": NBPSettings, "sequence": SequenceSelection, "loop": LoopSettings}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -244,8 +278,9 @@ class ImitationConfig:
         inference (see BENCHMARKS.md, section imitation), so it is the default.
     noise : ``ImitationNoise``, the DBN's parametric variances (the balance evidence's
         sigmas among them; ``motion_preset`` gives a motion's).
-    trials, forward_model, map, nbp, sequence : the groups ``TrialSettings``,
-        ``ForwardModelSettings``, ``MAPSettings``, ``NBPSettings``, ``SequenceSelection``.
+    trials, forward_model, map, nbp, sequence, loop : the groups ``TrialSettings``,
+        ``ForwardModelSettings``, ``MAPSettings``, ``NBPSettings``, ``SequenceSelection``,
+        ``LoopSettings`` (closed loop by default).
 
     Keyword arguments only.
     """
@@ -259,6 +294,7 @@ class ImitationConfig:
     map: MAPSettings = field(default_factory=MAPSettings)
     nbp: NBPSettings = field(default_factory=NBPSettings)
     sequence: SequenceSelection = field(default_factory=SequenceSelection)
+    loop: LoopSettings = field(default_factory=LoopSettings)
 
     def __post_init__(self):
         _int("n_components", self.n_components, 1)

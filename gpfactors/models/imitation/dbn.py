@@ -135,7 +135,7 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                           start_dynamics=None, balance: bool = False, initial_actions=None,
                           initial_states=None, action_message: str = "backward", proposal_scale: float = 2.0,
                           message_variance_scale: float = 1.0, state_draws: int = 16,
-                          message_tempering: float = 1.0) -> ImitationDBN:
+                          message_tempering: float = 1.0, previous_action=None) -> ImitationDBN:
     """The DBN of Fig. 1 for the T slices of ``human_motion``.
 
     Parameters
@@ -158,6 +158,9 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
         times ``proposal_scale**2`` scales the weak ridge; predictive variance times
         ``message_variance_scale``; ``state_draws`` draws of s_t; the message to the power
         ``message_tempering``).
+    previous_action : (d,) the action executed just before slice 0 (a DBN of the remaining
+        slices of a running trial): the prior on ``a_0`` is then the smoothness step of
+        Eq. 5 from it, ``a_0 = previous_action + v_a``, instead of the broad prior.
     """
     if action_message not in ("backward", "forward"):
         raise ValueError(f"action_message: expected 'backward' or 'forward', got {action_message!r}")
@@ -180,7 +183,13 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
         graph.add(LinearGaussianFactor(actions[t], space.C, cov_h, measured=m[t], mean=space.mean))
         counts["human"] += 1
     sa = noise.action_sigma(d)
-    graph.add(LinearGaussianFactor(actions[0], np.eye(d), np.full(d, noise.sigma_a0**2), measured=np.zeros(d)))
+    if previous_action is None:
+        graph.add(LinearGaussianFactor(actions[0], np.eye(d), np.full(d, noise.sigma_a0**2), measured=np.zeros(d)))
+    else:
+        prev = np.asarray(previous_action, dtype=np.float64)
+        if prev.shape != (d,) or not np.all(np.isfinite(prev)):
+            raise ValueError(f"previous_action: expected a finite ({d},) action, got shape {prev.shape}")
+        graph.add(LinearGaussianFactor(actions[0], np.eye(d), sa**2, measured=prev))
     counts["action_prior"] += 1
     for t in range(T - 1):
         graph.add(SmoothnessFactor(actions[t], actions[t + 1], sa))

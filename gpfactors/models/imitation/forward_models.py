@@ -24,7 +24,7 @@ from gpfactors.models.imitation.dbn import DYNAMICS_DIM
 from gpfactors.models.imitation.predictors import ConcatPredictor
 from gpfactors.models.imitation.records import TransitionData
 
-__all__ = ["ForwardModels", "fit_gp"]
+__all__ = ["ForwardModels", "fit_gp", "k_slice_errors"]
 
 
 def _kernel(q: int, X: np.ndarray) -> SumKernel:
@@ -113,3 +113,44 @@ class ForwardModels:
             m, _ = self.forward.mean_var(np.concatenate([out[-1], a])[None])
             out.append(m[0])
         return np.stack(out)
+
+
+def k_slice_errors(models: ForwardModels, data: TransitionData, trials, ks=(1, 5, 10)) -> dict[str, float | None]:
+    """RMS error of the forward model's k-slice mean prediction on the trials ``trials``.
+
+    For every held-out trial (its tuples of ``data``, in order: states ``s_0..s_n`` and the
+    executed actions ``a_0..a_{n-1}``) and every start slice j with ``j + k <= n``: the mean
+    rollout of k slices from the measured ``s_j`` under ``a_j..a_{j+k-1}`` against the
+    measured ``s_{j+k}``. The RMS is over all state components (latent kinematics and
+    ``d_t``, in the state's units) and all such (trial, j). Returns ``{str(k): rms}``
+    (None where no trial is k slices long).
+    """
+    seqs = []
+    for tr in trials:
+        idx = np.nonzero(data.trial == tr)[0]
+        if idx.size:
+            seqs.append((data.S[idx], data.A[idx], data.S_next[idx]))
+    out: dict[str, float | None] = {}
+    for k in ks:
+        k = int(k)
+        if k < 1:
+            raise ValueError(f"ks: expected positive slice counts, got {k}")
+        starts, acts, ends = [], [], []
+        for S, A, S1 in seqs:
+            n = S.shape[0]
+            for j in range(n - k + 1):
+                starts.append(S[j])
+                acts.append(A[j:j + k])
+                ends.append(S1[j + k - 1])
+        if not starts:
+            out[str(k)] = None
+            continue
+        s = np.stack(starts)
+        A = np.stack(acts)
+        for i in range(k):
+            s, _ = models.forward.mean_var(np.hstack([s, A[:, i]]))
+        err = s - np.stack(ends)
+        if not np.all(np.isfinite(err)):
+            raise NumericalError(f"k_slice_errors: the {k}-slice prediction is not finite")
+        out[str(k)] = float(np.sqrt(np.mean(err ** 2)))
+    return out

@@ -11,22 +11,30 @@ Then, by ``ImitationConfig.inference``:
 - "nbp": ``gpfactors.inference.nbp``; the actions are the most probable sequence over the
   beliefs' particles (``select_action_sequence``) or each belief's mode
   (``NBPSettings.selection``).
+
+``replan_actions`` is the receding-horizon re-inference of a running trial (closed loop,
+``LoopSettings``): the DBN of the remaining slices, conditioned on the measured state and
+on the action executed last, warm-started from the current plan.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from gpfactors.inference import OptimizeOptions, nbp, optimize
 from gpfactors.models.imitation.dbn import ImitationDBN, build_imitation_graph
 from gpfactors.models.imitation.predictors import ScaledVariancePredictor
+from gpfactors.models.imitation.action_space import ActionSpace
+from gpfactors.models.imitation.config import ImitationConfig
+from gpfactors.models.imitation.forward_models import ForwardModels
 from gpfactors.models.imitation.records import TrialRecord
 from gpfactors.models.imitation.sequence_selection import PlanningState, select_action_sequence
 
-__all__ = ["best_trial", "constrained_dbn", "infer_actions"]
+__all__ = ["RemainingSlices", "best_trial", "constrained_dbn", "infer_actions", "replan_actions"]
 
 
 def best_trial(trials: Sequence[TrialRecord]) -> int:
@@ -84,3 +92,88 @@ def infer_actions(state: PlanningState, rng: np.random.Generator):
         else:
             actions = np.stack([beliefs[k].mode() for k in dbn.actions])
     return actions, time.perf_counter() - t0, dbn
+
+
+@dataclass
+class RemainingSlices:
+    """A ``PlanningState`` of the slices ``t..t+h-1`` of a running trial: the measured
+    ``start_state: (n,)`` and ``start_joints: (D,)`` at slice boundary t, the human postures
+    ``slice_motion: (h, D)``; the rest as the loop's state."""
+
+    config: ImitationConfig
+    space: ActionSpace
+    slice_motion: np.ndarray
+    models: ForwardModels | None
+    start_state: np.ndarray
+    start_joints: np.ndarray
+    trials: list
+    actions: list
+
+    @property
+    def n_slices(self) -> int:
+        return int(self.slice_motion.shape[0])
+
+
+def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, measured_joints: np.ndarray,
+                   previous_action: np.ndarray, plan: np.ndarray, rng: np.random.Generator):
+    """Re-infer the actions of slices ``t..`` of a running trial from its measured state.
+
+    The DBN of the remaining slices (at most ``LoopSettings.horizon``) with the balance
+    evidence: ``S(0)`` is conditioned on ``measured_state: (n,)`` (its d part, sensor model)
+    and ``measured_joints: (D,)`` (Eq. 4), ``a_0`` on ``previous_action: (d,)`` (the action
+    of slice t-1, Eq. 5); started at ``plan[t:]`` and the forward model's mean rollout of
+    it from the measured state. MAP: ``LoopSettings.max_iterations`` Levenberg-Marquardt
+    iterations (forward variance scaled as in ``infer_actions``); NBP: as in
+    ``infer_actions``, the current plan as the selection's anchor.
+
+    plan : ``(T, d)`` the current plan; rng : NBP's draws.
+    Returns ``(new_plan (T, d), seconds)``: the plan with slices ``t..t+h-1`` replaced, and
+    the re-inference's wall time (graph construction included).
+    """
+    cfg = state.config
+    models = state.models
+    plan = np.asarray(plan, dtype=np.float64)
+    T, d = plan.shape
+    if models is None:
+        raise ValueError("state: re-inference needs the fitted forward model (run the bootstrap first)")
+    if not 0 < t < T:
+        raise ValueError(f"t: expected a slice in 1..{T - 1}, got {t}")
+    s_t = np.asarray(measured_state, dtype=np.float64)
+    if s_t.shape != (models.forward.output_dim,) or not np.all(np.isfinite(s_t)):
+        raise ValueError(f"measured_state: expected a finite ({models.forward.output_dim},) state, got {s_t.shape}")
+    h = T - t if cfg.loop.horizon is None else min(cfg.loop.horizon, T - t)
+    t0 = time.perf_counter()
+    init = plan[t:t + h]
+    forward = models.forward
+    is_map = cfg.inference == "map"
+    if is_map and cfg.map.variance_scale != 1.0:
+        forward = ScaledVariancePredictor(forward, cfg.map.variance_scale)
+    dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise, forward=forward,
+                                backward_state=models.backward_state, backward_action=models.backward_action,
+                                start_joints=measured_joints, start_dynamics=s_t[d:], balance=True,
+                                initial_actions=init, initial_states=models.rollout(s_t, init),
+                                action_message="backward" if is_map else cfg.nbp.action_message,
+                                message_tempering=cfg.nbp.tempering, state_draws=cfg.nbp.state_draws,
+                                previous_action=previous_action)
+    if is_map:
+        values = optimize(dbn.graph, dbn.initial, OptimizeOptions(max_iterations=cfg.loop.max_iterations))
+        actions = np.stack([values.atVector(k) for k in dbn.actions])
+    else:
+        beliefs = nbp(dbn.graph, dbn.initial, n_particles=cfg.nbp.particles, iterations=cfg.nbp.iterations,
+                      seed=int(rng.integers(2**31)), ordering=dbn.ordering)
+        if cfg.nbp.selection == "sequence":
+            sel = cfg.sequence
+            view = RemainingSlices(cfg, state.space, state.slice_motion[t:t + h], models, s_t,
+                                   np.asarray(measured_joints, dtype=np.float64), state.trials, state.actions)
+            actions = select_action_sequence(view, [beliefs[k] for k in dbn.actions], n=sel.candidates,
+                                             anchors=[init], rounds=sel.rounds, rng=rng,
+                                             variance_weight=sel.variance_weight, beam=sel.beam).actions
+        else:
+            actions = np.stack([beliefs[k].mode() for k in dbn.actions])
+    if not np.all(np.isfinite(actions)):
+        from gpfactors.errors import NumericalError
+
+        raise NumericalError(f"replan_actions: the re-inferred actions of slices {t}..{t + h - 1} are not finite")
+    out = plan.copy()
+    out[t:t + h] = actions
+    return out, time.perf_counter() - t0

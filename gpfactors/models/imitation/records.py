@@ -38,7 +38,12 @@ PHASES = ("bootstrap", "constrained")
 
 @dataclass
 class TrialRecord:
-    """One trial of the loop (``index`` counts from 1 over both phases)."""
+    """One trial of the loop (``index`` counts from 1 over both phases).
+
+    inference_seconds : the plan inferred before the trial; replans : re-inferences while
+    it ran (closed loop, ``gpfactors.control.closed_loop``; 0 open loop);
+    replan_seconds : their median wall time (None without replans).
+    """
 
     index: int
     phase: str
@@ -50,6 +55,8 @@ class TrialRecord:
     fall_cause: str | None
     inference_seconds: float
     data_points: int
+    replans: int = 0
+    replan_seconds: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
