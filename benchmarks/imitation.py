@@ -1,19 +1,25 @@
-"""Dynamic imitation (imitation paper Fig. 4): trials until the inferred motion stays balanced.
+"""Dynamic imitation (imitation paper Fig. 4), closed vs open loop: trials until the inferred motion stays balanced.
 
-For the squat and the one-legged balance (3 seeds each; ``--quick``: 1 seed, fewer
-trials) and real DeepMimic mocap clips (``--clip``, default ``punch,kick``: kick is a
-one-legged motion like the paper's one-legged balance, punch a fast whole-body strike): the balance duration of kinematic replay
-(it falls), the first trial whose motion stays balanced for the whole motion (overall
-and among the constrained trials), its RMS joint error to the demonstration, the wall
-time of the whole loop and the median time of one inference (``--inference``, default
-ImitationConfig's, MAP; ``--nbp-timing`` also times one NBP inference, with the sequence
-selection, on each loop's final model).
-``--runs squat:0,one-leg:1`` runs only those (motion, seed) pairs (no mocap row).
+For the squat and the one-legged balance (``--seeds``, default 0-5; ``--quick``: seed 0,
+10 + 10 trials) and DeepMimic mocap clips (``--clip``, default ``kick,punch``), in each loop
+mode of ``--loops`` (default ``closed,open``): the balance duration of kinematic replay,
+the first trial balanced for the whole motion (overall and among the constrained trials),
+the constrained trials balanced for the whole motion, the RMS joint error of the final
+motion to the demonstration, the forward model's k-slice prediction error on the last 5
+trials (refitted without them), the push test of the final motion (``--push-test`` pushes,
+open and closed loop), the median time of one plan inference and of one closed-loop
+re-inference. ``--runs squat:0,one-leg:7,kick:0:open`` runs only those (motion, seed[, loop])
+jobs. Every loop runs with one BLAS and torch thread (``limited_threads(1)``).
 
-Target (against Fig. 4): full balance within 20 bootstrap + 20 constrained trials for
-both motions and every seed.
+Targets: closed loop balances the squat and one-leg in at least 18 of 20 constrained trials
+on every seed, the first within the first 5 constrained trials; kick and punch in at least
+10 of 20 with a final RMS joint error at most 1.5x the open loop's; the push test keeps the
+balance in at least 80% of the pushes closed loop and at least twice as many as open loop
+(squat and one-leg); median re-inference <= 0.1 s (MAP).
 
-    python benchmarks/imitation.py [--quick] [--json PATH] [--inference map|nbp] [--nbp-iterations N] [--runs M:S,...]
+    python benchmarks/imitation.py [--quick] [--json PATH] [--loops closed,open] [--seeds 0,1,2]
+        [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
+        [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
 """
 
 from __future__ import annotations
@@ -29,26 +35,30 @@ from _harness import parse_args, print_table, write_json
 def extra(parser):
     parser.add_argument("--inference", choices=("map", "nbp"), default=None,
                         help="constrained-trial inference (default: ImitationConfig's)")
+    parser.add_argument("--loops", default="closed,open", help="comma-separated loop modes to run")
+    parser.add_argument("--seeds", default=None, help="comma-separated seeds of squat and one-leg (default 0-5)")
+    parser.add_argument("--clip", default="kick,punch",
+                        help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
     parser.add_argument("--nbp-selection", choices=("marginal", "sequence"), default=None,
                         help="NBP: execute each belief's mode or the most probable sequence (default: ImitationConfig's)")
     parser.add_argument("--nbp-rounds", type=int, default=None,
                         help="NBP sequence selection: max-product particle rounds (default: ImitationConfig's)")
     parser.add_argument("--nbp-variance-weight", type=float, default=None,
                         help="NBP sequence selection: weight of the GP's predictive variance (default: ImitationConfig's)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds per motion (default 3, quick 1)")
-    parser.add_argument("--clip", default="punch,kick",
-                        help="comma-separated DeepMimic clips for the mocap rows ('' to skip)")
-    parser.add_argument("--nbp-timing", action="store_true", help="time one NBP inference on each loop's final model")
-    parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--nbp-iterations", type=int, default=None, help="NBP forward-backward iterations")
-    parser.add_argument("--runs", default="", help="comma-separated motion:seed pairs to run instead of the default set")
+    parser.add_argument("--nbp-timing", action="store_true",
+                        help="time one NBP inference and one NBP re-inference on each loop's final model")
+    parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--push-test", type=int, default=10, help="pushes of the push test (0 skips)")
+    parser.add_argument("--runs", default="",
+                        help="comma-separated motion:seed[:loop] jobs to run instead of the default set")
 
 
-def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = None):
+def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = None, loop: str = "closed"):
     """The loop's ImitationConfig: the command line's settings, the rest the defaults
     (the motion's DBN variances, ``motion_preset``)."""
-    from gpfactors.models.imitation.config import (ImitationConfig, NBPSettings, SequenceSelection, TrialSettings,
-                                                   motion_preset)
+    from gpfactors.models.imitation.config import (ImitationConfig, LoopSettings, NBPSettings, SequenceSelection,
+                                                   TrialSettings, motion_preset)
 
     nbp = {k: v for k, v in (("selection", args.nbp_selection), ("iterations", args.nbp_iterations)) if v is not None}
     seq = {k: v for k, v in (("rounds", args.nbp_rounds), ("variance_weight", args.nbp_variance_weight))
@@ -56,85 +66,128 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
     top = {"inference": args.inference} if args.inference is not None else {}
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
-                           nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq))
+                           nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq),
+                           loop=LoopSettings(mode=loop))
 
 
-def run_one(motion, demos, seed, args, n_boot, n_con):
+def run_one(motion, demos, seed, args, n_boot, n_con, loop):
     from gpfactors.control.imitation_loop import run_imitation
-    from gpfactors.models.imitation.planning import infer_actions
 
-    res = run_imitation(demos, make_config(args, n_boot, n_con, motion), seed=seed)
+    res = run_imitation(demos, make_config(args, n_boot, n_con, motion, loop), seed=seed, push_test=args.push_test)
+    summary = res.to_dict()
     T = res.motion_length
     full = [t for t in res.trials if t.balance_duration >= T]
     full_con = [t for t in full if t.phase == "constrained"]
     con = [t for t in res.trials if t.phase == "constrained"]
+    pt = summary["push_test"] or {}
+    fm = summary["forward_model_error"] or {}
     row = {
-        "motion": motion, "seed": seed, "T": T,
+        "motion": motion, "seed": seed, "loop": loop, "T": T,
         "replay": res.kinematic_replay_duration,
         "first_full": res.first_full_balance_trial,
         "first_full_constrained": full_con[0].index if full_con else None,
-        "rms_first_full": round(full[0].rms_joint_error, 4) if full else None,
-        "rms_first_full_constrained": round(full_con[0].rms_joint_error, 4) if full_con else None,
-        "full_bootstrap": f"{len(full) - len(full_con)}/{n_boot}",
-        "full_constrained": f"{len(full_con)}/{len(con)}",
-        "best_boot": max(t.balance_duration for t in res.trials if t.phase == "bootstrap"),
-        "final_rms": round(next(t.rms_joint_error for t in res.trials if t.index == res.final_trial), 4),
+        "full_bootstrap": len(full) - len(full_con),
+        "full_constrained": len(full_con),
+        "n_constrained": len(con),
+        "median_con_duration": float(np.median([t.balance_duration for t in con])) if con else None,
+        "rms_full_constrained": round(float(np.median([t.rms_joint_error for t in full_con])), 4) if full_con else None,
+        "final_rms": round(summary["final_rms_joint_error"], 4),
+        "push_open": pt.get("open_loop_balanced"), "push_closed": pt.get("closed_loop_balanced"),
+        "pushes": pt.get("pushes"),
+        "fm_1": None if fm.get("1") is None else round(fm["1"], 3),
+        "fm_5": None if fm.get("5") is None else round(fm["5"], 3),
+        "fm_10": None if fm.get("10") is None else round(fm["10"], 3),
         "wall_s": round(res.wall_seconds, 1),
-        "inference_s": round(float(np.median([t.inference_seconds for t in con])), 2) if con else None,
+        "inference_s": round(float(np.median([t.inference_seconds for t in con])), 3) if con else None,
+        "replan_s": None if summary["median_replan_seconds"] is None else round(summary["median_replan_seconds"], 4),
         "durations": [t.balance_duration for t in res.trials],
-        # constrained full-balance trials that re-executed an earlier trial's plan exactly
-        # (the NBP sequence selection can choose the best executed plan, its anchor, again)
-        "full_con_repeats": sum(1 for t in full_con if any(np.array_equal(res.state.actions[t.index - 1], a)
-                                                          for a in res.state.actions[:t.index - 1])),
+        "push_test": pt,
     }
     if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
+        from gpfactors.models.imitation.planning import infer_actions, replan_actions
+
         st = res.state
-        st.config = replace(st.config, inference="nbp", nbp=replace(st.config.nbp, particles=args.particles))
+        st.config = replace(st.config, inference="nbp")
         _, secs, _ = infer_actions(st, np.random.default_rng(0))
         row["nbp_inference_s"] = round(secs, 2)
+        plan = st.actions[-1]
+        t = st.n_slices // 2
+        _, secs = replan_actions(st, t, st.start_state, st.start_joints, plan[t - 1], plan, np.random.default_rng(0))
+        row["nbp_replan_s"] = round(secs, 2)
     return row, res
+
+
+def targets(rows, n_boot):
+    """The issue's targets from the rows (None where no row measures it)."""
+    closed = [r for r in rows if r["loop"] == "closed"]
+    demo = [r for r in closed if r["motion"] in ("squat", "one-leg")]
+    clips = [r for r in closed if r["motion"] not in ("squat", "one-leg")]
+    opens = {(r["motion"], r["seed"]): r for r in rows if r["loop"] == "open"}
+    out = {}
+    if demo:
+        out["demo_18_of_20_every_seed"] = all(r["full_constrained"] >= 0.9 * r["n_constrained"] for r in demo)
+        out["demo_first_within_5"] = all(r["first_full_constrained"] is not None
+                                         and r["first_full_constrained"] <= n_boot + 5 for r in demo)
+        pushed = [r for r in demo if r["pushes"]]
+        if pushed:
+            out["push_closed_80pct_and_2x_open"] = all(
+                r["push_closed"] >= 0.8 * r["pushes"] and r["push_closed"] >= 2 * r["push_open"] for r in pushed)
+            out["push_open_falls_in_half"] = all(r["push_open"] <= 0.5 * r["pushes"] for r in pushed)
+    if clips:
+        out["clips_10_of_20"] = all(r["full_constrained"] >= 0.5 * r["n_constrained"] for r in clips)
+        paired = [(r, opens[(r["motion"], r["seed"])]) for r in clips if (r["motion"], r["seed"]) in opens]
+        if paired:
+            out["clips_rms_within_1.5x_open"] = all(c["final_rms"] <= 1.5 * o["final_rms"] for c, o in paired)
+    replans = [r["replan_s"] for r in closed if r["replan_s"] is not None]
+    if replans:
+        out["median_replan_s"] = float(np.median(replans))
+        out["replan_within_0.1s"] = out["median_replan_s"] <= 0.1
+    return out
 
 
 def main():
     args = parse_args("imitation", __doc__.splitlines()[0], extra)
+    from gpfactors.models.gp.threads import limited_threads
     from gpfactors.sim.motions import load_demonstrations
 
-    n_seeds = args.seeds or (1 if args.quick else 3)
+    seeds = [0] if args.quick else list(range(6))
+    if args.seeds:
+        seeds = [int(s) for s in args.seeds.split(",")]
     n_boot, n_con = (10, 10) if args.quick else (20, 20)
-    rows = []
-    t0 = time.perf_counter()
-    jobs = [(m, s) for m in ("squat", "one-leg") for s in range(n_seeds)]
+    loops = [m for m in args.loops.split(",") if m]
+    jobs = [(m, s) for m in ("squat", "one-leg") for s in seeds]
     if args.clip:
         jobs += [(c, 0) for c in args.clip.split(",") if c]
+    jobs = [(m, s, loops) for m, s in jobs]
     if args.runs:
-        jobs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",")]
-    for motion, seed in jobs:
+        # motion:seed (every loop of --loops) or motion:seed:loop
+        jobs = [(r.split(":")[0], int(r.split(":")[1]), r.split(":")[2:] or loops) for r in args.runs.split(",")]
+    rows = []
+    t0 = time.perf_counter()
+    for motion, seed, job_loops in jobs:
         demos, _ = load_demonstrations(motion, seed)
-        row, _ = run_one(motion, demos, seed, args, n_boot, n_con)
-        rows.append(row)
-        print({k: v for k, v in row.items() if k != "durations"}, flush=True)
+        for loop in job_loops:
+            with limited_threads(1):
+                row, _ = run_one(motion, demos, seed, args, n_boot, n_con, loop)
+            rows.append(row)
+            print({k: v for k, v in row.items() if k not in ("durations", "push_test")}, flush=True)
+            write_json(args.json, {"rows": rows, "partial": True})
     total = time.perf_counter() - t0
-    cols = ["motion", "seed", "T", "replay", "first_full", "first_full_constrained", "rms_first_full",
-            "rms_first_full_constrained", "full_bootstrap", "full_constrained", "full_con_repeats", "best_boot",
-            "final_rms", "wall_s", "inference_s"]
+    cols = ["motion", "seed", "loop", "T", "replay", "first_full", "first_full_constrained", "full_bootstrap",
+            "full_constrained", "median_con_duration", "final_rms", "push_open", "push_closed", "fm_1", "fm_5",
+            "fm_10", "wall_s", "inference_s", "replan_s"]
     if args.nbp_timing:
-        cols.append("nbp_inference_s")
+        cols += ["nbp_inference_s", "nbp_replan_s"]
     print_table(rows, cols)
-    demo_rows = [r for r in rows if r["motion"] in ("squat", "one-leg")]
-    target = target_con = None
-    if demo_rows:
-        target = all(r["first_full"] is not None and r["first_full"] <= n_boot + n_con for r in demo_rows)
-        target_con = all(r["first_full_constrained"] is not None for r in demo_rows)
-        print(f"target (full balance within {n_boot}+{n_con} trials, squat and one-leg, every seed run): "
-              f"{'met' if target else 'NOT met'}; by a constrained trial for every seed: "
-              f"{'yes' if target_con else 'no'}")
+    met = targets(rows, n_boot)
+    for k, v in met.items():
+        print(f"target {k}: {v}")
     print(f"whole benchmark {total:.0f} s")
     config = make_config(args, n_boot, n_con)
-    cfg = {k: v for k, v in asdict(config).items() if k != "noise"}
+    cfg = {k: v for k, v in asdict(config).items() if k not in ("noise", "loop")}
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
-                           "inference": config.inference, "particles": args.particles, "config": cfg,
-                           "nbp_iterations": config.nbp.iterations, "target_met": target,
-                           "target_met_by_constrained_trials": target_con, "total_seconds": total})
+                           "inference": config.inference, "loops": loops, "config": cfg, "targets": met,
+                           "total_seconds": total})
 
 
 if __name__ == "__main__":

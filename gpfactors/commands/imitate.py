@@ -1,8 +1,12 @@
 """``gpfactors imitate``: dynamic imitation of a demonstrated motion (imitation paper Sec. VI).
 
-Bootstrap trials drawn from the beliefs given the human motion only, then constrained
-trials inferred in the DBN with the balance evidence (``gpfactors.control.imitation_loop``),
-all executed open-loop on the humanoid.
+Bootstrap trials drawn from the beliefs given the human motion only (executed open loop),
+then constrained trials inferred in the DBN with the balance evidence
+(``gpfactors.control.imitation_loop``). ``--loop closed`` (the default) re-infers the
+remaining slices' actions from the measured state every ``--replan-every`` slices while a
+constrained trial runs (``gpfactors.control.closed_loop``); ``--loop open`` executes each
+plan as it is (the paper's). After learning, ``--push-test N`` (default 10, 0 skips)
+executes the final motion under N fixed torso pushes in both loop modes.
 
 ``--motion`` is a built-in demonstration (``squat``, ``one-leg``, ``shallow-squat``,
 ``weight-shift``: 3-5 noisy repetitions, ``gpfactors.sim.demonstrations``), a DeepMimic
@@ -17,7 +21,12 @@ first), whose balance duration differs. Text and JSON say which (``kinematic_rep
 
 Outputs: ``--json FILE`` with ``trials`` (``index``, ``phase`` "bootstrap" |
 "constrained", ``balance_duration``, ``balance_loglik``, ``rms_joint_error``, ...),
-``motion_length``, ``kinematic_replay_duration``, ``kinematic_replay_of`` (in words: "the
+``replans``), ``motion_length``, ``loop``, ``constrained_full_balances`` (constrained
+trials balanced for the whole motion), ``median_replan_seconds``, ``forward_model_error``
+(``{"1": e1, "5": e5, "10": e10}``: RMS k-slice prediction error on the last trials, the
+model refitted without them), ``push_test`` (``{"pushes": n, "open_loop_balanced": k1,
+"closed_loop_balanced": k2, ...}``, null with ``--push-test 0``),
+``kinematic_replay_duration``, ``kinematic_replay_of`` (in words: "the
 mean of the 5 time-normalised repetitions of the squat demonstration (seed 0)", with
 "first N steps of" where truncated), ``n_repetitions``, ``first_full_balance_trial`` (null
 if none) and the run's settings; ``--out DIR`` also writes ``balance_duration.png`` (Fig. 4),
@@ -34,8 +43,13 @@ from gpfactors.sim.motions import load_demonstrations
 
 HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstrap + constrained trials)"
 
+#: ``--loop`` choices (``gpfactors.models.imitation.config.LOOP_MODES``, not imported here:
+#: the verb's module stays light until it runs)
+LOOP_MODES = ("closed", "open")
+
 #: library argument names -> the flags that feed them (for error messages)
-FLAGS = {"constrained": "--trials"}
+FLAGS = {"constrained": "--trials", "replan_every": "--replan-every", "push_test": "--push-test",
+         "mode": "--loop"}
 
 
 def add_arguments(parser) -> None:
@@ -50,6 +64,14 @@ def add_arguments(parser) -> None:
                         help="inference in the constrained trials (default: %(default)s; nbp: the paper's NBP, "
                              "executing the most probable action sequence over its beliefs' particles)")
     parser.add_argument("--stride", type=int, default=3, help="control steps per DBN slice")
+    parser.add_argument("--loop", choices=LOOP_MODES, default="closed",
+                        help="constrained trials: re-infer the remaining slices from the measured state while the "
+                             "trial runs (closed, the default) or execute the plan as it is (open, the paper's)")
+    parser.add_argument("--replan-every", type=int, default=1, metavar="K",
+                        help="closed loop: slices executed between two re-inferences (default: %(default)s)")
+    parser.add_argument("--push-test", type=int, default=10, metavar="N",
+                        help="after learning, execute the final motion under N fixed torso pushes, open and closed "
+                             "loop (default: %(default)s; 0 skips)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for the bootstrap trials (default: one per trial, at most the CPUs)")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the trial log as JSON to FILE")
@@ -109,19 +131,22 @@ def kinematic_replay_of(motion: str, source: str, n_repetitions: int | None, see
 def run(args) -> int:
     from gpfactors.control.imitation_loop import run_imitation
     from gpfactors.files import write_json_atomic
-    from gpfactors.models.imitation.config import ImitationConfig, NBPSettings, TrialSettings, motion_preset
+    from gpfactors.models.imitation.config import (ImitationConfig, LoopSettings, NBPSettings, TrialSettings,
+                                                   motion_preset)
 
     # bad input raises ValueError naming its argument: gpfactors.cli reports it with the flag
-    for name in ("trials", "bootstrap", "particles", "stride"):
+    for name in ("trials", "bootstrap", "particles", "stride", "replan_every", "push_test"):
         v = getattr(args, name)
-        if v < (0 if name == "trials" else 1):
-            raise ValueError(f"--{name}: expected a {'non-negative' if name == 'trials' else 'positive'} "
+        nonneg = name in ("trials", "push_test")
+        if v < (0 if nonneg else 1):
+            raise ValueError(f"--{name.replace('_', '-')}: expected a {'non-negative' if nonneg else 'positive'} "
                              f"integer, got {v}")
     demos, source = load_demonstrations(args.motion, args.seed)
     config = ImitationConfig(inference=args.inference, stride=args.stride, noise=motion_preset(args.motion),
                              trials=TrialSettings(bootstrap=args.bootstrap, constrained=args.trials,
                                                   workers=args.workers),
-                             nbp=NBPSettings(particles=args.particles))
+                             nbp=NBPSettings(particles=args.particles),
+                             loop=LoopSettings(mode=args.loop, replan_every=args.replan_every))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -133,8 +158,13 @@ def run(args) -> int:
             bar.update(1)
             bar.set_postfix(phase=rec.phase[0], balanced=rec.balance_duration)
 
+    from gpfactors.models.gp.threads import limited_threads
+
     try:
-        result = run_imitation(demos, config, seed=args.seed, progress=progress)
+        # one BLAS / torch thread: the loop is made of small matrix operations (the re-inferences
+        # of a closed-loop trial above all), which threads only slow down on a loaded machine
+        with limited_threads(1):
+            result = run_imitation(demos, config, seed=args.seed, progress=progress, push_test=args.push_test)
     finally:
         if bar is not None:
             bar.close()
@@ -144,11 +174,19 @@ def run(args) -> int:
     summary = {"motion": args.motion, "source": source, **result.to_dict(),
                "kinematic_replay_of": replayed, "n_repetitions": n_repetitions,
                "settings": {"bootstrap": args.bootstrap, "trials": args.trials, "particles": args.particles,
-                            "inference": args.inference, "stride": args.stride}}
+                            "inference": args.inference, "stride": args.stride, "loop": args.loop,
+                            "replan_every": args.replan_every, "push_test": args.push_test}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "
           f"final trial {result.final_trial} (RMS joint error {summary['final_rms_joint_error']:.3f} rad)")
+    print(f"{args.loop} loop: {summary['constrained_full_balances']} of {args.trials} constrained trials balanced for "
+          f"the whole motion" + (f"; median re-inference {summary['median_replan_seconds']:.3f} s"
+                                 if summary["median_replan_seconds"] is not None else ""))
+    if summary["push_test"] is not None:
+        pt = summary["push_test"]
+        print(f"push test ({pt['pushes']} pushes of {pt['impulse']:g} N s): balanced open loop {pt['open_loop_balanced']}, "
+              f"closed loop {pt['closed_loop_balanced']}")
     if args.json is not None:
         write_json_atomic(args.json, summary, indent=1)
         print(f"wrote {args.json}")

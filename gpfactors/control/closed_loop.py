@@ -35,9 +35,11 @@ from gpfactors.models.imitation.records import trial_states
 __all__ = ["PUSH_DIRECTIONS", "PUSH_IMPULSE", "ClosedLoopTrial", "Push", "StepwiseTrial", "push_schedule",
            "push_test", "run_closed_loop"]
 
-#: impulse of one push (N s): 1/30 s of 450 N on the torso (the 41 kg robot's centre of
-#: mass gets about 0.37 m/s)
-PUSH_IMPULSE = 15.0
+#: impulse of one push (N s): 1/30 s of 750 N on the torso (the 41 kg robot's centre of
+#: mass gets about 0.6 m/s). On the learned squat and one-leg motions the open loop falls
+#: after about half of the pushes of ``push_schedule(10, 63)`` (BENCHMARKS.md, section
+#: imitation); the late ones, in the squat's rise, it survives.
+PUSH_IMPULSE = 25.0
 #: push directions in the torso frame (x forward, y left), cycled over the pushes
 PUSH_DIRECTIONS = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
 
@@ -170,8 +172,9 @@ class ClosedLoopTrial:
 
 
 def _slice_steps(prev: np.ndarray, post: np.ndarray, stride: int) -> np.ndarray:
-    frac = (np.arange(1, stride + 1) / stride)[:, None]
-    return prev[None] + frac * (post - prev)[None]
+    # the arithmetic of records.slice_targets, one slice at a time
+    frac = (np.arange(1, stride + 1) / stride)[None, :, None]
+    return (prev[None, None] + frac * (post - prev)[None, None]).reshape(stride, -1)
 
 
 def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pushes: Sequence[Push] = (),
@@ -196,13 +199,15 @@ def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pu
     k = cfg.loop.replan_every
     prev = np.asarray(state.start_pose, dtype=np.float64)
     targets, executed, seconds, plans = [], [], [], [plan.copy()]
+    posts = space.decode(plan)      # decoded as a whole, as slice_targets does (bit-identical targets)
     for t in range(T):
         if closed and t > 0 and t % k == 0 and not trial.fallen:
             s_all = trial_states(space, trial.q, trial.d, stride, cfg.forward_model.average_sensors)
             plan, secs = replan_actions(state, t, s_all[-1], trial.q[-1], executed[-1], plan, rng)
             seconds.append(secs)
             plans.append(plan.copy())
-        post = space.decode(plan[t][None])[0]
+            posts = space.decode(plan)
+        post = posts[t]
         steps = _slice_steps(prev, post, stride)
         targets.append(steps)
         executed.append(plan[t].copy())

@@ -76,7 +76,9 @@ plt.show()
 # ## 2. The loop: kinematic replay, bootstrap, constrained trials
 #
 # `imitation_init` / `imitation_step` are the loop's init/step; the first step runs all
-# bootstrap trials (in parallel), each later step one constrained trial.
+# bootstrap trials (in parallel), each later step one constrained trial, executed closed
+# loop (the default, section 6): its actions are re-inferred from the measured state after
+# every slice.
 
 # %%
 config = ImitationConfig(trials=TrialSettings(bootstrap=BOOTSTRAP, constrained=CONSTRAINED, workers=0 if CI else None),
@@ -92,7 +94,7 @@ while len(state.trials) < BOOTSTRAP + CONSTRAINED:
     for r in records:
         print(f"trial {r.index:2d} {r.phase:11s} balanced {r.balance_duration:2d}/{state.motion_length}  "
               f"sum log P(b|d) {r.balance_loglik:8.1f}  RMS joint error {r.rms_joint_error:.3f} rad  "
-              f"inference {r.inference_seconds:.1f} s")
+              f"inference {r.inference_seconds:.1f} s, {r.replans} re-inferences")
 print(f"{len(state.data)} transitions in the data set, {time.perf_counter() - t0:.0f} s")
 
 # %% [markdown]
@@ -210,4 +212,64 @@ for j, c in (("right_hip_y", "tab:green"), ("right_knee", "tab:purple"), ("right
     ax.plot(np.degrees(state.targets[best][:, i]), color=c, label=f"{j} (inferred)")
 ax.set_xlabel("control step"); ax.set_ylabel("deg"); ax.legend(fontsize=7, ncol=2)
 ax.set_title(f"trial {state.trials[best].index}: balanced {state.trials[best].balance_duration}/{state.motion_length}")
+plt.show()
+
+# %% [markdown]
+# ## 6. Open vs closed loop
+#
+# The loop above ran closed loop (`LoopSettings(mode="closed")`, the default): during a
+# constrained trial, after every slice the measured state (joint angles, gyro, foot
+# pressures) conditions the DBN of the remaining slices and their actions are inferred
+# again, warm-started from the current plan (`gpfactors.control.closed_loop`). The paper
+# plans once and executes open loop (`mode="open"`). Here, on the loop's final models, the
+# same plans are executed both ways: the plan inferred from the start state (as a
+# constrained trial's) for a few sensor-noise seeds. Small settings keep this section to a
+# few seconds per trial; `python benchmarks/imitation.py` gives the figures over whole
+# loops (BENCHMARKS.md, section imitation).
+
+# %%
+from gpfactors.control.closed_loop import push_schedule, push_test, run_closed_loop
+from gpfactors.models.imitation.planning import infer_actions
+
+plan, _, _ = infer_actions(state, np.random.default_rng(0))
+N_RUNS = 2 if CI else 4
+runs = {mode: [run_closed_loop(state, plan, 100 + i, closed=(mode == "closed")) for i in range(N_RUNS)]
+        for mode in ("open", "closed")}
+for mode, rs in runs.items():
+    print(f"{mode:6s} loop: balanced {[r.result.balance_duration for r in rs]} of {state.motion_length} steps; "
+          f"re-inferences per trial {[r.replans for r in rs]}")
+times = [s for r in runs["closed"] for s in r.replan_seconds]
+if times:
+    print(f"median re-inference {np.median(times):.3f} s (a slice lasts {config.stride / 30:.3f} s)")
+
+# %% [markdown]
+# ### Pushed trials
+#
+# The final motion under the fixed push set of `push_schedule` (one push per trial, held
+# for one control step, forward / backward / left / right in turn), executed open loop
+# (its joint targets) and closed loop (its actions re-inferred after the push).
+
+# %%
+N_PUSHES = 2 if CI else 4
+k = int(np.argmax([(t.balance_duration, -t.rms_joint_error) for t in state.trials]))
+pt = push_test(state, state.actions[k], state.targets[k], N_PUSHES)
+for p, o, c in zip(pt["schedule"], pt["open_loop_durations"], pt["closed_loop_durations"]):
+    print(f"push at step {p['step']:2d}, force {np.round(p['force'], 0)} N: balanced open {o:2d}, closed {c:2d}")
+print(f"balanced for the whole motion: open loop {pt['open_loop_balanced']}, closed loop "
+      f"{pt['closed_loop_balanced']} of {pt['pushes']}")
+
+# %% [markdown]
+# ### Joint tracking against the human motion
+#
+# The measured knee angle of one open-loop and one closed-loop trial of the same plan
+# against the human's (until a fall, if any).
+
+# %%
+fig, ax = plt.subplots(figsize=(7, 3))
+i = JOINT_NAMES.index("right_knee")
+ax.plot(np.degrees(state.motion[:, i]), "k--", label="human")
+for mode, colour in (("open", "tab:red"), ("closed", "tab:blue")):
+    q = runs[mode][0].result.q
+    ax.plot(np.arange(1, len(q)), np.degrees(q[1:, i]), color=colour, label=f"{mode} loop (measured)")
+ax.set_xlabel("control step"); ax.set_ylabel("right knee (deg)"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
 plt.show()

@@ -14,7 +14,8 @@ inference method (``inference``) and one small frozen dataclass per concern::
                         state_draws=16, selection="sequence"),
         sequence=SequenceSelection(candidates=100, anchor=True, rounds=3, variance_weight=4.0,
                                    beam=None),
-        loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None),
+        loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None,
+                          plan_sigma=None),
     )
 
 Every group checks its fields on construction (``ValueError`` naming the field), so a
@@ -220,12 +221,16 @@ class LoopSettings:
     max_iterations : Levenberg-Marquardt iterations of one MAP re-inference (>= 1).
     horizon : slices planned by one re-inference (None: all remaining slices; else at
         most this many, the plan beyond them kept).
+    plan_sigma : MAP re-inference: sd (latent units) of a Gaussian factor pulling each
+        remaining action towards the current plan (None: none), so that a re-inference
+        corrects the plan where the measured state asks for it instead of re-deciding it.
     """
 
     mode: str = "closed"
     replan_every: int = 1
     max_iterations: int = 8
     horizon: int | None = None
+    plan_sigma: float | None = None
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -233,6 +238,8 @@ class LoopSettings:
         _int("max_iterations", self.max_iterations, 1)
         if self.horizon is not None:
             _int("horizon", self.horizon, 1)
+        if self.plan_sigma is not None:
+            _positive("plan_sigma", self.plan_sigma)
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``

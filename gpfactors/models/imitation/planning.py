@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpfactors.factors import LinearGaussianFactor
 from gpfactors.inference import OptimizeOptions, nbp, optimize
 from gpfactors.models.imitation.dbn import ImitationDBN, build_imitation_graph
 from gpfactors.models.imitation.predictors import ScaledVariancePredictor
@@ -123,7 +124,8 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
     and ``measured_joints: (D,)`` (Eq. 4), ``a_0`` on ``previous_action: (d,)`` (the action
     of slice t-1, Eq. 5); started at ``plan[t:]`` and the forward model's mean rollout of
     it from the measured state. MAP: ``LoopSettings.max_iterations`` Levenberg-Marquardt
-    iterations (forward variance scaled as in ``infer_actions``); NBP: as in
+    iterations (forward variance scaled as in ``infer_actions``; with
+    ``LoopSettings.plan_sigma`` a Gaussian pull of each action towards the plan); NBP: as in
     ``infer_actions``, the current plan as the selection's anchor.
 
     plan : ``(T, d)`` the current plan; rng : NBP's draws.
@@ -156,6 +158,10 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
                                 message_tempering=cfg.nbp.tempering, state_draws=cfg.nbp.state_draws,
                                 previous_action=previous_action)
     if is_map:
+        if cfg.loop.plan_sigma is not None:
+            var = np.full(d, cfg.loop.plan_sigma ** 2)
+            for k, a in zip(dbn.actions, init):
+                dbn.graph.add(LinearGaussianFactor(k, np.eye(d), var, measured=a))
         values = optimize(dbn.graph, dbn.initial, OptimizeOptions(max_iterations=cfg.loop.max_iterations))
         actions = np.stack([values.atVector(k) for k in dbn.actions])
     else:

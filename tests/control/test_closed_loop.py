@@ -1,0 +1,175 @@
+"""Closed-loop execution of the imitation loop's trials (real humanoid trials, tiny settings)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
+                                           run_closed_loop)
+from gpfactors.control.imitation_trials import execute, trial_seed
+from gpfactors.control.imitation_loop import held_out_error, imitation_init, imitation_step, run_imitation
+from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, NBPSettings,
+                                               TrialSettings)
+from gpfactors.models.imitation.planning import infer_actions, replan_actions
+from gpfactors.models.imitation.records import trial_states
+from gpfactors.sim.demonstrations import make_demonstration
+from gpfactors.sim.humanoid import CONTROL_DT
+from gpfactors.sim.trials import run_trial, shared_world
+
+TINY = ImitationConfig(stride=3, trials=TrialSettings(bootstrap=3, constrained=1, workers=0),
+                       forward_model=ForwardModelSettings(gp_iterations=8), nbp=NBPSettings(particles=20))
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return make_demonstration("squat", seed=0, length=24, n_repetitions=3).repetitions
+
+
+@pytest.fixture(scope="module")
+def learned(demos):
+    """The tiny loop's state after its bootstrap trials (a fitted forward model)."""
+    state = imitation_init(demos, TINY, seed=1)
+    state, _ = imitation_step(state)
+    return state
+
+
+def test_stepwise_trial_reproduces_run_trial_with_and_without_a_push():
+    demo = make_demonstration("squat", seed=0, length=30, n_repetitions=1).repetitions[0]
+    for push in (None, (12, np.array([0.0, 400.0, 0.0]))):
+        ref = run_trial(demo, seed=4, stop_on_fall=True, push=push)
+        trial = StepwiseTrial(shared_world(), 4, 1.0)
+        for t, target in enumerate(demo):
+            force = push[1] if push is not None and push[0] == t else None
+            if trial.step(target, force):
+                break
+        got = trial.result(len(demo))
+        assert got.balance_duration == ref.balance_duration and got.fall_cause == ref.fall_cause
+        np.testing.assert_array_equal(got.q, ref.q)
+        np.testing.assert_array_equal(got.d, ref.d)
+        np.testing.assert_array_equal(got.joint_targets, ref.joint_targets)
+
+
+def test_push_schedule_is_fixed_and_checked():
+    pushes = push_schedule(10, 63)
+    assert len(pushes) == 10
+    assert [p.step for p in pushes] == sorted(p.step for p in pushes)
+    assert pushes[0].step == round(0.2 * 63) and pushes[-1].step == round(0.8 * 63)
+    for i, p in enumerate(pushes):
+        f = np.asarray(p.force)
+        assert np.linalg.norm(f) * CONTROL_DT == pytest.approx(PUSH_IMPULSE)
+        assert np.count_nonzero(f) == 1          # forward, backward, left, right in turn
+    assert np.sign(pushes[0].force[0]) == 1 and np.sign(pushes[1].force[0]) == -1
+    assert push_schedule(1, 40)[0].step == 20 and push_schedule(0, 40) == []
+    with pytest.raises(ValueError, match="n:"):
+        push_schedule(-1, 63)
+
+
+def test_loop_settings_are_checked_and_closed_by_default():
+    assert ImitationConfig().loop.mode == "closed" and ImitationConfig().loop.replan_every == 1
+    with pytest.raises(ValueError, match="mode"):
+        LoopSettings(mode="half")
+    with pytest.raises(ValueError, match="replan_every"):
+        LoopSettings(replan_every=0)
+    with pytest.raises(ValueError, match="loop"):
+        ImitationConfig(loop="closed")
+
+
+def test_an_unchanged_plan_executes_the_open_loop_targets(learned):
+    """Open (closed=False): the stepwise execution of a plan is run_trial of its slice targets."""
+    plan = learned.actions[0]
+    run = run_closed_loop(learned, plan, 2, closed=False)
+    assert run.replans == 0
+    targets, (ref,) = execute(learned, [plan], [2])
+    np.testing.assert_allclose(run.targets, targets[0], atol=1e-12)
+    assert run.result.balance_duration == ref.balance_duration
+    np.testing.assert_array_equal(run.result.d, ref.d)
+
+
+@pytest.mark.slow
+def test_closed_loop_replans_every_k_slices_from_the_measured_state(learned):
+    rng = np.random.default_rng(0)
+    plan, _, _ = infer_actions(learned, rng)
+    run = run_closed_loop(learned, plan, 4, closed=True, rng=rng)
+    T = learned.n_slices
+    n_done = min(T, run.result.balance_duration // learned.config.stride + 1)
+    assert run.replans == n_done - 1 and len(run.replan_seconds) == run.replans
+    assert all(s > 0 for s in run.replan_seconds)
+    assert run.actions.shape == plan.shape and run.targets.shape == (learned.motion_length, 21)
+    # slice t executed the plan of the re-inference at t (the executed slices stay as they were)
+    for t in range(1, n_done):
+        np.testing.assert_array_equal(run.actions[t], run.plans[t][t])
+        np.testing.assert_array_equal(run.plans[t][:t], run.actions[:t])
+    # every 2 slices: half the re-inferences
+    st2 = replace(learned, config=replace(learned.config, loop=LoopSettings(replan_every=2)))
+    run2 = run_closed_loop(st2, plan, 4, closed=True, rng=np.random.default_rng(0))
+    n2 = min(T, run2.result.balance_duration // learned.config.stride + 1)
+    assert run2.replans == (n2 - 1) // 2
+
+
+def test_replan_conditions_on_the_measured_state(learned):
+    """The re-inferred actions follow the measured state: a different d_t, other actions."""
+    plan = learned.actions[0]
+    s = trial_states(learned.space, learned.start_joints[None], learned.start_state[None, 4:], 1)[0]
+    a, secs = replan_actions(learned, 3, s, learned.start_joints, plan[2], plan, np.random.default_rng(0))
+    np.testing.assert_array_equal(a[:3], plan[:3])
+    assert secs > 0 and np.all(np.isfinite(a))
+    s2 = s.copy()
+    s2[4] += 1.0                    # the torso rolling at 1 rad/s
+    b, _ = replan_actions(learned, 3, s2, learned.start_joints, plan[2], plan, np.random.default_rng(0))
+    assert np.abs(b[3:] - a[3:]).max() > 1e-4
+    with pytest.raises(ValueError, match="t:"):
+        replan_actions(learned, 0, s, learned.start_joints, plan[0], plan, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="measured_state"):
+        replan_actions(learned, 3, s[:5], learned.start_joints, plan[2], plan, np.random.default_rng(0))
+
+
+def test_held_out_forward_model_error_has_the_pinned_keys(learned):
+    err = held_out_error(learned)
+    assert set(err) == {"1", "5", "10"}
+    assert err["1"] > 0 and err["5"] >= 0
+    assert err["10"] is None         # 8 slices: no trial is 10 slices long
+
+
+@pytest.mark.slow
+def test_push_test_counts_both_modes(learned):
+    k = int(np.argmax([t.balance_duration for t in learned.trials]))
+    out = push_test(learned, learned.actions[k], learned.targets[k], 2)
+    assert out["pushes"] == 2 and len(out["schedule"]) == 2
+    T = learned.motion_length
+    assert out["open_loop_balanced"] == sum(d >= T for d in out["open_loop_durations"])
+    assert out["closed_loop_balanced"] == sum(d >= T for d in out["closed_loop_durations"])
+    # the open-loop count is run_trial's under the same push
+    p = out["schedule"][0]
+    ref = run_trial(learned.targets[k], seed=trial_seed(learned.seed, 1000), stop_on_fall=True,
+                    push=(p["step"], np.asarray(p["force"])))
+    assert ref.balance_duration == out["open_loop_durations"][0]
+
+
+@pytest.mark.slow
+def test_run_imitation_logs_the_replans_and_the_new_keys(demos):
+    res = run_imitation(demos, TINY, seed=5, push_test=1)
+    summary = res.to_dict()
+    assert summary["loop"] == "closed"
+    con = [t for t in summary["trials"] if t["phase"] == "constrained"]
+    assert all(t["replans"] >= 1 for t in con) and all(t["replans"] == 0 for t in summary["trials"][:3])
+    assert summary["constrained_full_balances"] == sum(t["balance_duration"] == 24 for t in con)
+    assert summary["median_replan_seconds"] > 0
+    assert set(summary["forward_model_error"]) == {"1", "5", "10"}
+    assert summary["push_test"]["pushes"] == 1
+    assert {"open_loop_balanced", "closed_loop_balanced"} <= set(summary["push_test"])
+    with pytest.raises(ValueError, match="push_test"):
+        run_imitation(demos, TINY, seed=5, push_test=-1)
+
+
+@pytest.mark.slow
+def test_open_loop_is_the_papers_loop(demos):
+    """--loop open: no replans, and the constrained trial is the open-loop execution of its plan."""
+    cfg = replace(TINY, loop=LoopSettings(mode="open"))
+    res = run_imitation(demos, cfg, seed=5)
+    con = [t for t in res.trials if t.phase == "constrained"]
+    assert res.to_dict()["loop"] == "open" and all(t.replans == 0 for t in con)
+    assert res.to_dict()["median_replan_seconds"] is None
+    st = res.state
+    ref = run_trial(st.targets[-1], seed=trial_seed(5, con[-1].index), stop_on_fall=True)
+    assert ref.balance_duration == con[-1].balance_duration
