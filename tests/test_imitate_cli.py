@@ -16,9 +16,14 @@ def test_imitate_writes_log_plots_and_a_replayable_motion(tmp_path):
                                    make_demonstration("squat", seed=0, length=21).repetitions[0])
     out = tmp_path / "run"
     rc = main(["imitate", "--motion", str(motion), "--bootstrap", "2", "--trials", "1", "--workers", "0",
-               "--no-progress", "--json", str(tmp_path / "log.json"), "--out", str(out)])
+               "--push-test", "1", "--no-progress", "--json", str(tmp_path / "log.json"), "--out", str(out)])
     assert rc == 0
     log = json.loads((tmp_path / "log.json").read_text())
+    assert log["loop"] == "closed" and log["trials"][-1]["replans"] >= 1
+    assert log["constrained_full_balances"] == int(log["trials"][-1]["balance_duration"] == 21)
+    assert set(log["forward_model_error"]) == {"1", "5", "10"}
+    assert {"pushes", "open_loop_balanced", "closed_loop_balanced"} <= set(log["push_test"])
+    assert log["push_test"]["pushes"] == 1
     assert [t["phase"] for t in log["trials"]] == ["bootstrap", "bootstrap", "constrained"]
     assert [t["index"] for t in log["trials"]] == [1, 2, 3]
     for t in log["trials"]:
@@ -40,6 +45,41 @@ def test_imitate_rejects_bad_arguments(capsys):
     assert capsys.readouterr().err.startswith("gpfactors imitate: error: --trials: ")
     assert main(["imitate", "--motion", "no_such_motion.json", "--no-progress"]) == 2
     assert capsys.readouterr().err.startswith("gpfactors imitate: error: --motion: ")
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--loop", "half"], "argument --loop: "),
+    (["--push-test", "-1"], "--push-test: "),
+    (["--replan-every", "0"], "--replan-every: "),
+])
+def test_imitate_rejects_bad_loop_settings(capsys, argv, flag):
+    try:
+        rc = main(["imitate", *argv, "--no-progress"])
+    except SystemExit as exit_:       # argparse's choices
+        rc = exit_.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"gpfactors imitate: error: {flag}") and err.count("\n") == 1
+
+
+def test_imitate_rejects_a_clip_that_does_not_parse(tmp_path, capsys):
+    clip = tmp_path / "humanoid3d_broken.txt"
+    clip.write_text('{"Loop": "wrap", "Frames": [[0.1, 1, 2]]}')
+    assert main(["imitate", "--motion", str(clip), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gpfactors imitate: error: --motion: ") and "frames of 44 numbers" in err
+    assert err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_imitate_open_loop_has_no_replans(tmp_path):
+    motion = save_joint_trajectory(tmp_path / "short_squat.json",
+                                   make_demonstration("squat", seed=0, length=21).repetitions[0])
+    assert main(["imitate", "--motion", str(motion), "--bootstrap", "2", "--trials", "1", "--workers", "0",
+                 "--loop", "open", "--push-test", "0", "--no-progress", "--json", str(tmp_path / "log.json")]) == 0
+    log = json.loads((tmp_path / "log.json").read_text())
+    assert log["loop"] == "open" and [t["replans"] for t in log["trials"]] == [0, 0, 0]
+    assert log["push_test"] is None and log["median_replan_seconds"] is None
 
 
 @pytest.mark.slow

@@ -251,7 +251,7 @@ if times:
 
 # %%
 N_PUSHES = 2 if CI else 4
-k = int(np.argmax([(t.balance_duration, -t.rms_joint_error) for t in state.trials]))
+k = max(range(len(state.trials)), key=lambda i: (state.trials[i].balance_duration, -state.trials[i].rms_joint_error))
 pt = push_test(state, state.actions[k], state.targets[k], N_PUSHES)
 for p, o, c in zip(pt["schedule"], pt["open_loop_durations"], pt["closed_loop_durations"]):
     print(f"push at step {p['step']:2d}, force {np.round(p['force'], 0)} N: balanced open {o:2d}, closed {c:2d}")
