@@ -24,7 +24,7 @@ def demos():
 
 
 def _log(result):
-    timing = {"inference_seconds"}
+    timing = {"inference_seconds", "replan_seconds"}
     return [{k: v for k, v in t.to_dict().items() if k not in timing} for t in result.trials]
 
 
