@@ -69,7 +69,7 @@ def push_schedule(n: int, motion_length: int, impulse: float = PUSH_IMPULSE) -> 
     out = []
     for i in range(int(n)):
         frac = 0.5 if n == 1 else 0.2 + 0.6 * i / (n - 1)
-        step = min(T - 1, int(round(T * frac)))
+        step = min(T - 1, round(T * frac))
         f = impulse / CONTROL_DT
         out.append(Push(step, tuple(float(f * c) for c in PUSH_DIRECTIONS[i % len(PUSH_DIRECTIONS)])))
     return out
@@ -191,7 +191,7 @@ def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pu
     cfg = state.config
     space, stride = state.space, cfg.stride
     plan = np.asarray(plan, dtype=np.float64).copy()
-    T, d = plan.shape
+    T = plan.shape[0]
     rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence([state.seed, 9, index]))
     forces = {p.step: p.force for p in pushes}
     trial = StepwiseTrial(shared_world(), trial_seed(state.seed, index) if seed is None else seed,

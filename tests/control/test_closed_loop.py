@@ -173,3 +173,30 @@ def test_open_loop_is_the_papers_loop(demos):
     st = res.state
     ref = run_trial(st.targets[-1], seed=trial_seed(5, con[-1].index), stop_on_fall=True)
     assert ref.balance_duration == con[-1].balance_duration
+
+
+def test_the_remaining_slices_dbn_ties_a0_to_the_action_executed_last(demos):
+    from gpfactors.models.imitation.action_space import ActionSpace
+    from gpfactors.models.imitation.dbn import ImitationNoise, build_imitation_graph
+
+    space = ActionSpace.fit(demos, 4)
+    m = np.mean(demos, axis=0)[2::3][:4]
+    prev = np.array([0.3, -0.2, 0.1, 0.0])
+    a = build_imitation_graph(space, m, previous_action=prev)
+    b = build_imitation_graph(space, m)
+    assert a.factor_counts == b.factor_counts
+    # the prior on a_0 is N(prev, sigma_a^2) instead of the broad N(0, sigma_a0^2)
+    import gtsam
+
+    def err(dbn, a0):
+        v = gtsam.Values(dbn.initial)
+        v.update(dbn.actions[0], a0)
+        return dbn.graph.error(v)
+
+    da = err(a, prev + [0.1, 0, 0, 0]) - err(a, prev)
+    db = err(b, prev + [0.1, 0, 0, 0]) - err(b, prev)
+    noise = ImitationNoise()
+    broad = 0.5 * (0.4 ** 2 - 0.3 ** 2) / noise.sigma_a0 ** 2
+    assert da - db == pytest.approx(0.5 * (0.1 / noise.sigma_a) ** 2 - broad, rel=1e-9)
+    with pytest.raises(ValueError, match="previous_action"):
+        build_imitation_graph(space, m, previous_action=np.zeros(3))

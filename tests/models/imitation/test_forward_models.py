@@ -95,3 +95,40 @@ def test_balance_loglik_holds_the_last_row_after_a_fall():
     z = 0.1 / used
     expect = np.sum(-np.log(used) - 0.5 * np.log(2 * np.pi)) * 5 - 4 * np.sum(0.5 * z * z)
     assert balance_loglik(d, sig, 5) == pytest.approx(expect)
+
+
+def _chain(seed, n, trial, offset=0.0):
+    """One trial's chained tuples s_{j+1} = f(s_j, a_j) (+ offset on the d part)."""
+    rng = np.random.default_rng(seed)
+    A = 0.5 * rng.standard_normal((n, 4))
+    S = [0.3 * rng.standard_normal(10)]
+    for a in A:
+        s = S[-1]
+        S.append(s + 0.1 * np.concatenate([a, np.tanh(s[4:])]) + np.r_[np.zeros(4), np.full(6, offset)])
+    S = np.stack(S)
+    return S[:-1], A, S[1:], trial
+
+
+def test_k_slice_errors_roll_out_held_out_trials():
+    from gpfactors.models.imitation.forward_models import k_slice_errors
+
+    data = TransitionData.empty(10, 4)
+    for i in range(6):
+        data = data.add(*_chain(i, 12, i + 1))
+    data = data.add(*_chain(10, 12, 7))                  # like the training trials
+    data = data.add(*_chain(11, 12, 8, offset=0.3))       # another system: its d drifts by 0.3 per slice
+    train = data.subset(np.nonzero(data.trial <= 6)[0])
+    m = ForwardModels.fit(train, 4, None, True, 20)
+    good = k_slice_errors(m, data, [7])
+    bad = k_slice_errors(m, data, [8])
+    assert set(good) == {"1", "5", "10"} and all(v is not None for v in good.values())
+    # (measured: good 0.06 / 0.38 / 1.0, bad 0.41 / 2.1 / 3.3)
+    assert good["1"] < 0.15 and all(bad[k] > 3 * good[k] for k in good)
+    assert bad["1"] < bad["5"] < bad["10"]             # the drift accumulates over the rollout
+    # the 1-slice error is the RMS of the one-step mean prediction over all components
+    idx = np.nonzero(data.trial == 7)[0]
+    mu, _ = m.forward.mean_var(np.hstack([data.S[idx], data.A[idx]]))
+    assert good["1"] == pytest.approx(float(np.sqrt(np.mean((mu - data.S_next[idx]) ** 2))))
+    assert k_slice_errors(m, data, [7], ks=(13,)) == {"13": None}
+    with pytest.raises(ValueError, match="ks"):
+        k_slice_errors(m, data, [7], ks=(0,))
