@@ -36,9 +36,9 @@ __all__ = ["PUSH_DIRECTIONS", "PUSH_IMPULSE", "ClosedLoopTrial", "Push", "Stepwi
            "push_test", "run_closed_loop"]
 
 #: impulse of one push (N s): 1/30 s of 750 N on the torso (the 41 kg robot's centre of
-#: mass gets about 0.6 m/s). On the learned squat and one-leg motions the open loop falls
-#: after about half of the pushes of ``push_schedule(10, 63)`` (BENCHMARKS.md, section
-#: imitation); the late ones, in the squat's rise, it survives.
+#: mass gets about 0.6 m/s). The learned squat and one-leg motions fall open loop after 4
+#: to 9 of the 10 pushes of ``push_schedule(10, 63)`` (BENCHMARKS.md, section imitation);
+#: the late ones, in the squat's rise, they survive.
 PUSH_IMPULSE = 25.0
 #: push directions in the torso frame (x forward, y left), cycled over the pushes
 PUSH_DIRECTIONS = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
