@@ -51,6 +51,7 @@ VERBS = {
     "evaluate": "evaluate",
     "replay": "replay",
     "imitate": "imitate",
+    "mpc": "mpc",
 }
 
 #: the packages of the ``sim`` extra, which every verb needs

@@ -1,0 +1,185 @@
+"""Model predictive control of the PyBullet cloth with learned models, under model mismatch.
+
+    python benchmarks/cloth_mpc.py [--quick] [--json PATH] [--cache DIR] [--references N]
+
+Training data (simulated in the nominal world, ``ClothParams()``: 8x8 nodes, 0.3 m,
+0.1 kg): random three-dimensional waypoint paths of both upper corners with holds
+(``simulate_paths("waypoints")``, 8 x 90 steps, seed 1) and butterfly swings that end in
+a hold (``simulate_paths("swing")``, 6 x 105 steps, seed 2): the swing presets alone never
+move the corners along x nor let the cloth come to rest, which *reach* needs. Models:
+CGPDM (100 Adam steps + 50 L-BFGS iterations), MoCGPDM (3 loops of 50 Adam steps) and,
+as the same controller's model for comparison, the linear latent baseline, all fitted on
+those trajectories. The trained models are cached under ``--cache`` (default: a folder in
+the system's temp directory) and reused by later runs with the same settings.
+
+References: swings that end in a hold, seed 3 (never seen in training), 105 steps
+(3.5 s). World: mass x1.3, stiffness x0.7 (damping x1). For each reference: *track* and
+*reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
+with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
+of the lower edge, 2 mm noise) with CGPDM and both solvers. Decisions run with one BLAS
+thread. ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
+MPPI with fewer samples.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _harness import parse_args, print_table, write_json  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from gpfactors.control.cloth_mpc import MPCOptions  # noqa: E402
+from gpfactors.control.cloth_mpc_data import simulate_paths  # noqa: E402
+from gpfactors.control.cloth_mpc_plant import ClothPlant  # noqa: E402
+from gpfactors.control.cloth_mpc_tasks import run_task  # noqa: E402
+from gpfactors.models.gp.threads import limited_threads  # noqa: E402
+
+MISMATCH = {"mass": 1.3, "stiffness": 0.7, "damping": 1.0}
+
+
+def _extra(parser):
+    parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "gpfactors_cloth_mpc",
+                        help="folder of cached trained models (default: %(default)s)")
+    parser.add_argument("--references", type=int, default=None, help="reference trajectories (default 2, quick 1)")
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return {"waypoints": (4, 90), "swings": (3, 105), "ref_steps": 60, "cgpdm": (60, 30),
+                "mocgpdm": (2, 30), "samples": 64, "iterations": 2}
+    return {"waypoints": (8, 90), "swings": (6, 105), "ref_steps": 105, "cgpdm": (100, 50),
+            "mocgpdm": (3, 50), "samples": 64, "iterations": 2}
+
+
+def training_data(s: dict):
+    return (simulate_paths("waypoints", s["waypoints"][0], seed=1, n_steps=s["waypoints"][1])
+            + simulate_paths("swing", s["swings"][0], seed=2, n_steps=s["swings"][1]))
+
+
+def _cached(cache: Path, name: str, s: dict, fit):
+    from gpfactors.models.cloth.model_io import load_model
+
+    key = hashlib.sha256(json.dumps([name, s], sort_keys=True, default=str).encode()).hexdigest()[:12]
+    path = cache / f"{name}_{key}.npz"
+    if path.is_file():
+        return load_model(path), 0.0, str(path)
+    t0 = time.perf_counter()
+    model = fit()
+    seconds = time.perf_counter() - t0
+    cache.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    return model, seconds, str(path)
+
+
+def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
+    from gpfactors.models.cloth.cgpdm import CGPDM
+    from gpfactors.models.cloth.mocgpdm import MoCGPDM
+
+    def fit_cgpdm():
+        m = CGPDM(latent_dim=5)
+        m.fit(data, adam_steps=s["cgpdm"][0], lbfgs_steps=s["cgpdm"][1])
+        return m
+
+    def fit_mocgpdm():
+        m = MoCGPDM(latent_dim=5, seed=0)
+        m.fit(data, loops=s["mocgpdm"][0], adam_steps=s["mocgpdm"][1])
+        return m
+
+    plants, info = {}, {}
+    for name, fit in (("cgpdm", fit_cgpdm), ("mocgpdm", fit_mocgpdm)):
+        with limited_threads(1):
+            model, seconds, path = _cached(cache, name, {k: s[k] for k in ("waypoints", "swings", name)}, fit)
+        plants[name] = ClothPlant.from_model(model)
+        info[name] = {"train_seconds": seconds, "file": path}
+    plants["linear_latent"] = ClothPlant.linear_latent(data)
+    return plants, info
+
+
+def main() -> int:
+    args = parse_args("cloth_mpc", __doc__.splitlines()[0], _extra)
+    s = settings(args.quick)
+    n_refs = args.references or (1 if args.quick else 2)
+    t_start = time.perf_counter()
+    data = training_data(s)
+    plants, train_info = train_models(s, args.cache, data)
+    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"])
+    base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
+    cases = []
+    for task in ("track", "reach"):
+        for model, solver, observe, noise in (("cgpdm", "sampling", None, 0.0), ("cgpdm", "graph", None, 0.0),
+                                              ("mocgpdm", "sampling", None, 0.0),
+                                              ("linear_latent", "sampling", None, 0.0),
+                                              ("cgpdm", "sampling", "lower_edge", 0.002),
+                                              ("cgpdm", "graph", "lower_edge", 0.002)):
+            cases.append((task, model, solver, observe, noise))
+    rows = []
+    for task, model, solver, observe, noise in cases:
+        per_ref = []
+        for ref in refs:
+            options = base.replace(solver=solver, iterations=3 if solver == "graph" else s["iterations"])
+            with limited_threads(1):
+                r = run_task(plants[model], ref.states, ref.controls, task, options, mismatch=MISMATCH,
+                             obs_noise=noise, observe=observe, seed=ref.index)
+            r.pop("episodes")
+            per_ref.append(r)
+        row = {"task": task, "model": model, "solver": solver, "observe": observe or "all", "obs_noise_m": noise}
+        for key in ("corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error",
+                    "replay_error", "step_ms"):
+            row[key] = float(np.mean([r[key] for r in per_ref]))
+        row["per_reference"] = per_ref
+        rows.append(row)
+        print(f"{task:5s} {model:13s} {solver:8s} {row['observe']:10s} corner {1000 * row['corner_rms_m']:.2f} mm "
+              f"(replay {1000 * row['replay_corner_rms_m']:.2f}, plan {1000 * row['open_loop_plan_corner_rms_m']:.2f})"
+              f" eq21 {row['tracking_error']:.2f}% step {row['step_ms']:.1f} ms", flush=True)
+    print_table([{k: v for k, v in r.items() if k != "per_reference"} for r in rows],
+                ["task", "model", "solver", "observe", "corner_rms_m", "replay_corner_rms_m",
+                 "open_loop_plan_corner_rms_m", "tracking_error", "replay_error", "step_ms"])
+    targets = check_targets(rows)
+    for name, ok in targets.items():
+        print(f"{'met' if ok else 'NOT met'}: {name}")
+    write_json(args.json, {"quick": args.quick, "settings": s, "mismatch": MISMATCH, "references": n_refs,
+                           "training": train_info, "rows": rows, "targets": targets,
+                           "loadavg": os.getloadavg()[0], "wall_s": time.perf_counter() - t_start})
+    return 0
+
+
+def check_targets(rows) -> dict:
+    def get(task, model, solver, observe="all"):
+        for r in rows:
+            if (r["task"], r["model"], r["solver"], r["observe"]) == (task, model, solver, observe):
+                return r
+        return None
+
+    out = {}
+    best_track = min((get("track", "cgpdm", s) for s in ("sampling", "graph")), key=lambda r: r["corner_rms_m"])
+    out["track: corner_rms_m <= 0.5x replay (CGPDM, best solver)"] = (
+        best_track["corner_rms_m"] <= 0.5 * best_track["replay_corner_rms_m"])
+    out["track: corner_rms_m <= 0.5x open-loop plan (CGPDM, best solver)"] = (
+        best_track["corner_rms_m"] <= 0.5 * best_track["open_loop_plan_corner_rms_m"])
+    out["track: corner_rms_m <= 0.01 m (CGPDM, best solver)"] = best_track["corner_rms_m"] <= 0.01
+    lin = get("track", "linear_latent", "sampling")["corner_rms_m"]
+    out["track: CGPDM and MoCGPDM beat linear_latent (sampling)"] = (
+        get("track", "cgpdm", "sampling")["corner_rms_m"] < lin and get("track", "mocgpdm", "sampling")["corner_rms_m"] < lin)
+    out["reach: corner_rms_m <= 0.01 m over the last second (CGPDM, best solver)"] = min(
+        get("reach", "cgpdm", s)["corner_rms_m"] for s in ("sampling", "graph")) <= 0.01
+    out["step_ms <= 50 median (H=10, CGPDM) for at least one solver"] = min(
+        get(t, "cgpdm", s)["step_ms"] for t in ("track", "reach") for s in ("sampling", "graph")) <= 50
+    ok = True
+    for t in ("track", "reach"):
+        for s in ("sampling", "graph"):
+            ok &= get(t, "cgpdm", s, "lower_edge")["corner_rms_m"] <= 1.5 * get(t, "cgpdm", s)["corner_rms_m"]
+    out["partial observation (lower edge, 2 mm) within 1.5x of full (CGPDM, each task and solver)"] = bool(ok)
+    return {k: bool(v) for k, v in out.items()}
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
