@@ -1,0 +1,177 @@
+"""Cloth MPC on small real problems: a tiny CGPDM, short references, the PyBullet cloth."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gpfactors.control.cloth_mpc import MPCController, MPCOptions
+from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
+from gpfactors.control.cloth_mpc_plant import ClothPlant
+from gpfactors.control.cloth_mpc_tasks import lower_corners, observed_mask, parse_mismatch, run_task
+from gpfactors.models.gp.threads import limited_threads
+from gpfactors.sim.cloth import ClothBlowUpError
+from mpc_model import reference, tiny_model
+
+MISMATCH = "mass=1.3,stiffness=0.7"
+KEYS = {"corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error", "replay_error",
+        "step_ms", "solver", "horizon", "mismatch"}
+
+
+@pytest.fixture(scope="module")
+def plant():
+    model, _, _ = tiny_model()
+    return ClothPlant.from_model(model)
+
+
+def test_options_name_the_bad_setting():
+    with pytest.raises(ValueError, match="^solver:"):
+        MPCOptions(solver="newton")
+    with pytest.raises(ValueError, match="^horizon:"):
+        MPCOptions(horizon=0)
+    with pytest.raises(ValueError, match="^history:"):
+        MPCOptions(history=1)
+    with pytest.raises(ValueError, match="^track_sigma:"):
+        MPCOptions(track_sigma=-1.0)
+
+
+def test_parse_mismatch():
+    assert parse_mismatch("mass=1.3, stiffness=0.7") == {"mass": 1.3, "stiffness": 0.7, "damping": 1.0}
+    assert parse_mismatch(None) == {"mass": 1.0, "stiffness": 1.0, "damping": 1.0}
+    for bad, what in (("mas=1.3", "unknown key"), ("mass=-1", "positive"), ("mass=x", "not a number"),
+                      ("mass=1,mass=2", "twice")):
+        with pytest.raises(ValueError, match=f"^mismatch: .*{what}"):
+            parse_mismatch(bad)
+
+
+def test_lift_inverts_reduce_on_the_training_controls(plant):
+    model, _, _ = tiny_model()
+    U = model.train_U
+    np.testing.assert_allclose(plant.lift(plant.reduce(U)), U, atol=1e-9)
+    V = np.random.default_rng(0).standard_normal((7, plant.r))
+    np.testing.assert_allclose(plant.reduce(plant.lift(V)), V, atol=1e-9)
+    M, m = plant.lift_linear()
+    np.testing.assert_allclose(V @ M + m, plant.lift(V), atol=1e-12)
+
+
+def test_batched_rollout_equals_the_models_rollout(plant):
+    model, _, data = tiny_model()
+    rng = np.random.default_rng(1)
+    x0, x1 = model.X[rng.integers(0, len(model.X), 3)], model.X[rng.integers(0, len(model.X), 3)]
+    U = np.stack([data[k].controls[:8] for k in range(3)])
+    X = plant.rollout(x0, x1, plant.reduce(U.reshape(-1, 6)).reshape(3, 8, plant.r))
+    for b in range(3):
+        Uk = np.vstack([np.zeros((1, 6)), U[b], np.zeros((1, 6))])  # rollout uses U[1 .. T-2]
+        np.testing.assert_allclose(X[b], model.rollout(x0[b], x1[b], Uk)[2:], rtol=1e-9, atol=1e-12)
+
+
+def test_readout_is_the_mapping_of_the_lower_corners(plant):
+    model, _, data = tiny_model()
+    X = model.X[:5]
+    corner = data[0].states[:5, 3 * 56:3 * 56 + 3]
+    full = model.map_to_observations(X, corner)
+    np.testing.assert_allclose(plant.readout(X) + plant.corner_offsets(corner), lower_corners(full, 8), atol=1e-10)
+    m, J = plant.readout_jacobian(X[:1])
+    eps = 1e-6
+    for i in range(plant.d):
+        e = np.zeros(plant.d)
+        e[i] = eps
+        fd = (plant.readout(X[:1] + e) - plant.readout(X[:1] - e)) / (2 * eps)
+        np.testing.assert_allclose(J[0, :, i], fd[0], rtol=1e-5, atol=1e-8)
+
+
+def _numerical(factor, batch, key, eps=1e-6):
+    out = []
+    for i in range(batch[key].shape[1]):
+        up = {k: v.copy() for k, v in batch.items()}
+        dn = {k: v.copy() for k, v in batch.items()}
+        up[key][0, i] += eps
+        dn[key][0, i] -= eps
+        out.append((factor.residual(up)[0][0] - factor.residual(dn)[0][0]) / (2 * eps))
+    return np.stack(out, 1)
+
+
+def test_corner_factors_jacobians_match_central_differences(plant):
+    rng = np.random.default_rng(2)
+    M, m = plant.lift_linear()
+    step = CornerStepFactor(1, 2, 3, M[:, :3], m[:3], 1e-3)
+    batch = {1: rng.standard_normal((1, 3)), 2: rng.standard_normal((1, 3)), 3: rng.standard_normal((1, plant.r))}
+    _, J = step.residual(batch, jacobians=True)
+    for k, key in enumerate((1, 2, 3)):
+        np.testing.assert_allclose(J[k][0], _numerical(step, batch, key), rtol=1e-6, atol=1e-6)
+    model, _, _ = tiny_model()
+    target = CornerTargetFactor(plant, 4, 5, rng.standard_normal(6) * 0.1, 0.01)
+    batch = {4: model.X[3:4].copy(), 5: rng.standard_normal((1, 3)) * 0.1}
+    _, J = target.residual(batch, jacobians=True)
+    for k, key in enumerate((4, 5)):
+        np.testing.assert_allclose(J[k][0], _numerical(target, batch, key), rtol=1e-5, atol=1e-5)
+
+
+def test_sampling_controller_beats_the_replay_under_mismatch(plant):
+    ref = reference()
+    options = MPCOptions(solver="sampling", samples=32, iterations=2)
+    with limited_threads(1):
+        r = run_task(plant, ref.states, ref.controls, "track", options, mismatch=MISMATCH, open_loop=False)
+    assert r["corner_rms_m"] < 0.8 * r["replay_corner_rms_m"], r
+    assert r["tracking_error"] < r["replay_error"]
+
+
+def test_both_solvers_report_finite_figures_with_the_pinned_keys(plant):
+    ref = reference()
+    for solver in ("graph", "sampling"):
+        options = MPCOptions(solver=solver, samples=16, iterations=2, horizon=5)
+        with limited_threads(1):
+            r = run_task(plant, ref.states[:15], ref.controls[:15], "reach", options, mismatch=MISMATCH)
+        episodes = r.pop("episodes")
+        assert KEYS <= set(r)
+        for key in KEYS - {"solver", "horizon", "mismatch"}:
+            assert math.isfinite(r[key]) and r[key] >= 0, (solver, key, r[key])
+        assert r["solver"] == solver and r["horizon"] == 5
+        assert set(episodes) == {"mpc", "replay", "open_loop_plan"}
+        assert episodes["mpc"].states.shape == (15, 192)
+
+
+def test_graph_solver_runs_on_partial_noisy_observations(plant):
+    ref = reference()
+    options = MPCOptions(solver="graph", iterations=2, horizon=4)
+    with limited_threads(1):
+        r = run_task(plant, ref.states[:10], ref.controls[:10], "track", options, mismatch=MISMATCH,
+                     obs_noise=0.002, observe="lower_edge", open_loop=False)
+    assert math.isfinite(r["corner_rms_m"]) and r["corner_rms_m"] < 0.05
+
+
+def test_observed_mask_and_controller_checks(plant):
+    mask = observed_mask(192, "lower_edge")
+    assert mask.sum() == 24 and mask[:24].all()
+    with pytest.raises(ValueError, match="^observe:"):
+        observed_mask(192, "top")
+    with pytest.raises(ValueError, match="^observed:"):
+        MPCController(plant, MPCOptions(), observed=np.ones(5, bool))
+
+
+def test_bad_reference_and_task_are_named(plant):
+    ref = reference()
+    with pytest.raises(ValueError, match="^reference:"):
+        run_task(plant, ref.states[:, :108], ref.controls, "track")
+    with pytest.raises(ValueError, match="^task:"):
+        run_task(plant, ref.states, ref.controls, "fold")
+    with pytest.raises(ValueError, match="^mismatch:"):
+        run_task(plant, ref.states, ref.controls, "track", mismatch="gravity=2")
+
+
+def test_a_cloth_that_blows_up_is_reported(plant):
+    ref = reference()
+    with pytest.raises(ClothBlowUpError, match="blew up"):
+        run_task(plant, ref.states[:5], ref.controls[:5], "track", MPCOptions(samples=8, iterations=1),
+                 mismatch="stiffness=10")
+
+
+def test_linear_latent_plant_runs_the_same_controller():
+    _, _, data = tiny_model()
+    lin = ClothPlant.linear_latent(data, latent_dim=4)
+    assert lin.grasp_node is None and lin.name == "linear_latent"
+    ref = reference()
+    with limited_threads(1):
+        r = run_task(lin, ref.states[:10], ref.controls[:10], "track", MPCOptions(samples=16, iterations=1),
+                     mismatch=MISMATCH, open_loop=False)
+    assert math.isfinite(r["corner_rms_m"])
