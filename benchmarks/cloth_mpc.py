@@ -17,7 +17,10 @@ References: swings that end in a hold, seed 3 (never seen in training), 105 step
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
 of the lower edge, 2 mm noise) with CGPDM and both solvers. Decisions run with one BLAS
-thread. ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
+thread; ``step_ms`` is the median wall time of a decision, ``step_cpu_ms`` its process CPU
+time (the machine's other jobs slow the wall time, much less the CPU time); ``plan_cost``
+the median cost of the plans under the model (the same formula for both solvers).
+``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
 MPPI with fewer samples.
 """
 
@@ -133,16 +136,18 @@ def main() -> int:
             per_ref.append(r)
         row = {"task": task, "model": model, "solver": solver, "observe": observe or "all", "obs_noise_m": noise}
         for key in ("corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error",
-                    "replay_error", "step_ms"):
+                    "replay_error", "step_ms", "step_cpu_ms", "plan_cost"):
             row[key] = float(np.mean([r[key] for r in per_ref]))
         row["per_reference"] = per_ref
         rows.append(row)
         print(f"{task:5s} {model:13s} {solver:8s} {row['observe']:10s} corner {1000 * row['corner_rms_m']:.2f} mm "
               f"(replay {1000 * row['replay_corner_rms_m']:.2f}, plan {1000 * row['open_loop_plan_corner_rms_m']:.2f})"
-              f" eq21 {row['tracking_error']:.2f}% step {row['step_ms']:.1f} ms", flush=True)
+              f" eq21 {row['tracking_error']:.2f}% step {row['step_ms']:.1f} ms (cpu {row['step_cpu_ms']:.1f})"
+              f" plan cost {row['plan_cost']:.3g}", flush=True)
     print_table([{k: v for k, v in r.items() if k != "per_reference"} for r in rows],
                 ["task", "model", "solver", "observe", "corner_rms_m", "replay_corner_rms_m",
-                 "open_loop_plan_corner_rms_m", "tracking_error", "replay_error", "step_ms"])
+                 "open_loop_plan_corner_rms_m", "tracking_error", "replay_error", "step_ms", "step_cpu_ms",
+                 "plan_cost"])
     targets = check_targets(rows)
     for name, ok in targets.items():
         print(f"{'met' if ok else 'NOT met'}: {name}")
@@ -173,6 +178,8 @@ def check_targets(rows) -> dict:
         get("reach", "cgpdm", s)["corner_rms_m"] for s in ("sampling", "graph")) <= 0.01
     out["step_ms <= 50 median (H=10, CGPDM) for at least one solver"] = min(
         get(t, "cgpdm", s)["step_ms"] for t in ("track", "reach") for s in ("sampling", "graph")) <= 50
+    out["step_cpu_ms <= 50 median (H=10, CGPDM) for at least one solver"] = min(
+        get(t, "cgpdm", s)["step_cpu_ms"] for t in ("track", "reach") for s in ("sampling", "graph")) <= 50
     ok = True
     for t in ("track", "reach"):
         for s in ("sampling", "graph"):

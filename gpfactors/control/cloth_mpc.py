@@ -207,8 +207,9 @@ class MPCController:
             from gpfactors.control.cloth_mpc_graph import GraphPlanner
 
             self.planner = GraphPlanner(plant, options, obs_noise)
+            self._scorer = SamplingPlanner(plant, options)  # the same cost for both solvers' plans
         else:
-            self.planner = SamplingPlanner(plant, options)
+            self.planner = self._scorer = SamplingPlanner(plant, options)
         self.freeze_disturbance = False
         self.reset()
 
@@ -250,7 +251,7 @@ class MPCController:
             Vh = np.array(([self.V_hist[0]] * W + self.V_hist)[-W:])
             V, X = self.planner.plan(Q, self.mask, Vh, corner, aims, self.v_prev)
             x_curr = X[W - 1]
-            self.costs.append(float("nan"))
+            self.costs.append(float(self._scorer.costs(X[W - 2], X[W - 1], corner, aims, self.v_prev, V[None])[0]))
         else:
             V = self.planner.plan(x_prev, x_curr, corner, aims, self.v_prev)
             self.costs.append(self.planner.last_cost)
@@ -347,12 +348,15 @@ class ModelWorld:
 @dataclass
 class Episode:
     """One run: ``states: (T, D)`` executed node positions, ``controls: (T, 6)`` (the last
-    row zero), ``step_ms: (n,)`` wall time of each decision, ``plan_cost: (n,)`` the
-    sampling solver's cost of its plan (NaN for the graph solver)."""
+    row zero), ``step_ms: (n,)`` wall time of each decision, ``step_cpu_ms: (n,)`` the
+    process CPU time of each (less sensitive to other load on the machine), ``plan_cost:
+    (n,)`` the cost (module docstring) of each decision's plan under the model, the same
+    formula for both solvers."""
 
     states: np.ndarray
     controls: np.ndarray
     step_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    step_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     plan_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -366,7 +370,7 @@ def run_episode(world, n_steps: int, controller: MPCController | None = None, re
     """
     T = int(n_steps)
     D = None
-    states, U, times = [], np.zeros((T, 6)), []
+    states, U, times, cpu = [], np.zeros((T, 6)), [], []
     rng = np.random.default_rng(0) if rng is None else rng
     for t in range(T):
         Y = world.observe()
@@ -380,10 +384,11 @@ def run_episode(world, n_steps: int, controller: MPCController | None = None, re
             H = controller.options.horizon
             idx = np.minimum(np.arange(t + 1, t + 1 + H), T - 1)
             seen = Y + noise * rng.standard_normal(D) if noise > 0 else Y
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             u = controller.decide(seen, world.corners, reference_lower[idx])
             times.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.process_time() - c0))
         world.apply(u)
         U[t] = u
     cost = np.array(controller.costs) if controller is not None else np.zeros(0)
-    return Episode(np.array(states), U, np.array(times), cost)
+    return Episode(np.array(states), U, np.array(times), np.array(cpu), cost)

@@ -19,8 +19,10 @@ observation on, no feedback after it, then executed in the world). Its figures
 - ``tracking_error`` / ``replay_error``: Eq. 21's per-step relative error (%) of the
   whole executed state against the reference's (*track*: step by step over 1 .. T-1;
   *reach*: against the reference's final state over the last second);
-- ``step_ms``: median wall time of one control decision; ``solver``, ``horizon``,
-  ``mismatch``.
+- ``step_ms``: median wall time of one control decision (``step_cpu_ms``: its process
+  CPU time, less sensitive to other jobs on the machine; ``plan_cost``: the median cost
+  of the solver's plans, in the units of the cost in :mod:`gpfactors.control.cloth_mpc`);
+  ``solver``, ``horizon``, ``mismatch``.
 """
 
 from __future__ import annotations
@@ -175,6 +177,8 @@ def run_task(plant, reference_states, reference_controls, task: str = "track", o
     else:
         out["open_loop_plan_corner_rms_m"] = None
     out["step_ms"] = float(np.median(mpc.step_ms))
+    out["step_cpu_ms"] = float(np.median(mpc.step_cpu_ms))
+    out["plan_cost"] = float(np.median(mpc.plan_cost))
     out["solver"] = options.solver
     out["horizon"] = int(options.horizon)
     out["mismatch"] = mism
