@@ -82,6 +82,7 @@ nav:
       - notebooks/05_mocgpdm.ipynb
       - notebooks/06_dynamic_imitation.ipynb
       - notebooks/07_torch_factors.ipynb
+      - notebooks/08_cloth_mpc.ipynb
   - Benchmarks: BENCHMARKS.md
   - API reference:
       - api/index.md

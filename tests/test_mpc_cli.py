@@ -5,10 +5,10 @@ import math
 
 import numpy as np
 import pytest
+from mpc_model import reference, tiny_model
 
 from gpfactors.cli import main
 from gpfactors.sim.dataset import write_cloth_dataset
-from mpc_model import reference, tiny_model
 
 KEYS = ["corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error", "replay_error",
         "step_ms", "solver", "horizon", "mismatch"]
@@ -76,7 +76,7 @@ def test_bad_input_is_one_line_naming_the_flag(files, capsys, change, flag):
 
 
 def test_unknown_task_model_of_another_kind_and_wrong_dimension(files, capsys, tmp_path):
-    model, ref, folder = files
+    model, ref, _ = files
     args = _args(model, ref, tmp_path / "x.json")
     bad_task = list(args)
     bad_task[bad_task.index("--task") + 1] = "fold"

@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if args.iterations is not None:
         changes["iterations"] = args.iterations
     options = MPCOptions(**changes)
-    model, plant, ref = _load(args)
+    _, plant, ref = _load(args)
     observe = None if args.observe == "all" else args.observe
     with limited_threads(1):
         result = run_task(plant, ref.states, ref.controls, args.task, options, mismatch=mismatch,

@@ -39,7 +39,7 @@ import numpy as np
 from gpfactors.control.cloth_mpc_plant import ClothPlant
 from gpfactors.sim.cloth import ClothParams, ClothWorld, StretchMonitor, grid_edges, settled_positions
 
-__all__ = ["MPCOptions", "MPCController", "SimWorld", "ModelWorld", "Episode", "run_episode", "SOLVERS"]
+__all__ = ["SOLVERS", "Episode", "MPCController", "MPCOptions", "ModelWorld", "SimWorld", "run_episode"]
 
 SOLVERS = ("graph", "sampling")
 
@@ -123,7 +123,7 @@ class MPCOptions:
         if not 0.0 <= self.disturbance_gain <= 1.0:
             raise ValueError(f"disturbance_gain: expected a number in [0, 1], got {self.disturbance_gain!r}")
 
-    def replace(self, **changes) -> "MPCOptions":
+    def replace(self, **changes) -> MPCOptions:
         return replace(self, **changes)
 
 
@@ -282,7 +282,7 @@ class SimWorld:
 
     def __init__(self, params: ClothParams, corner_a=None, context: str = ""):
         start = settled_positions(params)
-        a, b = params.corner_nodes
+        a = params.corner_nodes[0]
         if corner_a is not None:
             start = start + (np.asarray(corner_a, dtype=np.float64) - start[a])
         self.params = params

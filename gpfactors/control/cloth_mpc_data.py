@@ -25,7 +25,7 @@ from gpfactors.sim.cloth import ClothParams, simulate_corner_path
 from gpfactors.sim.dataset import ClothTrajectory
 from gpfactors.sim.trajectories import CornerPath, butterfly_path, minimum_jerk  # noqa: F401 (minimum_jerk: docs)
 
-__all__ = ["waypoint_path", "swing_then_hold_path", "simulate_paths", "MPC_BOX"]
+__all__ = ["MPC_BOX", "simulate_paths", "swing_then_hold_path", "waypoint_path"]
 
 #: half-widths (x, y, z) of the box of corner offsets the waypoint paths visit, in cloth sides
 MPC_BOX = (0.15, 0.35, 0.2)

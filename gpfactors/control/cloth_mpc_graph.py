@@ -178,7 +178,7 @@ class GraphPlanner:
         return V, X
 
     def _initial(self, Q, mask, V_hist, X_guess, H, v_prev):
-        p, W = self.plant, self.W
+        p = self.plant
         if self._last is not None and self._last[1].shape[0] == H:
             X, V = self._last
             X0 = np.vstack([X[1:], X[-1:]])

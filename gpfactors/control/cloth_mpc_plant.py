@@ -135,7 +135,7 @@ class ClothPlant:
 
     # ---- construction -----------------------------------------------------------------------
     @classmethod
-    def from_model(cls, model) -> "ClothPlant":
+    def from_model(cls, model) -> ClothPlant:
         """The plant of a trained :class:`~gpfactors.models.cloth.latent_model.LatentTrajectoryModel`."""
         for attr in ("mapping", "dynamics", "data", "latent_dim"):
             if getattr(model, attr, None) is None:
@@ -148,7 +148,7 @@ class ClothPlant:
                    Q_train=model.Yn, model=model)
 
     @classmethod
-    def linear_latent(cls, trajectories, latent_dim: int = 5) -> "ClothPlant":
+    def linear_latent(cls, trajectories, latent_dim: int = 5) -> ClothPlant:
         """The linear latent baseline (:class:`~gpfactors.models.cloth.baselines.LinearLatent`)
         fitted on ``trajectories``, as a plant in the world frame."""
         from gpfactors.models.cloth.baselines import LinearLatent, as_arrays

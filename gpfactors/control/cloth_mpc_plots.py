@@ -13,7 +13,7 @@ import numpy as np
 
 from gpfactors.sim.cloth_plot import plot_cloth
 
-__all__ = ["plot_against_reference", "animate_against_reference"]
+__all__ = ["animate_against_reference", "plot_against_reference"]
 
 
 def _limits(ax, *arrays) -> None:

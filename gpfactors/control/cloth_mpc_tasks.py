@@ -32,14 +32,22 @@ from dataclasses import replace
 
 import numpy as np
 
-from gpfactors.control.cloth_mpc import MPCController, MPCOptions, ModelWorld, SimWorld, run_episode
+from gpfactors.control.cloth_mpc import ModelWorld, MPCController, MPCOptions, SimWorld, run_episode
 from gpfactors.control.cloth_mpc_plant import lower_corner_nodes
 from gpfactors.errors import NumericalError
 from gpfactors.models.cloth.metrics import relative_error
 from gpfactors.sim.cloth import ClothParams
 
-__all__ = ["TASKS", "MISMATCH_KEYS", "parse_mismatch", "world_params", "lower_corners", "observed_mask",
-           "run_task", "corner_rms"]
+__all__ = [
+    "MISMATCH_KEYS",
+    "TASKS",
+    "corner_rms",
+    "lower_corners",
+    "observed_mask",
+    "parse_mismatch",
+    "run_task",
+    "world_params",
+]
 
 TASKS = ("track", "reach")
 MISMATCH_KEYS = ("mass", "stiffness", "damping")

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from mpc_model import reference, tiny_model
 
 from gpfactors.control.cloth_mpc import MPCController, MPCOptions
 from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
@@ -11,7 +12,6 @@ from gpfactors.control.cloth_mpc_plant import ClothPlant
 from gpfactors.control.cloth_mpc_tasks import lower_corners, observed_mask, parse_mismatch, run_task
 from gpfactors.models.gp.threads import limited_threads
 from gpfactors.sim.cloth import ClothBlowUpError
-from mpc_model import reference, tiny_model
 
 MISMATCH = "mass=1.3,stiffness=0.7"
 KEYS = {"corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error", "replay_error",
@@ -71,7 +71,7 @@ def test_readout_is_the_mapping_of_the_lower_corners(plant):
     corner = data[0].states[:5, 3 * 56:3 * 56 + 3]
     full = model.map_to_observations(X, corner)
     np.testing.assert_allclose(plant.readout(X) + plant.corner_offsets(corner), lower_corners(full, 8), atol=1e-10)
-    m, J = plant.readout_jacobian(X[:1])
+    _, J = plant.readout_jacobian(X[:1])
     eps = 1e-6
     for i in range(plant.d):
         e = np.zeros(plant.d)
