@@ -259,7 +259,8 @@ class ClothPlant:
         else:  # one batched dynamics call per step
             X = np.empty((B, H, self.d))
             prev, curr = x0, x1
-            mean = getattr(self.dynamics, "mean", None) or (lambda Z: self.dynamics.mean_var(Z)[0])
+            mean = (getattr(self.dynamics, "mean_batch", None) or getattr(self.dynamics, "mean", None)
+                    or (lambda Z: self.dynamics.mean_var(Z)[0]))
             for h in range(H):
                 nxt = curr + mean(np.hstack([prev, curr, V[:, h]]))
                 X[:, h] = nxt
