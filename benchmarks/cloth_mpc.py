@@ -4,15 +4,16 @@
 
 Training data (simulated in the nominal world, ``ClothParams()``: 8x8 nodes, 0.3 m,
 0.1 kg): random three-dimensional waypoint paths of both upper corners with holds
-(``simulate_paths("waypoints")``, 8 x 90 steps, seed 1) and butterfly swings that end in
-a hold (``simulate_paths("swing")``, 6 x 105 steps, seed 2): the swing presets alone never
+(``simulate_paths("waypoints")``, 8 x 90 steps, seed 1) and large butterfly swings at 60
+degrees that end in a hold (``simulate_paths("swing", amplitude="large")``: 2 s of swing,
+then 1.5 s still; 6 x 105 steps, seed 2): the swing presets alone never
 move the corners along x nor let the cloth come to rest, which *reach* needs. Models:
 CGPDM (100 Adam steps + 50 L-BFGS iterations), MoCGPDM (3 loops of 50 Adam steps) and,
 as the same controller's model for comparison, the linear latent baseline, all fitted on
 those trajectories. The trained models are cached under ``--cache`` (default: a folder in
 the system's temp directory) and reused by later runs with the same settings.
 
-References: swings that end in a hold, seed 3 (never seen in training), 105 steps
+References: large swings that end in a hold, seed 3 (never seen in training), 105 steps
 (3.5 s). World: mass x1.3, stiffness x0.7 (damping x1). For each reference: *track* and
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
@@ -57,15 +58,15 @@ def _extra(parser):
 
 def settings(quick: bool) -> dict:
     if quick:
-        return {"waypoints": (4, 90), "swings": (3, 105), "ref_steps": 60, "cgpdm": (60, 30),
+        return {"waypoints": (4, 90), "swings": (3, 105, "large"), "ref_steps": 60, "cgpdm": (60, 30),
                 "mocgpdm": (2, 30), "samples": 64, "iterations": 2}
-    return {"waypoints": (8, 90), "swings": (6, 105), "ref_steps": 105, "cgpdm": (100, 50),
+    return {"waypoints": (8, 90), "swings": (6, 105, "large"), "ref_steps": 105, "cgpdm": (100, 50),
             "mocgpdm": (3, 50), "samples": 64, "iterations": 2}
 
 
 def training_data(s: dict):
     return (simulate_paths("waypoints", s["waypoints"][0], seed=1, n_steps=s["waypoints"][1])
-            + simulate_paths("swing", s["swings"][0], seed=2, n_steps=s["swings"][1]))
+            + simulate_paths("swing", s["swings"][0], seed=2, n_steps=s["swings"][1], amplitude="large"))
 
 
 def _cached(cache: Path, name: str, s: dict, fit):
@@ -114,7 +115,7 @@ def main() -> int:
     t_start = time.perf_counter()
     data = training_data(s)
     plants, train_info = train_models(s, args.cache, data)
-    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"])
+    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"], amplitude="large")
     base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
     cases = []
     for task in ("track", "reach"):

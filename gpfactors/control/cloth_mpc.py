@@ -5,15 +5,18 @@ subset, optionally noisy), chooses the reduced controls ``v_t .. v_{t+H-1}`` (th
 control inputs: per-step displacements of the two upper corners, moved together as in
 the training data) that minimise
 
-    cost = 1/2 sum_h ||c(x_{t+1+h}, p_{t+1+h}) + d_t - ref_{t+1+h}||^2 / track_sigma^2
+    cost = 1/2 sum_h ||c(x_{t+1+h}, p_{t+1+h}) + d_t + i_t - ref_{t+1+h}||^2 / track_sigma^2
          + 1/2 sum_h ||v_{t+h} - v_still||^2 / control_sigma^2
          + 1/2 sum_h ||v_{t+h} - v_{t+h-1}||^2 / smooth_sigma^2
 
 (``c``: the model's lower corners at latent ``x`` and corner position ``p``; ``ref``: the
-reference's lower corners, or the target for *reach*; ``d_t``: the output-disturbance
-estimate, a low-pass of what the observed lower corners differ from the model's
-readout, which removes the steady offset a mismatched cloth leaves), executes the first
-and repeats. Two solvers (``MPCOptions.solver``):
+reference's lower corners, or the target for *reach*; ``i_t``: integral action, the
+clipped running sum of the observed lower corners' error to the reference times
+``integral_gain``, which removes the steady offset a mismatched cloth leaves (a heavier,
+softer cloth sags lower); ``d_t``: an optional output-disturbance estimate, a low-pass of
+what the observed lower corners differ from the model's readout, off by default
+(``disturbance_gain=0``: on the large swings the readout's own error at speed makes it
+noisy)), executes the first and repeats. Two solvers (``MPCOptions.solver``):
 
 - ``"graph"``: the MAP of a factor graph of GP dynamics, GP observation, smoothness and
   task factors (:mod:`gpfactors.control.cloth_mpc_graph`), by
@@ -69,7 +72,7 @@ class MPCOptions:
     history : int
         W, observed steps in the graph (>= 2).
     disturbance_gain : float
-        Gain of the output-disturbance low-pass in (0, 1]; 0 disables it.
+        Gain of the output-disturbance low-pass in [0, 1]; 0 (the default) disables it.
     integral_gain : float
         Integral action on the observed lower corners' error to the reference (>= 0, per
         step; 0 disables it); the integral is clipped at ``integral_limit`` metres.
@@ -91,11 +94,11 @@ class MPCOptions:
     track_sigma: float = 0.005
     control_sigma: float = 3.0
     smooth_sigma: float = 0.4
-    explore_sigma: float = 0.6
+    explore_sigma: float = 1.0
     temperature: float = 0.2
     history: int = 3
-    disturbance_gain: float = 0.3
-    integral_gain: float = 0.03
+    disturbance_gain: float = 0.0
+    integral_gain: float = 0.06
     integral_limit: float = 0.03
     obs_sigma: float = 0.002
     corner_sigma: float = 1e-4
