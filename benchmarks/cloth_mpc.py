@@ -18,9 +18,10 @@ References: large swings that end in a hold, seed 3 (never seen in training), 10
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
 of the lower edge, 2 mm noise) with CGPDM and both solvers. Decisions run with one BLAS
-thread; ``step_ms`` is the median wall time of a decision, ``step_cpu_ms`` its process CPU
-time (the machine's other jobs slow the wall time, much less the CPU time); ``plan_cost``
-the median cost of the plans under the model (the same formula for both solvers).
+thread. ``--amplitude small``: the same with the small swing preset. ``step_ms`` is the
+median wall time of a decision, ``step_cpu_ms`` its process CPU time (the machine's other
+jobs slow the wall time, much less the CPU time); ``plan_cost`` the median cost of the
+plans under the model (the same formula for both solvers).
 ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
 MPPI with fewer samples.
 """
@@ -54,19 +55,21 @@ def _extra(parser):
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "gpfactors_cloth_mpc",
                         help="folder of cached trained models (default: %(default)s)")
     parser.add_argument("--references", type=int, default=None, help="reference trajectories (default 2, quick 1)")
+    parser.add_argument("--amplitude", choices=["large", "small"], default="large",
+                        help="swing preset of the training swings and the references (default: %(default)s)")
 
 
-def settings(quick: bool) -> dict:
+def settings(quick: bool, amplitude: str = "large") -> dict:
     if quick:
-        return {"waypoints": (4, 90), "swings": (3, 105, "large"), "ref_steps": 60, "cgpdm": (60, 30),
+        return {"waypoints": (4, 90), "swings": (3, 105, amplitude), "ref_steps": 60, "cgpdm": (60, 30),
                 "mocgpdm": (2, 30), "samples": 64, "iterations": 2}
-    return {"waypoints": (8, 90), "swings": (6, 105, "large"), "ref_steps": 105, "cgpdm": (100, 50),
+    return {"waypoints": (8, 90), "swings": (6, 105, amplitude), "ref_steps": 105, "cgpdm": (100, 50),
             "mocgpdm": (3, 50), "samples": 64, "iterations": 2}
 
 
 def training_data(s: dict):
     return (simulate_paths("waypoints", s["waypoints"][0], seed=1, n_steps=s["waypoints"][1])
-            + simulate_paths("swing", s["swings"][0], seed=2, n_steps=s["swings"][1], amplitude="large"))
+            + simulate_paths("swing", s["swings"][0], seed=2, n_steps=s["swings"][1], amplitude=s["swings"][2]))
 
 
 def _cached(cache: Path, name: str, s: dict, fit):
@@ -110,12 +113,12 @@ def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
 
 def main() -> int:
     args = parse_args("cloth_mpc", __doc__.splitlines()[0], _extra)
-    s = settings(args.quick)
+    s = settings(args.quick, args.amplitude)
     n_refs = args.references or (1 if args.quick else 2)
     t_start = time.perf_counter()
     data = training_data(s)
     plants, train_info = train_models(s, args.cache, data)
-    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"], amplitude="large")
+    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"], amplitude=s["swings"][2])
     base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
     cases = []
     for task in ("track", "reach"):
