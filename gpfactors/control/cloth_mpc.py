@@ -251,7 +251,8 @@ class MPCController:
             self.V_hist.append(self.v_prev)
             W = o.history
             Q = np.array(([self.Q[0]] * W + self.Q)[-W:])
-            Vh = np.array(([self.V_hist[0]] * W + self.V_hist)[-W:])
+            before = np.array(([self.V_hist[0]] * W + self.V_hist)[-W:])  # row i: the control that led to Q[i]
+            Vh = np.vstack([before[1:], before[-1:]])  # row i: the control executed at Q[i]'s step
             V, X = self.planner.plan(Q, self.mask, Vh, corner, aims, self.v_prev)
             x_curr = X[W - 1]
             self.costs.append(float(self._scorer.costs(X[W - 2], X[W - 1], corner, aims, self.v_prev, V[None])[0]))
