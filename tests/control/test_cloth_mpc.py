@@ -107,9 +107,10 @@ def test_corner_factors_jacobians_match_central_differences(plant):
         np.testing.assert_allclose(J[k][0], _numerical(target, batch, key), rtol=1e-5, atol=1e-5)
 
 
-def test_sampling_controller_beats_the_replay_under_mismatch(plant):
+@pytest.mark.parametrize("solver", ["sampling", "graph"])
+def test_controller_beats_the_replay_under_mismatch(plant, solver):
     ref = reference()
-    options = MPCOptions(solver="sampling", samples=32, iterations=2)
+    options = MPCOptions(solver=solver, samples=32, iterations=2)
     with limited_threads(1):
         r = run_task(plant, ref.states, ref.controls, "track", options, mismatch=MISMATCH, open_loop=False)
     assert r["corner_rms_m"] < 0.8 * r["replay_corner_rms_m"], r
