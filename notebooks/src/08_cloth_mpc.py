@@ -33,7 +33,7 @@
 # those of a reference swing, given only its node positions) and **reach** (they go to the
 # reference's final lower-corner positions and stay).
 #
-# Small settings so that the notebook runs in about three minutes on 2 cores: a CGPDM
+# Small settings so that the notebook runs in under three minutes on 2 cores: a CGPDM
 # trained on 6 short simulated paths (about 400 points, a short schedule), one reference
 # of 60 steps, MPPI with 32 rollouts. The full comparison (more training data, MoCGPDM and
 # the linear baseline, partial observations) is `benchmarks/cloth_mpc.py` (BENCHMARKS.md,
@@ -150,6 +150,7 @@ plt.show()
 # %% [markdown]
 # Both solvers bring the lower corners much closer to the reference than replaying the
 # reference's own controls or executing a plan made once from the start: feedback (the
-# observed corners correct the model's output and an integral term removes the steady
-# sag offset of the heavier, softer cloth) does what the model alone cannot. With the
-# small model here the figures vary more than in `benchmarks/cloth_mpc.py`.
+# latent state is estimated again from every observation, and an integral term on the
+# observed lower corners' error removes the steady sag offset of the heavier, softer
+# cloth) does what the model alone cannot. With the small model and the small swing here
+# the figures differ from those of `benchmarks/cloth_mpc.py` (large swings, larger models).
