@@ -23,7 +23,7 @@ import numpy as np
 
 from gpfactors.sim.cloth import ClothParams, simulate_corner_path
 from gpfactors.sim.dataset import ClothTrajectory
-from gpfactors.sim.trajectories import CornerPath, butterfly_path, minimum_jerk  # noqa: F401 (minimum_jerk: docs)
+from gpfactors.sim.trajectories import CornerPath, butterfly_path
 
 __all__ = ["MPC_BOX", "simulate_paths", "swing_then_hold_path", "waypoint_path"]
 
