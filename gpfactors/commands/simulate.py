@@ -9,6 +9,12 @@ writes ``data/sim60/state_samples_sim_swing_<k>.csv`` and
 ``gpfactors.sim.dataset.load_cloth_dataset``). ``--json FILE`` also writes a summary:
 ``out``, ``tag``, ``trajectories``, ``steps``, ``state_dim``, ``angle``, ``amplitude``,
 ``seed``, ``max_stretch`` (the largest edge stretch ratio) and ``wall_s``.
+
+Each trajectory is one task (``--backend serial|process|ray``, ``--workers N``,
+``--ray-address ADDR``; see ``gpfactors.executors``): the files are the same for every
+backend and worker count. The files are written after every trajectory is simulated,
+the folder's manifest last, so a run stopped part way never leaves a dataset that loads
+as complete.
 """
 
 from __future__ import annotations
@@ -22,10 +28,23 @@ from pathlib import Path
 HELP = "Simulate datasets in the PyBullet worlds (cloth swings, in the real data's layout)."
 
 #: library argument names -> the flags that feed them (for error messages)
-FLAGS = {"n_side": "--nodes", "n_trajectories": "--trajectories", "n_steps": "--steps", "path": "--animate"}
+FLAGS = {"n_side": "--nodes", "n_trajectories": "--trajectories", "n_steps": "--steps", "path": "--animate",
+         "backend": "--backend", "workers": "--workers", "ray_address": "--ray-address"}
 
 #: the value of a bare ``--json`` (deprecated; the summary goes to stdout, as with ``--json -``)
 BARE_JSON = object()
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--backend``, ``--workers``, ``--ray-address`` (see ``gpfactors.executors``)."""
+    parser.add_argument("--backend", choices=("serial", "process", "ray"), default="process",
+                        help="where the tasks run: this process, local worker processes, or a Ray cluster "
+                             "(pip install \"gpfactors[ray]\"; default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes (default: the number of cores); with --backend ray, the most tasks "
+                             "in flight (default: as many as the cluster runs)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="the Ray cluster to join (default: $RAY_ADDRESS, else a local Ray started here)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cloth.add_argument("--out", type=Path, required=True, help="output folder (created)")
     cloth.add_argument("--tag", default="sim_swing", help="file tag (default: %(default)s)")
     cloth.add_argument("--npz", type=Path, default=None, help="also save all trajectories to this .npz")
-    cloth.add_argument("--workers", type=int, default=None, help="worker processes (default: the number of cores)")
+    add_backend_arguments(cloth)
     cloth.add_argument("--nodes", type=int, default=8, help="nodes per side (default: %(default)s -> 192-dim state)")
     cloth.add_argument("--size", type=float, default=0.3, help="side length, m (default: %(default)s)")
     cloth.add_argument("--mass", type=float, default=0.1, help="total mass, kg (default: %(default)s)")
@@ -78,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     trajs = make_swing_dataset(args.angle, args.amplitude, args.trajectories, args.seed, n_steps=args.steps,
                                params=params, workers=args.workers, progress=not args.no_progress,
-                               first_index=args.first_index)
+                               first_index=args.first_index, backend=args.backend, ray_address=args.ray_address)
     wall = time.perf_counter() - t0
     write_cloth_dataset(args.out, trajs, tag=args.tag)
     if args.npz is not None:

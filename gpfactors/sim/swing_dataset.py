@@ -3,21 +3,25 @@
 Trajectory ``k`` of a dataset with seed ``s`` draws its variation from
 ``numpy.random.SeedSequence(s, spawn_key=(k,))``, so it depends on ``(s, k)``, the
 angle, the amplitude and the cloth parameters only: never on how many trajectories are
-made, nor on how many worker processes make them.
+made, nor on the backend or the number of workers that make them
+(:mod:`gpfactors.executors`: each trajectory is one task, shipped as its settings and
+``(s, k)``; a worker keeps its PyBullet clients and settled cloth between tasks).
 """
 
 from __future__ import annotations
 
 import multiprocessing
-import os
 import time
+
 import numpy as np
+
+from gpfactors import executors
 
 from .cloth import ClothParams, simulate_corner_path
 from .dataset import ClothTrajectory
 from .trajectories import PRESETS, CornerPath, butterfly_path
 
-__all__ = ["swing_path", "simulate_swing", "make_swing_dataset", "default_workers"]
+__all__ = ["swing_path", "simulate_swing", "make_swing_dataset", "default_workers", "swing_options"]
 
 
 def swing_path(angle: float, amplitude: str, seed: int, index: int, params: ClothParams,
@@ -66,10 +70,7 @@ def simulate_swing(angle: float, amplitude: str = "small", seed: int = 0, index:
 
 def default_workers() -> int:
     """The number of worker processes used by default: the usable cores."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+    return executors.default_workers()
 
 
 def _run_one(job):
@@ -77,16 +78,49 @@ def _run_one(job):
     return simulate_swing(angle, amplitude, seed, index, params, n_steps)
 
 
+def _worker_init() -> None:
+    # a forked worker starts with its own PyBullet clients (those of its parent are dropped)
+    from . import cloth
+
+    cloth._IDLE_CLIENTS.clear()
+
+
+def swing_options(backend: str = "process", workers: int | None = None, ray_address: str | None = None,
+                  n_tasks: int | None = None) -> executors.ExecutorOptions:
+    """The executor options for simulating ``n_tasks`` swing trajectories: ``backend``
+    "process" with one worker (or one task) runs them in this process (``"serial"``). The
+    process workers are forked from this process where the platform allows it (they start
+    in milliseconds, with numpy and pybullet imported) and connect their own PyBullet
+    clients; elsewhere they are spawned."""
+    executors.check_backend(backend)
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers: expected >= 1, got {workers}")
+    if backend == "process":
+        workers = default_workers() if workers is None else int(workers)
+        if n_tasks is not None:
+            workers = min(workers, int(n_tasks))
+        if workers == 1:
+            backend = "serial"
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    return executors.ExecutorOptions(backend=backend, workers=workers, ray_address=ray_address, preload=(__name__,),
+                                     start_method=method, initializer=_worker_init)
+
+
 def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: int = 20, seed: int = 0, *,
                        n_steps: int | None = None, params: ClothParams | None = None,
                        workers: int | None = None, progress: bool = True,
-                       first_index: int = 0) -> list[ClothTrajectory]:
+                       first_index: int = 0, backend: str = "process", ray_address: str | None = None,
+                       executor: executors.Executor | None = None) -> list[ClothTrajectory]:
     """Simulate trajectories ``first_index .. first_index + n_trajectories - 1`` of one setting.
 
-    Runs them in ``workers`` processes (default: the number of cores; 1 runs them in
-    this process), with a tqdm progress bar when ``progress``. The result, sorted by
-    index, is the same for any number of workers. Returns ``ClothTrajectory`` objects
-    with ``states: (T, 3 * n_nodes)`` and ``controls: (T, 6)``.
+    Each trajectory is one task of a :mod:`gpfactors.executors` backend (``backend``:
+    "serial", "process" or "ray"; ``workers``: processes, default the number of cores, 1
+    runs them in this process; ``ray_address``: the Ray cluster), or of ``executor``, a
+    running one (its workers keep their PyBullet clients and settled cloth between
+    calls; ``backend``, ``workers`` and ``ray_address`` are then ignored). A tqdm progress
+    bar when ``progress``. The result, sorted by index, is the same for every backend and
+    number of workers. Returns ``ClothTrajectory`` objects with
+    ``states: (T, 3 * n_nodes)`` and ``controls: (T, 6)``.
     """
     params = ClothParams() if params is None else params
     if not (isinstance(n_trajectories, (int, np.integer)) and n_trajectories >= 1):
@@ -97,41 +131,19 @@ def make_swing_dataset(angle: float, amplitude: str = "small", n_trajectories: i
         raise ValueError(f"angle: expected degrees in (0, 180), got {angle!r}")
     if n_steps is not None and int(n_steps) < 1:
         raise ValueError(f"n_steps: expected >= 1, got {n_steps!r}")
-    workers = default_workers() if workers is None else int(workers)
-    if workers < 1:
-        raise ValueError(f"workers: expected >= 1, got {workers}")
     jobs = [(float(angle), amplitude, int(seed), first_index + k, params, n_steps) for k in range(n_trajectories)]
-    workers = min(workers, len(jobs))
+    names = [f"trajectory {first_index + k} (angle {angle:g}, {amplitude}, seed {seed})" for k in range(n_trajectories)]
+    options = None if executor is not None else swing_options(backend, workers, ray_address, len(jobs))
     bar = _progress(len(jobs), f"cloth {amplitude} {angle:g} deg", progress)
-    results = []
     try:
-        if workers == 1:
-            for job in jobs:
-                results.append(_run_one(job))
-                bar.update(1)
+        if executor is not None:
+            results = executor.map(_run_one, jobs, names=names, on_result=lambda i, r: bar.update(1))
         else:
-            with _pool_context().Pool(workers) as pool:
-                for traj in pool.imap_unordered(_run_one, jobs):
-                    results.append(traj)
-                    bar.update(1)
+            results = executors.run_tasks(_run_one, jobs, options, names=names,
+                                          on_result=lambda i, r: bar.update(1))
     finally:
         bar.close()
     return sorted(results, key=lambda t: t.index)
-
-
-def _pool_context():
-    """Worker processes that inherit no pybullet (or other) state from this process.
-
-    ``forkserver`` where the platform has it: one server imports numpy and this module once
-    and forks each worker from itself, which saves every worker the imports that ``spawn``
-    repeats; elsewhere ``spawn``. (PyBullet itself is imported in each worker, through
-    ``quiet_import.import_pybullet``, which keeps its banner off the terminal.)
-    """
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload([__name__])
-        return ctx
-    return multiprocessing.get_context("spawn")
 
 
 def _progress(total: int, desc: str, enabled: bool):

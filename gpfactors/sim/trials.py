@@ -19,7 +19,8 @@ completed before the fall (``fall_step``), or T when the robot never falls.
 Every trial starts from the same settled standing state (restored, not reloaded), and
 its sensor noise comes only from its ``seed``, so a result depends only on
 (joint_targets, seed, noise, solver_iterations): not on which process runs it, on the
-worker count, or on the trials run before it in the same process.
+backend (:mod:`gpfactors.executors`: a trial is shipped as its targets, seed and noise)
+or the worker count, or on the trials run before it in the same process.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gpfactors import executors
 from gpfactors.sim.humanoid import CONTROL_DT, N_JOINTS, STANDING_POSE, HumanoidWorld, add_sensor_noise
 from gpfactors.sim.humanoid_sensors import SensorNoise
 
@@ -183,34 +185,57 @@ def _worker_trial(args):
     return run_trial(targets, seed=seed, noise=noise, stop_on_fall=stop_on_fall, solver_iterations=solver_iterations)
 
 
-class TrialPool:
-    """Worker processes that keep their worlds between calls (for an imitation loop that
-    runs a batch of trials per iteration). Use as a context manager or ``close()`` it.
-
-    workers: number of processes (default: #CPUs); mp_context: start method (default
-    "fork" where available: needs no ``if __name__ == "__main__"`` guard; else "spawn").
-    """
-
-    def __init__(self, workers: int | None = None, mp_context: str | None = None):
+def trial_options(workers: int | None = None, mp_context: str | None = None, backend: str = "process",
+                  ray_address: str | None = None) -> executors.ExecutorOptions:
+    """Executor options for humanoid trials (:mod:`gpfactors.executors`): ``workers``
+    processes (default: #CPUs), started by ``mp_context`` (default "fork" where available:
+    needs no ``if __name__ == "__main__"`` guard; else "spawn"), each building its own world
+    once; or the ``"serial"`` / ``"ray"`` backend."""
+    executors.check_backend(backend)
+    if backend == "process":
         import multiprocessing
 
-        self.workers = int(workers or os.cpu_count() or 1)
-        if self.workers < 1:
+        workers = int(workers or os.cpu_count() or 1)
+        if workers < 1:
             raise ValueError(f"workers: expected >= 1, got {workers}")
         if mp_context is None:
             mp_context = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        self._pool = multiprocessing.get_context(mp_context).Pool(processes=self.workers, initializer=_worker_init)
+    return executors.ExecutorOptions(backend=backend, workers=workers, ray_address=ray_address,
+                                     start_method=mp_context if backend == "process" else None,
+                                     preload=(__name__,), initializer=_worker_init)
+
+
+class TrialPool:
+    """Workers that keep their worlds between calls (for an imitation loop that runs a
+    batch of trials per iteration). Use as a context manager or ``close()`` it.
+
+    workers: number of processes (default: #CPUs; with ``backend="ray"``: the most trials
+    in flight); mp_context: start method (default "fork" where available: needs no
+    ``if __name__ == "__main__"`` guard; else "spawn"); backend: "process" (default),
+    "serial" or "ray" (``ray_address``: the cluster), see :mod:`gpfactors.executors`. A
+    trial whose worker dies runs again once, then ``WorkerLostError`` names it.
+    """
+
+    def __init__(self, workers: int | None = None, mp_context: str | None = None, backend: str = "process",
+                 ray_address: str | None = None):
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers: expected >= 1, got {workers}")
+        self.options = trial_options(workers, mp_context, backend, ray_address)
+        self.workers = self.options.workers
+        self._executor = executors.make_executor(self.options)
 
     def run(self, targets_list, seeds=None, noise=1.0, stop_on_fall: bool = False,
             solver_iterations: int = 50) -> list[TrialResult]:
         """Like ``run_trials`` on this pool's workers; results in the order of ``targets_list``."""
-        jobs = _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations)
-        return self._pool.map(_worker_trial, jobs, chunksize=1)
+        return self._map(_jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations))
+
+    def _map(self, jobs) -> list[TrialResult]:
+        names = [f"trial {i} (noise seed {job[1]})" for i, job in enumerate(jobs)]
+        return self._executor.map(_worker_trial, jobs, names=names)
 
     def close(self) -> None:
         """Stop the workers."""
-        self._pool.close()
-        self._pool.join()
+        self._executor.close()
 
     def __enter__(self):
         return self
@@ -228,6 +253,42 @@ def _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations):
     return [(t, s, noise, stop_on_fall, solver_iterations) for t, s in zip(targets_list, seeds)]
 
 
+#: the backend ``run_trials`` uses without a pool (``use_backend``); None: a fresh local pool per call
+_DEFAULT: dict = {"backend": None, "ray_address": None, "pool": None, "key": None}
+
+
+def use_backend(backend: str | None, ray_address: str | None = None) -> None:
+    """Make ``run_trials`` (without ``pool``) run on ``backend`` ("process", "serial" or
+    "ray", at ``ray_address``) in one persistent pool per worker count, closed at exit or
+    at the next call; None restores a fresh local process pool per call. What the
+    command line's ``--backend`` / ``--ray-address`` set."""
+    if backend is not None:
+        executors.check_backend(backend)
+    _close_default()
+    _DEFAULT.update(backend=backend, ray_address=ray_address)
+
+
+def _close_default() -> None:
+    pool = _DEFAULT["pool"]
+    _DEFAULT.update(pool=None, key=None)
+    if pool is not None:
+        pool.close()
+
+
+def _default_pool(workers: int) -> TrialPool:
+    key = (workers, _DEFAULT["backend"], _DEFAULT["ray_address"])
+    if _DEFAULT["key"] != key:
+        _close_default()
+        if not _DEFAULT.get("atexit"):
+            import atexit
+
+            atexit.register(_close_default)
+            _DEFAULT["atexit"] = True
+        _DEFAULT.update(pool=TrialPool(workers, backend=_DEFAULT["backend"], ray_address=_DEFAULT["ray_address"]),
+                        key=key)
+    return _DEFAULT["pool"]
+
+
 def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, stop_on_fall: bool = False,
                solver_iterations: int = 50, mp_context: str | None = None,
                pool: TrialPool | None = None) -> list[TrialResult]:
@@ -236,21 +297,27 @@ def run_trials(targets_list, seeds=None, workers: int | None = None, noise=1.0, 
     targets_list: sequence of (T_i, 21) joint-target arrays (rad).
     seeds: one noise seed per trial (default 0, 1, 2, ...).
     workers: number of worker processes (default: min(#trials, #CPUs)); 0 or 1 runs them
-        in this process. The results do not depend on it (see the module docstring).
+        in this process (unless ``use_backend`` chose "ray"). The results do not depend on
+        it (see the module docstring).
     mp_context: multiprocessing start method (default "fork" where available: it needs no
         ``if __name__ == "__main__"`` guard in scripts; "spawn" elsewhere). Workers build
         their own world; a world of the parent process is never used by a child.
     pool: a ``TrialPool`` to run on (its workers keep their worlds; ``workers`` ignored).
+    Without ``pool``, the backend chosen by ``use_backend`` if any (one persistent pool),
+    else a fresh local pool for this call.
     Other arguments as in ``run_trial``. Returns a list of ``TrialResult``.
     """
     jobs = _jobs(targets_list, seeds, noise, stop_on_fall, solver_iterations)
     if pool is not None:
-        return pool._pool.map(_worker_trial, jobs, chunksize=1)
+        return pool._map(jobs)
     if workers is None:
         workers = min(len(jobs), os.cpu_count() or 1)
     if workers < 0:
         raise ValueError(f"workers: expected >= 0, got {workers}")
-    if workers <= 1 or len(jobs) <= 1:
+    backend = _DEFAULT["backend"]
+    if backend == "ray" or (backend == "process" and workers > 1 and len(jobs) > 1):
+        return _default_pool(max(1, workers))._map(jobs)
+    if workers <= 1 or len(jobs) <= 1 or backend == "serial":
         return [_worker_trial(j) for j in jobs]
     with TrialPool(workers, mp_context) as tmp:
-        return tmp._pool.map(_worker_trial, jobs, chunksize=1)
+        return tmp._map(jobs)
