@@ -42,6 +42,7 @@ makes the same draws and the same numbers as the uninterrupted run. A Ctrl-C rai
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,8 +50,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from gpfactors import executors
 from gpfactors.errors import NumericalError, TrainingInterrupted
 from gpfactors.inference import DirichletProcessPrior, GibbsSampler
+from gpfactors.models.cloth import expert_fits
 from gpfactors.models.cloth.assignments import compact_labels, kmeans, local_block_assignment, trajectory_segments
 from gpfactors.models.cloth.gating import GatingPrior, fit_gating_lengthscales
 from gpfactors.models.cloth.latent_model import pca_latents
@@ -191,8 +194,8 @@ class MixtureTraining:
         ``time.perf_counter()`` at the start of the run.
     """
 
-    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40):
-        X, Z = self._structure(model, data)
+    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40, executor=None):
+        X, Z = self._structure(model, data, executor)
         rng, factory, blocks = self.rng, self.factory, self.blocks
         N = data.Yn.shape[0]
         # -- initialization: k-means mapping experts; dynamics experts random (whole trajectories) or local (segments)
@@ -226,11 +229,12 @@ class MixtureTraining:
         self.report = MoCGPDMReport()
         self.fit_gates(gating_steps)
 
-    def _structure(self, model, data: TrajectorySet) -> tuple[np.ndarray, np.ndarray]:
+    def _structure(self, model, data: TrajectorySet, executor=None) -> tuple[np.ndarray, np.ndarray]:
         """What a run derives from ``model`` and ``data`` alone: the random generator, the
         expert factory (from the PCA latents' spreads) and the Gibbs blocks; returns the
-        PCA latents and their dynamics inputs."""
+        PCA latents and their dynamics inputs. ``executor``: see :meth:`use_executor`."""
         self.started = time.perf_counter()
+        self.use_executor(executor)
         self.model = model
         self.rng = np.random.default_rng(model.seed)
         self.data = data
@@ -244,12 +248,35 @@ class MixtureTraining:
         self.start_loop, self.prev_loss = 0, None
         return X, Z
 
+    def use_executor(self, executor=None) -> None:
+        """Run the expert fits (one task per expert) and the two gate fits of each loop on
+        ``executor`` (a :class:`gpfactors.executors.Executor`, or
+        :class:`~gpfactors.executors.ExecutorOptions` for one that :meth:`run` closes at its
+        end); None: in this process, as one joint fit. The trained model is the same
+        either way, bit for bit (:mod:`gpfactors.models.cloth.expert_fits`)."""
+        self._owned_executor = False
+        if isinstance(executor, executors.ExecutorOptions):
+            module = "gpfactors.models.cloth.expert_fits"
+            if module not in executor.preload:
+                executor = dataclasses.replace(executor, preload=executor.preload + (module,))
+            executor = executors.make_executor(executor)
+            self._owned_executor = True
+        elif executor is not None and not isinstance(executor, executors.Executor):
+            raise ValueError(f"executor: expected None, an Executor or ExecutorOptions, got {type(executor).__name__}")
+        self.executor = executor
+
+    def close_executor(self) -> None:
+        """Stop the executor that :meth:`use_executor` made from options (a no-op otherwise)."""
+        if self._owned_executor and self.executor is not None:
+            self.executor.close()
+        self._owned_executor = False
+
     @classmethod
-    def from_record(cls, model, data: TrajectorySet, record: LoopRecord) -> "MixtureTraining":
+    def from_record(cls, model, data: TrajectorySet, record: LoopRecord, executor=None) -> "MixtureTraining":
         """The run of ``model`` on ``data`` at ``record`` (made by :meth:`record` of a run of
         the same model and data): :meth:`run` continues it from loop ``record.loop``."""
         self = cls.__new__(cls)
-        self._structure(model, data)
+        self._structure(model, data, executor)
         self.rng.bit_generator.state = record.rng_state
         self.objective = restore_objective(model, data, record.X, record.n_experts, record.z_map, record.z_dyn,
                                            record.experts)
@@ -336,6 +363,8 @@ class MixtureTraining:
         finally:
             if bar is not None:
                 bar.close()
+            if report.stop_reason.startswith("numerical"):
+                self.close_executor()
         if not report.stop_reason.startswith("numerical"):  # final expert fit on the final assignment
             try:
                 report.losses.append(self.optimize_experts(adam_steps, lr, final=True))
@@ -344,6 +373,8 @@ class MixtureTraining:
                 raise TrainingInterrupted("interrupted in the final expert fit"
                                           + (f"; resumable from {where}" if latest is not None else ""),
                                           state=latest) from exc
+            finally:
+                self.close_executor()
         return report
 
     # ------------------------------------------------------------------------------------
@@ -358,7 +389,12 @@ class MixtureTraining:
         ends the steps; NumericalError if the starting loss is not finite."""
         objective = self.objective
         latent_training = self.model.latent_training
-        params = objective.parameters(latents=latent_training == "joint" or (final and latent_training == "staged"))
+        latents = latent_training == "joint" or (final and latent_training == "staged")
+        if self.executor is not None and not latents:
+            loss = self._optimize_experts_as_tasks(steps, lr)
+            if loss is not None:
+                return loss
+        params = objective.parameters(latents=latents)
         with torch.no_grad():
             loss0 = float(objective.loss())
         if not math.isfinite(loss0):
@@ -366,6 +402,31 @@ class MixtureTraining:
         result = minimize(objective.loss, params, [AdamStage(steps=int(steps), lr=lr, final_evaluation=True)],
                           initial_loss=loss0, name="MoCGPDM expert loss")
         return result.best_loss
+
+    def _optimize_experts_as_tasks(self, steps: int, lr: float) -> float | None:
+        """Step 2 as one task per expert on ``self.executor`` (see
+        :mod:`gpfactors.models.cloth.expert_fits`); None where the joint fit must decide."""
+        objective = self.objective
+        X = objective.X.detach()
+        Z = torch.cat([X[objective.prev], X[objective.curr], objective.V[objective.curr]], dim=1)
+        delta = X[objective.nxt] - X[objective.curr]
+        modules, tasks, names = [], [], []
+        for kind, experts, index, inputs, outputs in (
+                ("mapping", objective.map_experts, objective._map_index, X, objective.Y),
+                ("dynamics", objective.dyn_experts, objective._dyn_index, Z, delta)):
+            for j, module in enumerate(experts):
+                idx = index[j]
+                modules.append(module)
+                names.append(f"{kind} expert {j}")
+                tasks.append(expert_fits.expert_task(module, inputs[idx], outputs[idx], names[-1], steps, lr))
+        # largest first (n^3 + n^2 D per step), so that the workers finish together
+        order = sorted(range(len(tasks)), key=lambda i: -(tasks[i]["inputs"].shape[0] ** 2)
+                       * (tasks[i]["inputs"].shape[0] + tasks[i]["outputs"].shape[1]))
+        fits = self.executor.map(expert_fits.fit_expert, [tasks[i] for i in order], names=[names[i] for i in order])
+        by_task = [None] * len(tasks)
+        for i, fit in zip(order, fits):
+            by_task[i] = fit
+        return expert_fits.combine_fits(modules, by_task)
 
     def gibbs(self, sweeps: int, rng: np.random.Generator | None = None) -> tuple[float, float]:
         """Step 3: ``sweeps`` Gibbs sweeps of the mapping assignment (singletons, gating
@@ -429,12 +490,18 @@ class MixtureTraining:
         Z, _ = self.data.dynamics_data(X)
         x_std = np.maximum(X.std(0), 1e-3)
         z_std = np.maximum(Z.std(0), 1e-3)
-        self.gate_map, obj_map = fit_gating_lengthscales(
-            X, self.objective.z_map, self.data.point_trajectory, np.clip(self.gate_map, 0.02 * x_std, 20 * x_std),
-            steps=steps, rng=rng, bounds=(0.02 * x_std, 20 * x_std))
-        self.gate_dyn, obj_dyn = fit_gating_lengthscales(
-            Z, self.objective.z_dyn, self.data.triple_trajectory, np.clip(self.gate_dyn, 0.02 * z_std, 20 * z_std),
-            steps=steps, rng=rng, bounds=(0.02 * z_std, 20 * z_std))
+        fits = [dict(inputs=X, labels=self.objective.z_map, groups=self.data.point_trajectory,
+                     lengthscales=np.clip(self.gate_map, 0.02 * x_std, 20 * x_std), steps=steps,
+                     bounds=(0.02 * x_std, 20 * x_std)),
+                dict(inputs=Z, labels=self.objective.z_dyn, groups=self.data.triple_trajectory,
+                     lengthscales=np.clip(self.gate_dyn, 0.02 * z_std, 20 * z_std), steps=steps,
+                     bounds=(0.02 * z_std, 20 * z_std))]
+        if self.executor is None:
+            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = (fit_gating_lengthscales(rng=rng, **f) for f in fits)
+        else:  # two tasks, each from the generator state the sequential fits start at
+            tasks = expert_fits.gate_tasks(rng, fits)
+            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = self.executor.map(
+                expert_fits.fit_gate, tasks, names=["mapping gate fit", "dynamics gate fit"])
         self.report.gate_objectives.append((obj_map, obj_dyn))
 
 

@@ -216,7 +216,8 @@ class MoCGPDM(LatentTrajectoryModel):
     # ------------------------------------------------------------------------------------
     def fit(self, trajectories, loops: int = 8, adam_steps: int = 100, lr: float = 0.02, gibbs_sweeps: int = 1,
             gating_steps: int = 40, tol: float = 1e-2, progress: bool = False, callback=None,
-            indices=None, checkpoint=None, checkpoint_every: int | None = None, resume=None) -> MoCGPDMReport:
+            indices=None, checkpoint=None, checkpoint_every: int | None = None, resume=None,
+            executor=None) -> MoCGPDMReport:
         """Train on ``trajectories`` (ClothTrajectory objects or ``(Y (T, D), U (T, c))`` pairs).
 
         ``loops`` bounds the loop of Sec. 3.3; each loop runs ``adam_steps`` Adam steps
@@ -237,6 +238,10 @@ class MoCGPDM(LatentTrajectoryModel):
         (the same trajectories, options and schedule, else ValueError naming what
         differs; :class:`~gpfactors.errors.BadFileError` for a file that is not a MoCGPDM
         checkpoint).
+
+        ``executor``: a :class:`gpfactors.executors.Executor` or
+        :class:`~gpfactors.executors.ExecutorOptions` that runs each loop's expert fits and
+        gate fits as parallel tasks (:meth:`MixtureTraining.use_executor`): the same model.
         """
         check_loop_settings(loops, adam_steps, gibbs_sweeps, gating_steps)
         check_checkpoint(checkpoint, checkpoint_every, unit="loops")
@@ -246,9 +251,9 @@ class MoCGPDM(LatentTrajectoryModel):
         seconds_before = 0.0
         if resume is not None:
             record, seconds_before = self._resumed_record(resume, data, schedule)
-            training = MixtureTraining.from_record(self, data, record)
+            training = MixtureTraining.from_record(self, data, record, executor=executor)
         else:
-            training = MixtureTraining(self, data, gating_steps=gating_steps)
+            training = MixtureTraining(self, data, gating_steps=gating_steps, executor=executor)
 
         def write(record):
             record = dataclasses.replace(record, report=dict(
