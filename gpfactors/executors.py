@@ -111,6 +111,8 @@ class ExecutorOptions:
         side by side; None leaves them alone).
     initializer: a module-level function each process worker calls once before its first
         task (e.g. one that drops what a forked child inherited from its parent).
+    ray_runtime_env: Ray's ``runtime_env`` for a Ray that this executor starts or joins
+        (e.g. ``{"working_dir": ...}`` to ship a script's folder to every node).
     """
 
     backend: str = "process"
@@ -121,6 +123,7 @@ class ExecutorOptions:
     retries: int = 1
     threads: int | None = 1
     initializer: Callable[[], None] | None = None
+    ray_runtime_env: dict | None = None
 
     def __post_init__(self):
         check_backend(self.backend)
@@ -389,7 +392,8 @@ class RayExecutor(Executor):
         address = options.ray_address or os.environ.get("RAY_ADDRESS") or None
         if not ray.is_initialized():
             self._owns = address is None
-            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                     runtime_env=options.ray_runtime_env)
         self._remote = ray.remote(num_cpus=1, max_retries=int(options.retries))(_ray_call)
 
     def map(self, fn, tasks, names=None, on_result=None):
