@@ -30,6 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from gpfactors.commands.replay import MEAN, describe_replay
+from gpfactors.commands.simulate import add_backend_arguments
 from gpfactors.sim.motions import load_demonstrations
 
 HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstrap + constrained trials)"
@@ -52,6 +53,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--stride", type=int, default=3, help="control steps per DBN slice")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for the bootstrap trials (default: one per trial, at most the CPUs)")
+    add_backend_arguments(parser, workers=False)
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the trial log as JSON to FILE")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="write the plots of Figs. 4 and 5, the trial log and the final joint trajectory here")
@@ -133,9 +135,13 @@ def run(args) -> int:
             bar.update(1)
             bar.set_postfix(phase=rec.phase[0], balanced=rec.balance_duration)
 
+    from gpfactors.sim.trials import use_backend
+
+    use_backend(args.backend, ray_address=args.ray_address)  # the trials' executor, for this run
     try:
         result = run_imitation(demos, config, seed=args.seed, progress=progress)
     finally:
+        use_backend(None)
         if bar is not None:
             bar.close()
     n_repetitions = len(demos) if source == "demonstration" else None

@@ -35,14 +35,16 @@ FLAGS = {"n_side": "--nodes", "n_trajectories": "--trajectories", "n_steps": "--
 BARE_JSON = object()
 
 
-def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--backend``, ``--workers``, ``--ray-address`` (see ``gpfactors.executors``)."""
+def add_backend_arguments(parser: argparse.ArgumentParser, workers: bool = True) -> None:
+    """``--backend``, ``--workers`` (unless ``workers`` is False), ``--ray-address`` (see
+    ``gpfactors.executors``)."""
     parser.add_argument("--backend", choices=("serial", "process", "ray"), default="process",
                         help="where the tasks run: this process, local worker processes, or a Ray cluster "
                              "(pip install \"gpfactors[ray]\"; default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="worker processes (default: the number of cores); with --backend ray, the most tasks "
-                             "in flight (default: as many as the cluster runs)")
+    if workers:
+        parser.add_argument("--workers", type=int, default=None,
+                            help="worker processes (default: the number of cores); with --backend ray, the most "
+                                 "tasks in flight (default: as many as the cluster runs)")
     parser.add_argument("--ray-address", default=None, metavar="ADDR",
                         help="the Ray cluster to join (default: $RAY_ADDRESS, else a local Ray started here)")
 
