@@ -10,7 +10,10 @@ the same Adam steps and sends back the expert's loss at every evaluation and its
 parameters after every step. The parent then sums the experts' losses in the order the
 joint loss adds them and keeps the state with the lowest sum, exactly as
 :func:`~gpfactors.models.gp.training.minimize` does on the joint loss: the same trained
-model as the joint fit, bit for bit, for every backend and worker count. Where any
+model as the joint fit, bit for bit, for every backend and worker count. (Workers run
+one BLAS / torch thread, ``ExecutorOptions.threads``; the comparison holds with the
+parent at one thread too, ``limited_threads(1)`` as the command line and the benchmarks
+run training: other thread counts change the last bits of torch's reductions.) Where any
 expert meets numerical trouble (a non-finite loss, gradient or parameter, a
 NumericalError), :meth:`MixtureTraining.optimize_experts` runs the joint fit instead,
 which decides how the whole fit stops.
