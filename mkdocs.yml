@@ -86,6 +86,7 @@ nav:
   - API reference:
       - api/index.md
       - gpfactors.errors: api/gpfactors.errors.md
+      - gpfactors.executors: api/gpfactors.executors.md
       - gpfactors.factors: api/gpfactors.factors.md
       - gpfactors.inference: api/gpfactors.inference.md
       - gpfactors.models.gp: api/gpfactors.models.gp.md
