@@ -255,6 +255,7 @@ class MixtureTraining:
         end); None: in this process, as one joint fit. The trained model is the same
         either way, bit for bit (:mod:`gpfactors.models.cloth.expert_fits`)."""
         self._owned_executor = False
+        self._fits_ahead = None
         if isinstance(executor, executors.ExecutorOptions):
             module = "gpfactors.models.cloth.expert_fits"
             if module not in executor.preload:
@@ -335,7 +336,9 @@ class MixtureTraining:
                 report.dyn_changed.append(changed_dyn)
                 report.map_sizes.append(np.bincount(self.objective.z_map).tolist())
                 report.dyn_sizes.append(np.bincount(self.objective.z_dyn).tolist())
-                self.fit_gates(max(1, gating_steps // 2) if gating_steps else 0)
+                # the next expert fit runs beside the gate fits unless it trains the latent points
+                ahead = (adam_steps, lr) if self.model.latent_training == "fixed" else None
+                self.fit_gates(max(1, gating_steps // 2) if gating_steps else 0, experts_next=ahead)
                 report.loop_seconds.append(time.perf_counter() - t_loop)
                 report.loops = loop + 1
                 if bar is not None:
@@ -403,9 +406,9 @@ class MixtureTraining:
                           initial_loss=loss0, name="MoCGPDM expert loss")
         return result.best_loss
 
-    def _optimize_experts_as_tasks(self, steps: int, lr: float) -> float | None:
-        """Step 2 as one task per expert on ``self.executor`` (see
-        :mod:`gpfactors.models.cloth.expert_fits`); None where the joint fit must decide."""
+    def _expert_tasks(self, steps: int, lr: float) -> tuple[list, list, list, tuple]:
+        """Step 2's tasks, one per expert (see :mod:`gpfactors.models.cloth.expert_fits`):
+        ``(modules, tasks, names, key)``; ``key`` identifies the experts and assignments."""
         objective = self.objective
         X = objective.X.detach()
         Z = torch.cat([X[objective.prev], X[objective.curr], objective.V[objective.curr]], dim=1)
@@ -419,14 +422,37 @@ class MixtureTraining:
                 modules.append(module)
                 names.append(f"{kind} expert {j}")
                 tasks.append(expert_fits.expert_task(module, inputs[idx], outputs[idx], names[-1], steps, lr))
-        # largest first (n^3 + n^2 D per step), so that the workers finish together
-        order = sorted(range(len(tasks)), key=lambda i: -(tasks[i]["inputs"].shape[0] ** 2)
-                       * (tasks[i]["inputs"].shape[0] + tasks[i]["outputs"].shape[1]))
-        fits = self.executor.map(expert_fits.fit_expert, [tasks[i] for i in order], names=[names[i] for i in order])
-        by_task = [None] * len(tasks)
-        for i, fit in zip(order, fits):
-            by_task[i] = fit
-        return expert_fits.combine_fits(modules, by_task)
+        key = (int(steps), float(lr), tuple(id(m) for m in modules), objective.z_map.tobytes(),
+               objective.z_dyn.tobytes())
+        return modules, tasks, names, key
+
+    def _run_tasks(self, fns: list, tasks: list, names: list) -> list:
+        """``fns[i](tasks[i])`` on the executor, largest expert fits first (n^3 + n^2 D per
+        step; gate fits first of all) so that the workers finish together; results in
+        task order."""
+        def cost(i):
+            t = tasks[i]
+            if "inputs" in t and "outputs" in t:
+                n = t["inputs"].shape[0]
+                return n * n * (n + t["outputs"].shape[1])
+            return math.inf
+        order = sorted(range(len(tasks)), key=lambda i: -cost(i))
+        results = self.executor.map(_call, [(fns[i], tasks[i]) for i in order], names=[names[i] for i in order])
+        out = [None] * len(tasks)
+        for i, r in zip(order, results):
+            out[i] = r
+        return out
+
+    def _optimize_experts_as_tasks(self, steps: int, lr: float) -> float | None:
+        """Step 2 as one task per expert on ``self.executor``, or the fits run with the
+        last gate fits (:meth:`fit_gates`); None where the joint fit must decide."""
+        modules, tasks, names, key = self._expert_tasks(steps, lr)
+        ahead, self._fits_ahead = self._fits_ahead, None
+        if ahead is not None and ahead[0] == key:
+            fits = ahead[1]
+        else:
+            fits = self._run_tasks([expert_fits.fit_expert] * len(tasks), tasks, names)
+        return expert_fits.combine_fits(modules, fits)
 
     def gibbs(self, sweeps: int, rng: np.random.Generator | None = None) -> tuple[float, float]:
         """Step 3: ``sweeps`` Gibbs sweeps of the mapping assignment (singletons, gating
@@ -481,10 +507,16 @@ class MixtureTraining:
         objective.set_experts(map_experts, dyn_experts, z_map, z_dyn)
         return changed_map, changed_dyn
 
-    def fit_gates(self, steps: int, rng: np.random.Generator | None = None) -> None:
+    def fit_gates(self, steps: int, rng: np.random.Generator | None = None,
+                  experts_next: tuple[int, float] | None = None) -> None:
         """Step 4: ``steps`` Adam steps of Eq. 19 for both mixtures' gating lengthscales
         (bounded to 0.02-20 times the inputs' spread), at the current latent points and
-        assignments; appends the gate objectives to the report. ``rng`` default: the run's."""
+        assignments; appends the gate objectives to the report. ``rng`` default: the run's.
+
+        ``experts_next = (steps, lr)``: with an executor, also run the next expert fits
+        (step 2 of the next loop, which needs neither the gates nor the generator) in the
+        same batch of tasks; :meth:`optimize_experts` takes their results where the
+        experts and assignments are still those they were made from."""
         rng = self.rng if rng is None else rng
         X = self.objective.latents()
         Z, _ = self.data.dynamics_data(X)
@@ -499,10 +531,23 @@ class MixtureTraining:
         if self.executor is None:
             (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = (fit_gating_lengthscales(rng=rng, **f) for f in fits)
         else:  # two tasks, each from the generator state the sequential fits start at
+            fns = [expert_fits.fit_gate] * 2
             tasks = expert_fits.gate_tasks(rng, fits)
-            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = self.executor.map(
-                expert_fits.fit_gate, tasks, names=["mapping gate fit", "dynamics gate fit"])
+            names = ["mapping gate fit", "dynamics gate fit"]
+            key = None
+            if experts_next is not None:
+                _, more, more_names, key = self._expert_tasks(*experts_next)
+                fns, tasks, names = fns + [expert_fits.fit_expert] * len(more), tasks + more, names + more_names
+            results = self._run_tasks(fns, tasks, names)
+            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = results[:2]
+            self._fits_ahead = None if key is None else (key, results[2:])
         self.report.gate_objectives.append((obj_map, obj_dyn))
+
+
+def _call(job):
+    """``fn(task)`` for a ``(fn, task)`` job (one executor batch of several task kinds)."""
+    fn, task = job
+    return fn(task)
 
 
 def _copy_report(report: MoCGPDMReport) -> dict:
