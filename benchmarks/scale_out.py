@@ -12,12 +12,15 @@ Figures (``gpfactors.executors``):
   its workers warmed by one small dataset), against the process backend's run of the
   same round: ``ray_over_process`` (wall-time ratio).
 - ``overhead``: per-task cost of 400 empty tasks (``abs``) on each backend, times the
-  worker count: what dispatching one task costs a worker.
+  worker count: what dispatching one task costs a worker; ``pool_startup_s``: a 2-worker
+  process pool's start to its first 2 results.
 - ``mocgpdm``: MoCGPDM training (``--loops`` loops, default 3, quick 1, of 100 / 20 Adam
   steps; one BLAS / torch thread) on 10 large-swing trajectories (the real
   ``8x8_rng_swing_60_deg`` 0-9 where present, else 10 simulated large swings), in this
   process (one joint expert fit) against 2 process workers (the expert and gate fits
-  as tasks, start-up included), and whether the two models are identical.
+  as tasks, start-up included), and whether the two models are identical;
+  ``fit_fraction``: the share of the in-process run's CPU seconds spent in the expert
+  and gate fits (what the workers can share).
 - ``projection``: a model (assumptions in BENCHMARKS.md, section scale_out) of the
   speed-up at 8, 32 and 128 CPUs of a 1000-trajectory dataset (from the measured
   per-trajectory CPU cost, per-task overhead, start-up and the parent's CSV writing) and
@@ -92,7 +95,7 @@ def cloth(n: int, rounds: int, ray_on: bool) -> dict:
         t0 = time.perf_counter()
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
         out["ray_init_s"] = time.perf_counter() - t0
-        _dataset(4, backend="ray")  # the Ray workers import gpfactors and pybullet once
+        out["ray_warmup_s"], _ = _dataset(4, backend="ray")  # the workers import gpfactors and pybullet once
         for _ in range(rounds):
             w, via_ray = _dataset(n, backend="ray")
             walls["ray"].append(w)
@@ -106,22 +109,32 @@ def cloth(n: int, rounds: int, ray_on: bool) -> dict:
     return out
 
 
-def overhead(ray_on: bool, n: int = 400) -> dict:
+def overhead(ray_on: bool, n: int = 400) -> tuple[dict, float]:
+    """Per-task overhead of each backend (empty tasks, times the 2 workers), and the
+    start-up of a 2-worker process pool (start to the first results of 2 empty tasks)."""
     rows = {}
+    t0 = time.perf_counter()
+    with make_executor(ExecutorOptions(backend="process", workers=2)) as ex:
+        ex.map(abs, [1, 2])
+        startup = time.perf_counter() - t0
     for backend in ("process",) + (("ray",) if ray_on else ()):
         with make_executor(ExecutorOptions(backend=backend, workers=2)) as ex:
             ex.map(abs, list(range(8)))  # warm
             t0 = time.perf_counter()
             ex.map(abs, list(range(n)))
             rows[backend] = 2 * (time.perf_counter() - t0) / n
-    return rows
+    return rows, startup
 
 
-def write_cost(trajs) -> float:
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        write_cloth_dataset(tmp, trajs)
-        return (time.perf_counter() - t0) / len(trajs)
+def write_cost(trajs, repeats: int = 3) -> float:
+    """The parent's atomic CSV writing per trajectory (the fastest of ``repeats`` writes)."""
+    best = math.inf
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            write_cloth_dataset(tmp, trajs)
+            best = min(best, (time.perf_counter() - t0) / len(trajs))
+    return best
 
 
 def mocgpdm(loops: int, steps: int) -> dict:
@@ -135,13 +148,36 @@ def mocgpdm(loops: int, steps: int) -> dict:
         train, source = load_cloth_dataset(folder, list(range(10))), "8x8_rng_swing_60_deg 0-9"
     else:
         train, source = make_swing_dataset(60, "large", 10, seed=0, progress=False), "10 simulated large swings"
+    from gpfactors.models.cloth import mixture_training
+
     runs = {}
+    fit_cpu = [0.0]
+    originals = {name: getattr(mixture_training.MixtureTraining, name) for name in ("optimize_experts", "fit_gates")}
+
+    def timed(fn):  # CPU seconds of this process in the expert and gate fits (the in-process run)
+        def wrapper(self, *a, **k):
+            c0 = time.process_time()
+            try:
+                return fn(self, *a, **k)
+            finally:
+                fit_cpu[0] += time.process_time() - c0
+        return wrapper
+
     for label, executor in (("1", None), ("2", ExecutorOptions(backend="process", workers=2))):
         with limited_threads(1):
-            t0 = time.perf_counter()
-            model = MoCGPDM(seed=0)
-            report = model.fit(train, loops=loops, adam_steps=steps, executor=executor)
+            if executor is None:
+                for name, fn in originals.items():
+                    setattr(mixture_training.MixtureTraining, name, timed(fn))
+            t0, c0 = time.perf_counter(), time.process_time()
+            try:
+                model = MoCGPDM(seed=0)
+                report = model.fit(train, loops=loops, adam_steps=steps, executor=executor)
+            finally:
+                for name, fn in originals.items():
+                    setattr(mixture_training.MixtureTraining, name, fn)
             wall = time.perf_counter() - t0
+            if executor is None:
+                total_cpu = time.process_time() - c0
         runs[label] = {"wall_s": wall, "loops": report.loops, "experts": list(model.n_experts),
                        "state": (expert_arrays(model.objective), model.gate_map, model.gate_dyn, model.z_map,
                                  model.z_dyn, report.losses)}
@@ -150,7 +186,8 @@ def mocgpdm(loops: int, steps: int) -> dict:
             and all(np.array_equal(x, y) for x, y in zip(a[1:5], b[1:5])) and a[5] == b[5])
     return {"data": source, "loops": loops, "adam_steps": steps, "wall_1_s": runs["1"]["wall_s"],
             "wall_2_s": runs["2"]["wall_s"], "speedup_2_vs_1": runs["1"]["wall_s"] / runs["2"]["wall_s"],
-            "experts": runs["1"]["experts"], "same_model": bool(same)}
+            "experts": runs["1"]["experts"], "same_model": bool(same), "cpu_1_s": total_cpu,
+            "fit_fraction": fit_cpu[0] / total_cpu}
 
 
 def _lpt(costs, cpus: int) -> float:
@@ -200,7 +237,7 @@ def main() -> int:
     load_before = os.getloadavg()[0]
     c = cloth(n, rounds, ray_on)
     print_table([{k: v for k, v in c.items() if k != "walls"}])
-    over = overhead(ray_on)
+    over, pool_startup = overhead(ray_on)
     print("per-task overhead, s:", {k: f"{v:.2e}" for k, v in over.items()})
     _, trajs = _dataset(min(n, 20), workers=1)
     write_s = write_cost(trajs)
@@ -212,16 +249,15 @@ def main() -> int:
         import ray
 
         ray.shutdown()
-    # start-up of the 2-worker pool: wall time above the ideal split of the 1-worker run
-    startup = max(0.0, c["wall_2_s"] - c["wall_1_s"] / 2)
-    s2 = moe["speedup_2_vs_1"] if moe else 1.0
-    fraction = min(1.0, max(0.0, 2.0 * (1.0 - 1.0 / s2)))  # Amdahl: s2 = 1 / ((1 - f) + f / 2)
+    # on a cluster the start-up is the workers' first imports (Ray), or the pool's start (processes)
+    startup = c.get("ray_warmup_s", pool_startup)
+    fraction = moe["fit_fraction"] if moe else 0.0
     proj = projection(c["cpu_per_trajectory_s"], over.get("ray", over["process"]), startup, write_s, fraction)
     print_table([{"cpus": p, **v} for p, v in proj["dataset_1000"].items()])
     print_table([{"cpus": p, **v} for p, v in proj["grid"].items()])
     load_after = os.getloadavg()[0]
     print(f"1-minute load average: {load_before:.2f} before, {load_after:.2f} after ({os.cpu_count()} cores)")
-    write_json(args.json, {"cloth": c, "overhead_s": over, "write_per_trajectory_s": write_s, "mocgpdm": moe,
+    write_json(args.json, {"cloth": c, "overhead_s": over, "pool_startup_s": pool_startup, "write_per_trajectory_s": write_s, "mocgpdm": moe,
                            "projection": proj, "loadavg_before": load_before, "loadavg_after": load_after,
                            "quick": args.quick,
                            "targets": {"cloth_speedup_2_vs_1": 1.7, "ray_over_process": 1.2,
