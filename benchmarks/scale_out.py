@@ -52,6 +52,8 @@ from gpfactors.sim.swing_dataset import make_swing_dataset  # noqa: E402
 #: (BENCHMARKS.md, section cloth_accuracy, column "MoCGPDM train s"), the grid's task costs
 GRID_TASK_SECONDS = [57, 156, 359, 189, 416, 558, 144, 349, 516, 61, 93, 179, 33, 76, 154, 39, 68, 173, 44, 104, 215]
 CPUS = (8, 32, 128)
+#: the most CPUs one training's fits are given (its 10-30 experts and 2 gate fits, unequal in size)
+MAX_CPUS_PER_TRAINING = 16
 
 
 def _extra(parser):
@@ -211,11 +213,19 @@ def projection(cpu_per_traj: float, task_overhead: float, startup: float, write_
     total = float(sum(GRID_TASK_SECONDS))
     for p in CPUS:
         flat = _lpt(GRID_TASK_SECONDS, p) if p < len(GRID_TASK_SECONDS) else max(GRID_TASK_SECONDS)
-        k = max(1, p // len(GRID_TASK_SECONDS))  # CPUs per training once every task has one
-        nested = [c * ((1 - expert_fraction) + expert_fraction / k) for c in GRID_TASK_SECONDS]
-        nested_t = _lpt(nested, p) if p < len(GRID_TASK_SECONDS) else max(nested)
+        if p < len(GRID_TASK_SECONDS):
+            nested_t, most = flat, 1
+        else:  # every training runs at once; each spare CPU goes to the training that ends last
+            k = [1] * len(GRID_TASK_SECONDS)
+            time_of = lambda i: GRID_TASK_SECONDS[i] * ((1 - expert_fraction) + expert_fraction / k[i])  # noqa: E731
+            for _ in range(p - len(GRID_TASK_SECONDS)):
+                open_ = [i for i in range(len(k)) if k[i] < MAX_CPUS_PER_TRAINING]
+                if not open_:
+                    break
+                k[max(open_, key=time_of)] += 1
+            nested_t, most = max(time_of(i) for i in range(len(k))), max(k)
         grid[p] = {"tasks_only_s": flat, "tasks_only_speedup": total / flat, "with_expert_fits_s": nested_t,
-                   "with_expert_fits_speedup": total / nested_t, "cpus_per_training": k}
+                   "with_expert_fits_speedup": total / nested_t, "most_cpus_per_training": most}
     return {"dataset_1000": dataset, "grid": grid, "grid_serial_s": total,
             "inputs": {"cpu_per_trajectory_s": cpu_per_traj, "task_overhead_s": task_overhead, "startup_s": startup,
                        "write_per_trajectory_s": write_per_traj, "expert_fit_fraction": expert_fraction}}
