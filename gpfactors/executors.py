@@ -47,6 +47,7 @@ import sys
 import traceback
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait as _wait
+from multiprocessing.reduction import ForkingPickler
 from typing import Any, Callable, Iterable, Sequence
 
 __all__ = ["BACKENDS", "RAY_INSTALL_HINT", "ExecutorOptions", "Executor", "WorkerLostError", "BackendUnavailableError",
@@ -171,7 +172,13 @@ def _limit_threads(threads: int | None) -> None:
 
 
 def _process_worker(conn, preload: tuple, threads: int | None, initializer) -> None:
-    """A process backend worker: run ``(index, fn, task)`` messages until ``None``."""
+    """A process backend worker: run ``(index, fn, task)`` messages until ``None`` (or
+    until this process's parent closes the pipe)."""
+    if hasattr(os, "setsid"):
+        # a session of its own: where Linux groups processes by session for CPU shares
+        # (autogroup), the workers then count as the separate programs they are instead of
+        # sharing their parent's one share; Ctrl-C reaches the parent, which stops them
+        os.setsid()
     _CACHE.clear()  # a forked child holds copies of its parent's objects, not usable clients
     _limit_threads(threads)
     for name in preload:
@@ -267,11 +274,11 @@ class SerialExecutor(Executor):
 class _Worker:
     def __init__(self, ctx, options: ExecutorOptions):
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_process_worker, args=(child, options.preload, options.threads, options.initializer),
-                                   daemon=True)
+        self.process = ctx.Process(target=_process_worker,
+                                   args=(child, options.preload, options.threads, options.initializer), daemon=True)
         self.process.start()
         child.close()
-        self.task: int | None = None
+        self.tasks: list[int] = []  # sent and not answered, in the order the worker runs them
 
     def stop(self, timeout: float = 5.0) -> None:
         try:
@@ -286,8 +293,15 @@ class _Worker:
         self.conn.close()
 
 
+#: a worker gets a second task before it answers the first only where both messages are
+#: this small (so that sending one never waits on a worker that is sending its answer)
+_QUEUE_BYTES = 32 * 1024
+
+
 class ProcessExecutor(Executor):
-    """``workers`` persistent local processes, one task at a time each (see the module docstring)."""
+    """``workers`` persistent local processes (see the module docstring); each runs one task
+    at a time and holds a second, small one in its pipe, so it does not wait on this
+    process between tasks."""
 
     def __init__(self, options: ExecutorOptions):
         self.options = options
@@ -319,18 +333,27 @@ class ProcessExecutor(Executor):
         results: list = [None] * len(tasks)
         todo = list(range(len(tasks)))[::-1]  # a stack: pop() gives the next task
         attempts = [0] * len(tasks)
+        messages: dict[int, bytes] = {}
         failure: BaseException | None = None
+
+        def message(i: int) -> bytes:
+            if i not in messages:
+                messages[i] = bytes(ForkingPickler.dumps((i, fn, tasks[i])))
+            return messages[i]
+
         try:
-            while todo or any(w.task is not None for w in self._pool):
+            while todo or any(w.tasks for w in self._pool):
                 for w in list(self._pool):
-                    if w.task is None and todo and failure is None:
-                        if not w.process.is_alive():  # died while idle: no task lost
+                    while todo and failure is None and (
+                            not w.tasks or (len(w.tasks) == 1 and len(message(todo[-1])) <= _QUEUE_BYTES
+                                            and len(message(w.tasks[0])) <= _QUEUE_BYTES)):
+                        if not w.tasks and not w.process.is_alive():  # died while idle: no task lost
                             w = self._replace(w)
                         i = todo.pop()
                         attempts[i] += 1
-                        w.task = i
-                        w.conn.send((i, fn, tasks[i]))
-                busy = [w for w in self._pool if w.task is not None]
+                        w.tasks.append(i)
+                        w.conn.send_bytes(message(i))
+                busy = [w for w in self._pool if w.tasks]
                 if not busy:
                     break
                 ready = set(_wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
@@ -341,7 +364,8 @@ class ProcessExecutor(Executor):
                         except (EOFError, OSError):
                             pass  # died mid-reply: handled as a death below
                         else:
-                            w.task = None
+                            w.tasks.remove(index)
+                            messages.pop(index, None)
                             if ok:
                                 results[index] = value
                                 if on_result is not None:
@@ -350,12 +374,15 @@ class ProcessExecutor(Executor):
                                 failure = value
                             continue
                     if w.process.sentinel in ready or not w.process.is_alive():
-                        i, code = w.task, w.process.exitcode
+                        lost, queued, code = w.tasks[0], w.tasks[1:], w.process.exitcode
                         self._replace(w)
-                        if attempts[i] > self.options.retries:
-                            failure = failure or WorkerLostError(names[i], attempts[i], f"exit code {code}")
-                        elif failure is None:
+                        for i in reversed(queued):  # not started: no attempt lost
+                            attempts[i] -= 1
                             todo.append(i)
+                        if attempts[lost] > self.options.retries:
+                            failure = failure or WorkerLostError(names[lost], attempts[lost], f"exit code {code}")
+                        elif failure is None:
+                            todo.append(lost)
         except BaseException:
             self.close(kill=True)
             raise
