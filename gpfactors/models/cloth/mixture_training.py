@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 import time
 from dataclasses import dataclass, field
 
@@ -175,6 +176,9 @@ class MixtureTraining:
     concentrations, ``dyn_segment_length``, initial expert counts, ``seed``,
     ``latent_training``, ``linear_term``, ``noise_floor``); ``data`` is its training set
     (:meth:`MoCGPDM.prepare`); ``MoCGPDM.install`` takes the trained parts.
+    ``executor``: see :meth:`use_executor`; ``experts_next``: :meth:`run`'s
+    ``(adam_steps, lr)``, so that with an executor its first expert fit runs beside the
+    gates' pre-training (no other effect).
 
     Attributes
     ----------
@@ -194,7 +198,8 @@ class MixtureTraining:
         ``time.perf_counter()`` at the start of the run.
     """
 
-    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40, executor=None):
+    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40, executor=None,
+                 experts_next: tuple[int, float] | None = None):
         X, Z = self._structure(model, data, executor)
         rng, factory, blocks = self.rng, self.factory, self.blocks
         N = data.Yn.shape[0]
@@ -227,7 +232,8 @@ class MixtureTraining:
         self.gate_map = factory.x_std.copy()
         self.gate_dyn = factory.z_std.copy()
         self.report = MoCGPDMReport()
-        self.fit_gates(gating_steps)
+        # experts_next = (adam_steps, lr) of run(): its first expert fit runs with these gate fits
+        self.fit_gates(gating_steps, experts_next=experts_next if model.latent_training == "fixed" else None)
 
     def _structure(self, model, data: TrajectorySet, executor=None) -> tuple[np.ndarray, np.ndarray]:
         """What a run derives from ``model`` and ``data`` alone: the random generator, the
@@ -260,6 +266,11 @@ class MixtureTraining:
             module = "gpfactors.models.cloth.expert_fits"
             if module not in executor.preload:
                 executor = dataclasses.replace(executor, preload=executor.preload + (module,))
+            if executor.backend == "process" and executor.start_method is None and \
+                    "fork" in multiprocessing.get_all_start_methods():
+                # forked workers start at once with torch and the model imported (torch resets
+                # its thread pool in a forked child; the workers run one thread)
+                executor = dataclasses.replace(executor, start_method="fork")
             executor = executors.make_executor(executor)
             self._owned_executor = True
         elif executor is not None and not isinstance(executor, executors.Executor):

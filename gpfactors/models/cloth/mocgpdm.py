@@ -253,7 +253,8 @@ class MoCGPDM(LatentTrajectoryModel):
             record, seconds_before = self._resumed_record(resume, data, schedule)
             training = MixtureTraining.from_record(self, data, record, executor=executor)
         else:
-            training = MixtureTraining(self, data, gating_steps=gating_steps, executor=executor)
+            training = MixtureTraining(self, data, gating_steps=gating_steps, executor=executor,
+                                       experts_next=(adam_steps, lr))
 
         def write(record):
             record = dataclasses.replace(record, report=dict(
