@@ -37,7 +37,7 @@ from gpfactors.models.cloth.gating import fit_gating_lengthscales
 from gpfactors.models.cloth.mixture_objective import DTYPE, ExpertParameters
 from gpfactors.models.gp.kernels import kernel_from_spec
 
-__all__ = ["expert_task", "fit_expert", "combine_fits", "gate_tasks", "fit_gate"]
+__all__ = ["expert_task", "objective_tasks", "run_tasks", "fit_expert", "combine_fits", "gate_tasks", "fit_gate"]
 
 
 def _trained(module: ExpertParameters) -> list[tuple[str, torch.Tensor]]:
@@ -51,6 +51,49 @@ def expert_task(module: ExpertParameters, inputs: torch.Tensor, outputs: torch.T
             "raw_noise": module.raw_noise.detach().numpy().copy(), "raw_scales": module.raw_scales.detach().numpy().copy(),
             "inputs": inputs.detach().numpy().copy(), "outputs": outputs.detach().numpy().copy(), "name": name,
             "steps": int(steps), "lr": float(lr)}
+
+
+def objective_tasks(objective, steps: int, lr: float) -> tuple[list, list, list, tuple]:
+    """The tasks of one expert fit of a :class:`MixtureObjective` (latent points fixed),
+    one per expert in the joint loss's order: ``(modules, tasks, names, key)``; ``key``
+    identifies the experts and assignments they were made from."""
+    X = objective.X.detach()
+    Z = torch.cat([X[objective.prev], X[objective.curr], objective.V[objective.curr]], dim=1)
+    delta = X[objective.nxt] - X[objective.curr]
+    modules, tasks, names = [], [], []
+    for kind, experts, index, inputs, outputs in (
+            ("mapping", objective.map_experts, objective._map_index, X, objective.Y),
+            ("dynamics", objective.dyn_experts, objective._dyn_index, Z, delta)):
+        for j, module in enumerate(experts):
+            idx = index[j]
+            modules.append(module)
+            names.append(f"{kind} expert {j}")
+            tasks.append(expert_task(module, inputs[idx], outputs[idx], names[-1], steps, lr))
+    key = (int(steps), float(lr), tuple(id(m) for m in modules), objective.z_map.tobytes(), objective.z_dyn.tobytes())
+    return modules, tasks, names, key
+
+
+def _call(job):
+    fn, task = job
+    return fn(task)
+
+
+def run_tasks(executor, fns: list, tasks: list, names: list) -> list:
+    """``fns[i](tasks[i])`` on ``executor`` (:mod:`gpfactors.executors`), gate fits first,
+    then the expert fits largest first (n^3 + n^2 D per step), so that the workers finish
+    together; results in task order."""
+    def cost(i):
+        t = tasks[i]
+        if "inputs" in t and "outputs" in t and "kernel" in t:
+            n = t["inputs"].shape[0]
+            return n * n * (n + t["outputs"].shape[1])
+        return math.inf
+    order = sorted(range(len(tasks)), key=lambda i: -cost(i))
+    results = executor.map(_call, [(fns[i], tasks[i]) for i in order], names=[names[i] for i in order])
+    out = [None] * len(tasks)
+    for i, r in zip(order, results):
+        out[i] = r
+    return out
 
 
 def _rebuild(task: dict) -> ExpertParameters:

@@ -417,52 +417,15 @@ class MixtureTraining:
                           initial_loss=loss0, name="MoCGPDM expert loss")
         return result.best_loss
 
-    def _expert_tasks(self, steps: int, lr: float) -> tuple[list, list, list, tuple]:
-        """Step 2's tasks, one per expert (see :mod:`gpfactors.models.cloth.expert_fits`):
-        ``(modules, tasks, names, key)``; ``key`` identifies the experts and assignments."""
-        objective = self.objective
-        X = objective.X.detach()
-        Z = torch.cat([X[objective.prev], X[objective.curr], objective.V[objective.curr]], dim=1)
-        delta = X[objective.nxt] - X[objective.curr]
-        modules, tasks, names = [], [], []
-        for kind, experts, index, inputs, outputs in (
-                ("mapping", objective.map_experts, objective._map_index, X, objective.Y),
-                ("dynamics", objective.dyn_experts, objective._dyn_index, Z, delta)):
-            for j, module in enumerate(experts):
-                idx = index[j]
-                modules.append(module)
-                names.append(f"{kind} expert {j}")
-                tasks.append(expert_fits.expert_task(module, inputs[idx], outputs[idx], names[-1], steps, lr))
-        key = (int(steps), float(lr), tuple(id(m) for m in modules), objective.z_map.tobytes(),
-               objective.z_dyn.tobytes())
-        return modules, tasks, names, key
-
-    def _run_tasks(self, fns: list, tasks: list, names: list) -> list:
-        """``fns[i](tasks[i])`` on the executor, largest expert fits first (n^3 + n^2 D per
-        step; gate fits first of all) so that the workers finish together; results in
-        task order."""
-        def cost(i):
-            t = tasks[i]
-            if "inputs" in t and "outputs" in t:
-                n = t["inputs"].shape[0]
-                return n * n * (n + t["outputs"].shape[1])
-            return math.inf
-        order = sorted(range(len(tasks)), key=lambda i: -cost(i))
-        results = self.executor.map(_call, [(fns[i], tasks[i]) for i in order], names=[names[i] for i in order])
-        out = [None] * len(tasks)
-        for i, r in zip(order, results):
-            out[i] = r
-        return out
-
     def _optimize_experts_as_tasks(self, steps: int, lr: float) -> float | None:
         """Step 2 as one task per expert on ``self.executor``, or the fits run with the
         last gate fits (:meth:`fit_gates`); None where the joint fit must decide."""
-        modules, tasks, names, key = self._expert_tasks(steps, lr)
+        modules, tasks, names, key = expert_fits.objective_tasks(self.objective, steps, lr)
         ahead, self._fits_ahead = self._fits_ahead, None
         if ahead is not None and ahead[0] == key:
             fits = ahead[1]
         else:
-            fits = self._run_tasks([expert_fits.fit_expert] * len(tasks), tasks, names)
+            fits = expert_fits.run_tasks(self.executor, [expert_fits.fit_expert] * len(tasks), tasks, names)
         return expert_fits.combine_fits(modules, fits)
 
     def gibbs(self, sweeps: int, rng: np.random.Generator | None = None) -> tuple[float, float]:
@@ -547,18 +510,12 @@ class MixtureTraining:
             names = ["mapping gate fit", "dynamics gate fit"]
             key = None
             if experts_next is not None:
-                _, more, more_names, key = self._expert_tasks(*experts_next)
+                _, more, more_names, key = expert_fits.objective_tasks(self.objective, *experts_next)
                 fns, tasks, names = fns + [expert_fits.fit_expert] * len(more), tasks + more, names + more_names
-            results = self._run_tasks(fns, tasks, names)
+            results = expert_fits.run_tasks(self.executor, fns, tasks, names)
             (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = results[:2]
             self._fits_ahead = None if key is None else (key, results[2:])
         self.report.gate_objectives.append((obj_map, obj_dyn))
-
-
-def _call(job):
-    """``fn(task)`` for a ``(fn, task)`` job (one executor batch of several task kinds)."""
-    fn, task = job
-    return fn(task)
 
 
 def _copy_report(report: MoCGPDMReport) -> dict:
