@@ -251,14 +251,14 @@ def main() -> int:
     print("per-task overhead, s:", {k: f"{v:.2e}" for k, v in over.items()})
     _, trajs = _dataset(min(n, 20), workers=1)
     write_s = write_cost(trajs)
+    if ray_on:  # the MoCGPDM runs on this machine's two cores alone
+        import ray
+
+        ray.shutdown()
     moe = None
     if not args.skip_mocgpdm:
         moe = mocgpdm(loops, steps)
         print_table([moe])
-    if ray_on:
-        import ray
-
-        ray.shutdown()
     # on a cluster the start-up is the workers' first imports (Ray), or the pool's start (processes)
     startup = c.get("ray_warmup_s", pool_startup)
     fraction = moe["fit_fraction"] if moe else 0.0

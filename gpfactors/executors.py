@@ -18,8 +18,9 @@ Backends (``ExecutorOptions.backend``; the command line's ``--backend``):
 
 - ``"serial"``: every task in this process, in order;
 - ``"process"`` (the default): ``workers`` persistent local worker processes (default: the
-  usable cores), each fed one task at a time through its own pipe; they live until the
-  executor is closed, so a worker's caches serve every task it runs;
+  usable cores), each fed through its own pipe (one task running, a second small one
+  waiting); they live until the executor is closed, so a worker's caches serve every task
+  it runs;
 - ``"ray"``: tasks on a Ray cluster (optional extra: ``pip install "gpfactors[ray]"``):
   the one at ``ray_address`` (``--ray-address``), else at ``$RAY_ADDRESS``, else a Ray
   that this process already joined, else a local Ray started here (and stopped at
