@@ -100,7 +100,7 @@ def _rebuild(task: dict) -> ExpertParameters:
     scales = np.asarray(task["raw_scales"])
     module = ExpertParameters(kernel_from_spec(task["kernel"]), 1.0, np.ones(scales.shape), task["noise_floor"])
     with torch.no_grad():
-        module.raw_noise.copy_(torch.as_tensor(task["raw_noise"], dtype=DTYPE))
+        module.raw_noise.copy_(torch.as_tensor(np.array(task["raw_noise"]), dtype=DTYPE))
         module.raw_scales.copy_(torch.as_tensor(scales, dtype=DTYPE))
     return module
 
@@ -114,8 +114,8 @@ def fit_expert(task: dict) -> dict:
     "trouble": None or what went wrong}``.
     """
     module = _rebuild(task)
-    X = torch.as_tensor(task["inputs"], dtype=DTYPE)
-    Y = torch.as_tensor(task["outputs"], dtype=DTYPE)
+    X = torch.as_tensor(np.array(task["inputs"]), dtype=DTYPE)
+    Y = torch.as_tensor(np.array(task["outputs"]), dtype=DTYPE)
     name = task["name"]
     params = _trained(module)
     tensors = [p for _, p in params]
@@ -181,7 +181,7 @@ def combine_fits(modules: list[ExpertParameters], fits: list[dict]) -> float | N
     with torch.no_grad():
         for module, fit in zip(modules, fits):
             for n, p in _trained(module):
-                p.copy_(torch.as_tensor(fit["states"][chosen][n], dtype=p.dtype))
+                p.copy_(torch.as_tensor(np.array(fit["states"][chosen][n]), dtype=p.dtype))
     return best
 
 
