@@ -15,6 +15,10 @@ factors, plus the key-dependent log normaliser for a factor that declares one
 (``has_log_normalizer``: the GP factors, ``-0.5 log det(2 pi V(z))``), a conditional
 density whose gtsam error leaves that term out.
 
+A Pose key (``charts``) is evaluated at ``retract(base, xi)`` for its chart coordinates
+``xi``; its Jacobian block from ``linearize`` (tangent space at that value) is carried
+to the chart by ``ValueSpace.chart_jacobian``.
+
 ``KernelIntegratedView`` wraps a view with one other key integrated over the Gaussian
 kernel of its message.
 """
@@ -44,10 +48,13 @@ class FactorView:
     point : mapping key -> (dim,) array
         A value for every key of the factor (the initial estimate), used for the
         linearity probe and the generic path.
+    charts : mapping key -> (ValueSpace, base), optional
+        The Pose keys: their arrays are chart coordinates ``xi`` of
+        ``space.retract(base, xi)``.
     """
 
     def __init__(self, factor, index: int, dims: Mapping[int, int], evidence: Mapping[int, np.ndarray],
-                 point: Mapping[int, np.ndarray]):
+                 point: Mapping[int, np.ndarray], charts: Mapping | None = None):
         self.factor = factor
         self.index = int(index)
         self.keys: list[int] = [int(k) for k in factor.keys()]
@@ -57,15 +64,26 @@ class FactorView:
         self.batched = isinstance(factor, BatchedFactor)
         # a conditional density with an input-dependent normaliser (the GP factors)
         self.has_density = self.batched and bool(factor.has_log_normalizer)
+        self.charts = {k: charts[k] for k in self.keys if k in charts} if charts else {}
+        self._ring = None
         if self.batched:
             self.sample_targets = tuple(k for k in factor.sample_targets if k in self.free)
         else:
-            self.sample_targets = ()
+            self._ring = _range_ring(factor, self.keys, self.dims, self.charts)
+            targets = () if self._ring is None else self._ring[3]
+            self.sample_targets = tuple(k for k in targets if k in self.free)
         names = ", ".join(key_name(k) for k in self.keys)
         self.name = f"factor {index} ({type(factor).__name__} on {names})"
+        if self.charts and self.batched:
+            raise ValueError(f"{self.name}: a BatchedFactor over a Pose key is not supported (its batched "
+                             "residual takes vectors)")
         self._values = gtsam.Values()
         for k in self.keys:
-            self._values.insert(k, np.asarray(point[k], dtype=np.float64))
+            if k in self.charts:
+                space, base = self.charts[k]
+                space.insert(self._values, k, space.retract(base, point[k]))
+            else:
+                self._values.insert(k, np.asarray(point[k], dtype=np.float64))
         self._linear_cache = None
         self._affine = None
         self._point = {k: np.asarray(point[k], dtype=np.float64) for k in self.keys}
@@ -141,13 +159,21 @@ class FactorView:
             return r, {k: np.broadcast_to(blocks[k], (s, *blocks[k].shape)) for k in self.free}
         return self._generic(full, jacobians)
 
+    def _set(self, k: int, x: np.ndarray) -> None:
+        """Put key k's coordinates ``x: (dim,)`` into the working values."""
+        if k in self.charts:
+            space, base = self.charts[k]
+            self._values.update(k, space.retract(base, x))
+        else:
+            self._values.update(k, x)
+
     def _generic(self, full, jacobians):
         s = next(iter(full.values())).shape[0]
         rs, js = [], {k: [] for k in self.free}
         vals = self._values
         for i in range(s):
             for k in self.free:
-                vals.update(k, full[k][i])
+                self._set(k, full[k][i])
             A, b = self.factor.linearize(vals).jacobian()
             rs.append(-b)
             if jacobians:
@@ -160,7 +186,11 @@ class FactorView:
         r = np.array(rs)
         if not jacobians:
             return r, None
-        return r, {k: np.array(v) for k, v in js.items()}
+        out = {k: np.array(v) for k, v in js.items()}
+        for k in out:
+            if k in self.charts:
+                out[k] = out[k] @ self.charts[k][0].chart_jacobian(self.charts[k][1], full[k])
+        return r, out
 
     def log_potential(self, batch: Mapping[int, np.ndarray]) -> np.ndarray:
         """``-error`` per particle: ``(S,)``."""
@@ -170,7 +200,7 @@ class FactorView:
             out = np.empty(s)
             for i in range(s):
                 for k in self.free:
-                    self._values.update(k, full[k][i])
+                    self._set(k, full[k][i])
                 out[i] = -self.factor.error(self._values)
             return out
         r, _ = self.residual(batch)
@@ -191,10 +221,33 @@ class FactorView:
         return -e if norm is None else norm - e
 
     def sample(self, target: int, batch: Mapping[int, np.ndarray], rng: np.random.Generator) -> np.ndarray:
-        """Draw the target given the other keys (factor must list it in sample_targets)."""
+        """Draw the target given the other keys (factor must list it in sample_targets).
+
+        A gtsam range factor with isotropic Gaussian noise samples a point key on the
+        ring (sphere) around the other key's position: radius ``rho`` from
+        ``rho^(d-1) N(rho; measured, sigma^2)`` (drawn from the Gaussian and resampled by
+        ``rho^(d-1)``), direction uniform: the normalised factor in the point.
+        """
         full = self._full_batch(batch)
         full.pop(target, None)
+        if self._ring is not None:
+            return self._ring_sample(target, full, rng)
         return np.asarray(self.factor.sample(target, full, rng), dtype=np.float64)
+
+    def _ring_sample(self, target, full, rng) -> np.ndarray:
+        measured, sigma, d, _ = self._ring
+        (centre_key,) = [k for k in self.keys if k != target]
+        x = full[centre_key]
+        if centre_key in self.charts:
+            space, base = self.charts[centre_key]
+            x = np.array([np.asarray(p.translation(), dtype=np.float64)[:d] for p in space.retract_many(base, x)])
+        s = x.shape[0]
+        rho = np.abs(measured + sigma * rng.standard_normal(2 * s))
+        w = rho ** (d - 1)
+        pick = rng.choice(2 * s, size=s, p=w / w.sum())
+        u = rng.standard_normal((s, d))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        return x + rho[pick, None] * u
 
     # ---- setup --------------------------------------------------------------------------
     def _probe_linear(self, point) -> bool:
@@ -220,7 +273,7 @@ class FactorView:
         same_j = all(np.allclose(j0[k], j1[k], rtol=1e-9, atol=1e-12) for k in self.free)
         pred = r0 + sum(np.einsum("smd,sd->sm", j0[k], x1[k] - x0[k]) for k in self.free)
         for k in self.free:
-            self._values.update(k, x1[k][0])
+            self._set(k, x1[k][0])
         err1 = self.factor.error(self._values)
         linear = bool(same_j and np.allclose(pred, r1, rtol=1e-9, atol=1e-9)
                       and np.isclose(err1, 0.5 * float(r1[0] @ r1[0]), rtol=1e-9, atol=1e-12))
@@ -239,9 +292,30 @@ class FactorView:
 
     def _whitened_jacobian(self, full):
         for k in self.free:
-            self._values.update(k, full[k][0])
+            self._set(k, full[k][0])
         A, b = self.factor.linearize(self._values).jacobian()
         return A, b
+
+
+_RANGE_TYPES = tuple(getattr(gtsam, n) for n in ("RangeFactor2", "RangeFactor3", "RangeFactor2D", "RangeFactor3D")
+                     if hasattr(gtsam, n))
+
+
+def _range_ring(factor, keys, dims, charts) -> tuple[float, float, int, tuple[int, ...]] | None:
+    """``(measured, sigma, d, point keys)`` for a gtsam point-to-point or pose-to-point range
+    factor with an isotropic Gaussian noise model over d-vector points (d = 2, 3); else None."""
+    if not isinstance(factor, _RANGE_TYPES) or len(keys) != 2 or keys[1] in charts:
+        return None
+    noise = factor.noiseModel()
+    if not isinstance(noise, (gtsam.noiseModel.Isotropic, gtsam.noiseModel.Unit)):
+        return None
+    d = int(dims[keys[1]])
+    if d not in (2, 3):
+        return None
+    points = tuple(k for k in keys if k not in charts)
+    if keys[0] not in charts and int(dims[keys[0]]) != d:
+        return None
+    return float(factor.measured()), float(noise.sigmas()[0]), d, points
 
 
 class KernelIntegratedView:

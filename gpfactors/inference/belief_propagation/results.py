@@ -32,6 +32,9 @@ class NBPDiagnostics(NamedTuple):
     fallbacks : how many times a factor message drew one of its other keys from that
         key's fallback density (no other message and no evidence had reached it yet;
         see ``NBPOptions.prior_scale``).
+    cliques : ``schedule="bayes_tree"``: one ``bayes_tree.CliqueInfo`` per clique of the
+        Bayes tree (keys, dimension, Gaussian or particles, effective sample sizes);
+        empty for the other schedules.
     """
 
     iterations: int
@@ -43,6 +46,7 @@ class NBPDiagnostics(NamedTuple):
     seconds: tuple[float, ...]
     ess: Mapping[tuple[int, int], float] = {}
     fallbacks: int = 0
+    cliques: tuple = ()
 
     def min_ess(self) -> float:
         """The smallest message ESS (inf when no message was computed)."""
@@ -50,7 +54,8 @@ class NBPDiagnostics(NamedTuple):
 
 
 class Beliefs(Mapping):
-    """Marginal beliefs per key (``beliefs[key]`` is a ``GaussianMixture``) and diagnostics.
+    """Marginal beliefs per key (``beliefs[key]`` is a ``GaussianMixture``; a Pose key's a
+    ``ManifoldBelief``) and diagnostics.
 
     Observed (evidence) keys have no belief. ``diagnostics`` is an ``NBPDiagnostics``;
     ``iterations``, ``changes`` and ``converged`` are shortcuts to it.
