@@ -89,6 +89,7 @@ nav:
       - api/index.md
       - gpfactors.datasets: api/gpfactors.datasets.md
       - gpfactors.errors: api/gpfactors.errors.md
+      - gpfactors.executors: api/gpfactors.executors.md
       - gpfactors.factors: api/gpfactors.factors.md
       - gpfactors.inference: api/gpfactors.inference.md
       - gpfactors.models.gp: api/gpfactors.models.gp.md

@@ -42,6 +42,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from gpfactors.commands.replay import MEAN, add_animate_argument, describe_replay
+from gpfactors.commands.simulate import add_backend_arguments
 from gpfactors.sim.motions import load_demonstrations
 
 HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstrap + constrained trials)"
@@ -77,6 +78,7 @@ def add_arguments(parser) -> None:
                              "loop (default: %(default)s; 0 skips)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for the bootstrap trials (default: one per trial, at most the CPUs)")
+    add_backend_arguments(parser, workers=False)
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the trial log as JSON to FILE")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="write the plots of Figs. 4 and 5, the trial log and the final joint trajectory here")
@@ -163,13 +165,16 @@ def run(args) -> int:
             bar.set_postfix(phase=rec.phase[0], balanced=rec.balance_duration)
 
     from gpfactors.models.gp.threads import limited_threads
+    from gpfactors.sim.trials import use_backend
 
+    use_backend(args.backend, ray_address=args.ray_address)  # the trials' executor, for this run
     try:
         # one BLAS / torch thread: the loop is made of small matrix operations (the re-inferences
         # of a closed-loop trial above all), which threads only slow down on a loaded machine
         with limited_threads(1):
             result = run_imitation(demos, config, seed=args.seed, progress=progress, push_test=args.push_test)
     finally:
+        use_backend(None)
         if bar is not None:
             bar.close()
     n_repetitions = len(demos) if source == "demonstration" else None

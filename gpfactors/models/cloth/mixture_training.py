@@ -42,15 +42,19 @@ makes the same draws and the same numbers as the uninterrupted run. A Ctrl-C rai
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import multiprocessing
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from gpfactors import executors
 from gpfactors.errors import NumericalError, TrainingInterrupted
 from gpfactors.inference import DirichletProcessPrior, GibbsSampler
+from gpfactors.models.cloth import expert_fits
 from gpfactors.models.cloth.assignments import compact_labels, kmeans, local_block_assignment, trajectory_segments
 from gpfactors.models.cloth.gating import GatingPrior, fit_gating_lengthscales
 from gpfactors.models.cloth.latent_model import pca_latents
@@ -172,6 +176,9 @@ class MixtureTraining:
     concentrations, ``dyn_segment_length``, initial expert counts, ``seed``,
     ``latent_training``, ``linear_term``, ``noise_floor``); ``data`` is its training set
     (:meth:`MoCGPDM.prepare`); ``MoCGPDM.install`` takes the trained parts.
+    ``executor``: see :meth:`use_executor`; ``experts_next``: :meth:`run`'s
+    ``(adam_steps, lr)``, so that with an executor its first expert fit runs beside the
+    gates' pre-training (no other effect).
 
     Attributes
     ----------
@@ -191,8 +198,9 @@ class MixtureTraining:
         ``time.perf_counter()`` at the start of the run.
     """
 
-    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40):
-        X, Z = self._structure(model, data)
+    def __init__(self, model, data: TrajectorySet, gating_steps: int = 40, executor=None,
+                 experts_next: tuple[int, float] | None = None):
+        X, Z = self._structure(model, data, executor)
         rng, factory, blocks = self.rng, self.factory, self.blocks
         N = data.Yn.shape[0]
         # -- initialization: k-means mapping experts; dynamics experts random (whole trajectories) or local (segments)
@@ -224,13 +232,15 @@ class MixtureTraining:
         self.gate_map = factory.x_std.copy()
         self.gate_dyn = factory.z_std.copy()
         self.report = MoCGPDMReport()
-        self.fit_gates(gating_steps)
+        # experts_next = (adam_steps, lr) of run(): its first expert fit runs with these gate fits
+        self.fit_gates(gating_steps, experts_next=experts_next if model.latent_training == "fixed" else None)
 
-    def _structure(self, model, data: TrajectorySet) -> tuple[np.ndarray, np.ndarray]:
+    def _structure(self, model, data: TrajectorySet, executor=None) -> tuple[np.ndarray, np.ndarray]:
         """What a run derives from ``model`` and ``data`` alone: the random generator, the
         expert factory (from the PCA latents' spreads) and the Gibbs blocks; returns the
-        PCA latents and their dynamics inputs."""
+        PCA latents and their dynamics inputs. ``executor``: see :meth:`use_executor`."""
         self.started = time.perf_counter()
+        self.use_executor(executor)
         self.model = model
         self.rng = np.random.default_rng(model.seed)
         self.data = data
@@ -244,12 +254,41 @@ class MixtureTraining:
         self.start_loop, self.prev_loss = 0, None
         return X, Z
 
+    def use_executor(self, executor=None) -> None:
+        """Run the expert fits (one task per expert) and the two gate fits of each loop on
+        ``executor`` (a :class:`gpfactors.executors.Executor`, or
+        :class:`~gpfactors.executors.ExecutorOptions` for one that :meth:`run` closes at its
+        end); None: in this process, as one joint fit. The trained model is the same
+        either way, bit for bit (:mod:`gpfactors.models.cloth.expert_fits`)."""
+        self._owned_executor = False
+        self._fits_ahead = None
+        if isinstance(executor, executors.ExecutorOptions):
+            module = "gpfactors.models.cloth.expert_fits"
+            if module not in executor.preload:
+                executor = dataclasses.replace(executor, preload=executor.preload + (module,))
+            if executor.backend == "process" and executor.start_method is None and \
+                    "fork" in multiprocessing.get_all_start_methods():
+                # forked workers start at once with torch and the model imported (torch resets
+                # its thread pool in a forked child; the workers run one thread)
+                executor = dataclasses.replace(executor, start_method="fork")
+            executor = executors.make_executor(executor)
+            self._owned_executor = True
+        elif executor is not None and not isinstance(executor, executors.Executor):
+            raise ValueError(f"executor: expected None, an Executor or ExecutorOptions, got {type(executor).__name__}")
+        self.executor = executor
+
+    def close_executor(self) -> None:
+        """Stop the executor that :meth:`use_executor` made from options (a no-op otherwise)."""
+        if self._owned_executor and self.executor is not None:
+            self.executor.close()
+        self._owned_executor = False
+
     @classmethod
-    def from_record(cls, model, data: TrajectorySet, record: LoopRecord) -> "MixtureTraining":
+    def from_record(cls, model, data: TrajectorySet, record: LoopRecord, executor=None) -> "MixtureTraining":
         """The run of ``model`` on ``data`` at ``record`` (made by :meth:`record` of a run of
         the same model and data): :meth:`run` continues it from loop ``record.loop``."""
         self = cls.__new__(cls)
-        self._structure(model, data)
+        self._structure(model, data, executor)
         self.rng.bit_generator.state = record.rng_state
         self.objective = restore_objective(model, data, record.X, record.n_experts, record.z_map, record.z_dyn,
                                            record.experts)
@@ -308,7 +347,9 @@ class MixtureTraining:
                 report.dyn_changed.append(changed_dyn)
                 report.map_sizes.append(np.bincount(self.objective.z_map).tolist())
                 report.dyn_sizes.append(np.bincount(self.objective.z_dyn).tolist())
-                self.fit_gates(max(1, gating_steps // 2) if gating_steps else 0)
+                # the next expert fit runs beside the gate fits unless it trains the latent points
+                ahead = (adam_steps, lr) if self.model.latent_training == "fixed" else None
+                self.fit_gates(max(1, gating_steps // 2) if gating_steps else 0, experts_next=ahead)
                 report.loop_seconds.append(time.perf_counter() - t_loop)
                 report.loops = loop + 1
                 if bar is not None:
@@ -336,6 +377,8 @@ class MixtureTraining:
         finally:
             if bar is not None:
                 bar.close()
+            if report.stop_reason.startswith("numerical"):
+                self.close_executor()
         if not report.stop_reason.startswith("numerical"):  # final expert fit on the final assignment
             try:
                 report.losses.append(self.optimize_experts(adam_steps, lr, final=True))
@@ -344,6 +387,8 @@ class MixtureTraining:
                 raise TrainingInterrupted("interrupted in the final expert fit"
                                           + (f"; resumable from {where}" if latest is not None else ""),
                                           state=latest) from exc
+            finally:
+                self.close_executor()
         return report
 
     # ------------------------------------------------------------------------------------
@@ -358,7 +403,12 @@ class MixtureTraining:
         ends the steps; NumericalError if the starting loss is not finite."""
         objective = self.objective
         latent_training = self.model.latent_training
-        params = objective.parameters(latents=latent_training == "joint" or (final and latent_training == "staged"))
+        latents = latent_training == "joint" or (final and latent_training == "staged")
+        if self.executor is not None and not latents:
+            loss = self._optimize_experts_as_tasks(steps, lr)
+            if loss is not None:
+                return loss
+        params = objective.parameters(latents=latents)
         with torch.no_grad():
             loss0 = float(objective.loss())
         if not math.isfinite(loss0):
@@ -366,6 +416,17 @@ class MixtureTraining:
         result = minimize(objective.loss, params, [AdamStage(steps=int(steps), lr=lr, final_evaluation=True)],
                           initial_loss=loss0, name="MoCGPDM expert loss")
         return result.best_loss
+
+    def _optimize_experts_as_tasks(self, steps: int, lr: float) -> float | None:
+        """Step 2 as one task per expert on ``self.executor``, or the fits run with the
+        last gate fits (:meth:`fit_gates`); None where the joint fit must decide."""
+        modules, tasks, names, key = expert_fits.objective_tasks(self.objective, steps, lr)
+        ahead, self._fits_ahead = self._fits_ahead, None
+        if ahead is not None and ahead[0] == key:
+            fits = ahead[1]
+        else:
+            fits = expert_fits.run_tasks(self.executor, [expert_fits.fit_expert] * len(tasks), tasks, names)
+        return expert_fits.combine_fits(modules, fits)
 
     def gibbs(self, sweeps: int, rng: np.random.Generator | None = None) -> tuple[float, float]:
         """Step 3: ``sweeps`` Gibbs sweeps of the mapping assignment (singletons, gating
@@ -420,21 +481,40 @@ class MixtureTraining:
         objective.set_experts(map_experts, dyn_experts, z_map, z_dyn)
         return changed_map, changed_dyn
 
-    def fit_gates(self, steps: int, rng: np.random.Generator | None = None) -> None:
+    def fit_gates(self, steps: int, rng: np.random.Generator | None = None,
+                  experts_next: tuple[int, float] | None = None) -> None:
         """Step 4: ``steps`` Adam steps of Eq. 19 for both mixtures' gating lengthscales
         (bounded to 0.02-20 times the inputs' spread), at the current latent points and
-        assignments; appends the gate objectives to the report. ``rng`` default: the run's."""
+        assignments; appends the gate objectives to the report. ``rng`` default: the run's.
+
+        ``experts_next = (steps, lr)``: with an executor, also run the next expert fits
+        (step 2 of the next loop, which needs neither the gates nor the generator) in the
+        same batch of tasks; :meth:`optimize_experts` takes their results where the
+        experts and assignments are still those they were made from."""
         rng = self.rng if rng is None else rng
         X = self.objective.latents()
         Z, _ = self.data.dynamics_data(X)
         x_std = np.maximum(X.std(0), 1e-3)
         z_std = np.maximum(Z.std(0), 1e-3)
-        self.gate_map, obj_map = fit_gating_lengthscales(
-            X, self.objective.z_map, self.data.point_trajectory, np.clip(self.gate_map, 0.02 * x_std, 20 * x_std),
-            steps=steps, rng=rng, bounds=(0.02 * x_std, 20 * x_std))
-        self.gate_dyn, obj_dyn = fit_gating_lengthscales(
-            Z, self.objective.z_dyn, self.data.triple_trajectory, np.clip(self.gate_dyn, 0.02 * z_std, 20 * z_std),
-            steps=steps, rng=rng, bounds=(0.02 * z_std, 20 * z_std))
+        fits = [dict(inputs=X, labels=self.objective.z_map, groups=self.data.point_trajectory,
+                     lengthscales=np.clip(self.gate_map, 0.02 * x_std, 20 * x_std), steps=steps,
+                     bounds=(0.02 * x_std, 20 * x_std)),
+                dict(inputs=Z, labels=self.objective.z_dyn, groups=self.data.triple_trajectory,
+                     lengthscales=np.clip(self.gate_dyn, 0.02 * z_std, 20 * z_std), steps=steps,
+                     bounds=(0.02 * z_std, 20 * z_std))]
+        if self.executor is None:
+            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = (fit_gating_lengthscales(rng=rng, **f) for f in fits)
+        else:  # two tasks, each from the generator state the sequential fits start at
+            fns = [expert_fits.fit_gate] * 2
+            tasks = expert_fits.gate_tasks(rng, fits)
+            names = ["mapping gate fit", "dynamics gate fit"]
+            key = None
+            if experts_next is not None:
+                _, more, more_names, key = expert_fits.objective_tasks(self.objective, *experts_next)
+                fns, tasks, names = fns + [expert_fits.fit_expert] * len(more), tasks + more, names + more_names
+            results = expert_fits.run_tasks(self.executor, fns, tasks, names)
+            (self.gate_map, obj_map), (self.gate_dyn, obj_dyn) = results[:2]
+            self._fits_ahead = None if key is None else (key, results[2:])
         self.report.gate_objectives.append((obj_map, obj_dyn))
 
 
