@@ -69,6 +69,7 @@ from gpfactors.inference.belief_propagation.bayes_tree_structure import (
 from gpfactors.inference.belief_propagation.bayes_tree_values import (
     belief_of,
     chart_offset,
+    rotation_index,
     space_of,
 )
 from gpfactors.inference.belief_propagation.factor_view import FactorView
@@ -273,7 +274,8 @@ class BayesTreeProblem:
                 conds[c.index], up[c.index] = eliminate(layout, c.frontals, c.separator, info, eta)
             else:
                 target = CliqueTarget(layout, [self.linear[i] for i in c.factors if i in self.linear],
-                                      [self.nonlinear[i] for i in c.factors if i in self.nonlinear], msgs)
+                                      [self.nonlinear[i] for i in c.factors if i in self.nonlinear], msgs,
+                                      rotations={k: rotation_index(self.spaces[k]) for k in c.keys})
                 pc = ParticleClique(target, c.frontals, c.separator, opts.n_particles,
                                     ridge_scale * np.eye(layout.size), opts.max_newton)
                 samplers[c.index] = pc

@@ -56,6 +56,11 @@ MOVES = 5
 DEGENERATE = 0.01
 #: share of the first proposal kept in every later proposal (defensive mixture)
 DEFENSIVE = 0.2
+#: share of every upward proposal drawn from the clique's Laplace approximation (the rest
+#: from the broad proposal, which keeps the modes the Laplace component misses)
+LAPLACE_SHARE = 0.5
+#: the Laplace component's covariance is this factor squared times the inverse Hessian
+LAPLACE_WIDEN = 1.2
 #: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
 #: modes apart) on at most this many of the draws, scaled to their number by Silverman's n^(-1/(d+4))
 LOO_DRAWS = 250
@@ -75,6 +80,20 @@ class ParticleMessage:
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
         return self.kde.mean(), self.kde.covariance()
 
+    def information(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gaussian information ``(L (d, d), eta (d,))`` of the message: the KDE's moments
+        less the reference's (``m = KDE / rho``), negative curvature clipped to zero."""
+        p_kde, e_kde = _information(*self.moments())
+        p_ref, e_ref = _information(self.reference.mean(), self.reference.covariance())
+        info = 0.5 * ((p_kde - p_ref) + (p_kde - p_ref).T)
+        vals, vecs = np.linalg.eigh(info)
+        if vals.min() < 0.0:
+            # keep the mean the KDE / rho ratio implies along the kept directions
+            mean = np.linalg.lstsq(info, e_kde - e_ref, rcond=1e-12)[0]
+            info = (vecs * np.maximum(vals, 0.0)) @ vecs.T
+            return info, info @ mean
+        return info, e_kde - e_ref
+
 
 class CliqueTarget:
     """``log pi(z)`` of a clique over ``layout``, and its Gauss-Newton terms at one point.
@@ -83,10 +102,15 @@ class CliqueTarget:
     nonlinear : terms with ``keys``, ``log_density({key: (M, d)}) -> (M,)`` and
         ``residual_jacobian({key: (d,)}) -> (r (m,), {key: J (m, d)})`` (tangent offsets).
     messages : ``GaussianMessage`` / ``ParticleMessage`` over subsets of the layout.
+    rotations : key -> indices of its rotation coordinates (Pose keys); ``pi`` is zero where
+        one key's rotation offset has norm ``>= pi`` (outside the chart's one cover of the
+        poses, where the factors' densities would repeat).
     """
 
-    def __init__(self, layout: Layout, linear, nonlinear, messages):
+    def __init__(self, layout: Layout, linear, nonlinear, messages, rotations=None):
         self.layout, self.linear, self.nonlinear, self.messages = layout, list(linear), list(nonlinear), list(messages)
+        self.rotations = [self.layout.slice(k).start + np.asarray(idx, dtype=int)
+                          for k, idx in (rotations or {}).items() if k in layout.keys and len(idx)]
 
     def _split(self, z, keys):
         return {k: z[:, self.layout.slice(k)] for k in keys}
@@ -100,6 +124,8 @@ class CliqueTarget:
             out += term.log_density(self._split(z, term.keys))
         for msg in self.messages:
             out += msg.log_potential(z[:, self.layout.index(msg.layout.keys)])
+        for idx in self.rotations:
+            out[np.einsum("mi,mi->m", z[:, idx], z[:, idx]) >= np.pi**2] = -np.inf
         return out
 
     def linear_part(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,12 +144,9 @@ class CliqueTarget:
                 info[np.ix_(idx, idx)] += msg.info
                 eta[idx] += msg.eta
             else:
-                mean, cov = msg.moments()
-                vals, vecs = np.linalg.eigh(cov)
-                vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
-                prec = (vecs / vals) @ vecs.T
+                prec, e = msg.information()
                 info[np.ix_(idx, idx)] += prec
-                eta[idx] += prec @ mean
+                eta[idx] += e
         return info, eta
 
     def nonlinear_terms(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,7 +183,9 @@ class ParticleClique:
         return ", ".join(key_name(k) for k in self.frontals)
 
     # ---- the first proposal ------------------------------------------------------------
-    def _first_proposal(self) -> GaussianMixture:
+    def _first_proposal(self) -> tuple[GaussianMixture, tuple | None, tuple]:
+        """``q0`` (see the module docstring), the Laplace approximation ``(mode, cov)`` or
+        None, and the linear part's ``(info, eta)`` (ridged)."""
         info, eta = self.target.linear_part()
         info = 0.5 * (info + info.T)
         vals, vecs = np.linalg.eigh(info)
@@ -174,7 +199,7 @@ class ParticleClique:
         if lap is not None:
             parts.append(GaussianMixture.gaussian(lap[0], 2.0**2 * lap[1]))
             weights.append(1.0)
-        return GaussianMixture.combine(parts, np.asarray(weights) / sum(weights))
+        return GaussianMixture.combine(parts, np.asarray(weights) / sum(weights)), lap, (info, eta)
 
     def _laplace(self, z, info, eta):
         """Damped Gauss-Newton on ``-log pi`` (linear part plus nonlinear residuals) from ``z``."""
@@ -203,22 +228,30 @@ class ParticleClique:
 
     # ---- upward -----------------------------------------------------------------------
     def upward(self, rng) -> ParticleMessage | None:
-        q0 = self._first_proposal()
+        q0, lap, (info, eta) = self._first_proposal()
         self.reference = None
         if len(self.sep_index):
             idx = self.sep_index
             self.reference = GaussianMixture.gaussian(q0.mean()[idx], q0.covariance()[np.ix_(idx, idx)])
-        q = q0
+        broad = q0
         m = OVERSAMPLE * self.n
+        self.ess_rounds = []
         for r in range(ROUNDS):
+            q = broad if lap is None else _Defensive(broad, _laplace_component(lap), 1.0 - LAPLACE_SHARE)
             z = q.sample(m, rng)
-            log_w = self.target.log_density(z) - q.logpdf(z)
+            log_t = self.target.log_density(z)
+            log_w = log_t - q.logpdf(z)
             if self.reference is not None:
                 log_w = log_w + self.reference.logpdf(z[:, self.sep_index])
             w = _normalized(log_w, self.name)
+            self.ess_rounds.append(effective_sample_size(w))
             if r + 1 < ROUNDS:
                 keep = z[systematic_indices(w, self.n, rng)]
-                q = _Defensive(GaussianMixture.kde(keep), q0)
+                broad = _Defensive(GaussianMixture.kde(keep), q0)
+                if lap is not None:  # re-centre the Laplace component at the best draw when it beats the mode
+                    best = int(np.argmax(np.where(np.isfinite(log_t), log_t, -np.inf)))
+                    if log_t[best] > self.target.log_density(lap[0][None])[0] + 1e-9:
+                        lap = self._laplace(z[best], info, eta) or lap
         self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
         self.ess_up = effective_sample_size(w)
         if self.ess_up < DEGENERATE * m:
@@ -280,26 +313,38 @@ class ParticleClique:
 
 
 class _Defensive:
-    """``(1 - DEFENSIVE) main + DEFENSIVE fallback``: two mixtures kept apart (each evaluated
-    with its own shared or per-component kernels)."""
+    """``(1 - share) main + share fallback`` (``share`` default ``DEFENSIVE``): two mixtures
+    kept apart (each evaluated with its own shared or per-component kernels)."""
 
-    def __init__(self, main: GaussianMixture, fallback: GaussianMixture):
-        self.main, self.fallback = main, fallback
+    def __init__(self, main, fallback, share: float = DEFENSIVE):
+        self.main, self.fallback, self.share = main, fallback, float(share)
 
     def sample(self, m: int, rng) -> np.ndarray:
-        k = int(rng.binomial(m, DEFENSIVE))
+        k = int(rng.binomial(m, self.share))
         return rng.permutation(np.vstack([self.main.sample(m - k, rng), self.fallback.sample(max(k, 1), rng)[:k]]))
 
     def logpdf(self, z: np.ndarray) -> np.ndarray:
-        return np.logaddexp(np.log1p(-DEFENSIVE) + self.main.logpdf(z), np.log(DEFENSIVE) + self.fallback.logpdf(z))
+        return np.logaddexp(np.log1p(-self.share) + self.main.logpdf(z), np.log(self.share) + self.fallback.logpdf(z))
+
+
+def _laplace_component(lap: tuple[np.ndarray, np.ndarray]) -> GaussianMixture:
+    """The Laplace approximation ``(mode, cov)`` widened ``LAPLACE_WIDEN``x."""
+    return GaussianMixture.gaussian(lap[0], LAPLACE_WIDEN**2 * lap[1])
 
 
 def kde(z: np.ndarray) -> GaussianMixture:
     """Variance-preserving KDE of equally weighted (shuffled) draws ``z: (n, d)``, leave-one-out bandwidth."""
     n, d = z.shape
-    m = min(n, LOO_DRAWS)
+    # repeated rows (resampled draws, rejected moves) carry no new information and would
+    # drive the leave-one-out bandwidth to zero: it is chosen on the distinct rows
+    _, first = np.unique(z, axis=0, return_index=True)
+    distinct = z[np.sort(first)]
+    u = distinct.shape[0]
     cov = floor_covariance(weighted_moments(z)[1], 1e-12)
-    h = _loo_factor(z[:m], cov) * (m / n) ** (1.0 / (d + 4.0))
+    if u < 2:
+        return GaussianMixture.kde(z, bandwidth=1.0)
+    m = min(u, LOO_DRAWS)
+    h = _loo_factor(distinct[:m], cov) * (m / u) ** (1.0 / (d + 4.0))
     return GaussianMixture.kde(z, bandwidth=h)
 
 
@@ -338,6 +383,14 @@ def _normalized(log_w: np.ndarray, name: str) -> np.ndarray:
     if not np.any(np.isfinite(log_w)):
         raise NumericalError(f"clique of {name}: every importance weight is zero")
     return np.exp(log_w - logsumexp(log_w))
+
+
+def _information(mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(cov^-1, cov^-1 mean)``, tiny eigenvalues floored."""
+    vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
+    prec = (vecs / vals) @ vecs.T
+    return prec, prec @ mean
 
 
 def _inverse(info: np.ndarray, name: str) -> np.ndarray:

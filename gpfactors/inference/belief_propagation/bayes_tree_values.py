@@ -14,13 +14,20 @@ import numpy as np
 from gpfactors.inference.manifold import ManifoldBelief, space_of
 from gpfactors.inference.mixture import GaussianMixture
 
-__all__ = ["belief_of", "chart_offset", "space_of"]
+__all__ = ["belief_of", "chart_offset", "rotation_index", "space_of"]
 
 
 def chart_offset(space, base) -> np.ndarray:
     """What a ``FactorView`` adds to a key's offsets ``delta`` to get its coordinates: the base
     vector for vector and point keys, zero for a Pose key (its view's chart is at ``base``)."""
     return np.asarray(base, dtype=np.float64) if space.is_vector else np.zeros(space.dim)
+
+
+def rotation_index(space) -> np.ndarray:
+    """Tangent coordinates of a key's rotation (Pose2: ``theta``; Pose3: the first three),
+    empty for vector and point keys. The chart ``retract(base, delta)`` covers each pose once
+    while the rotation part of ``delta`` has norm below pi; beyond it the same poses repeat."""
+    return {"Pose2": np.array([2]), "Pose3": np.array([0, 1, 2])}.get(space.name, np.zeros(0, dtype=int))
 
 
 def belief_of(space, base, tangent: GaussianMixture):
