@@ -61,6 +61,12 @@ DEFENSIVE = 0.2
 LAPLACE_SHARE = 0.5
 #: the Laplace component's covariance is this factor squared times the inverse Hessian
 LAPLACE_WIDEN = 1.2
+#: a clique whose weighted upward draws fit its Laplace approximation (standardized mean
+#: below FIT_MEAN, variances within FIT_VAR, along the directions with precision above
+#: INFORMED x the ridge) sends the Laplace approximation's Gaussian message
+INFORMED = 100.0
+FIT_MEAN = 0.3
+FIT_VAR = (0.6, 1.6)
 #: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
 #: modes apart) on at most this many of the draws, scaled to their number by Silverman's n^(-1/(d+4))
 LOO_DRAWS = 250
@@ -177,6 +183,8 @@ class ParticleClique:
         self.ess_up = float("nan")
         self.distinct = 0
         self.acceptance = float("nan")
+        self.lap = None
+        self.message_kind = "none"
 
     @property
     def name(self) -> str:
@@ -252,6 +260,7 @@ class ParticleClique:
                     best = int(np.argmax(np.where(np.isfinite(log_t), log_t, -np.inf)))
                     if log_t[best] > self.target.log_density(lap[0][None])[0] + 1e-9:
                         lap = self._laplace(z[best], info, eta) or lap
+        self.lap = lap
         self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
         self.ess_up = effective_sample_size(w)
         if self.ess_up < DEGENERATE * m:
@@ -263,7 +272,45 @@ class ParticleClique:
             return None
         s = z[systematic_indices(w, self.n, rng)][:, self.sep_index]
         self.kde_sep = kde(s)
+        self.message_kind = "particles"
+        if lap is not None and self._laplace_fits(z, w, lap):
+            self.message_kind = "laplace"
+            return self._laplace_message(lap)
         return ParticleMessage(Layout(self.separator, self.layout.dims), self.kde_sep, self.reference)
+
+    def _true_hessian(self, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton ``(H (D, D), grad (D,))`` of ``-log pi`` at ``mode`` (no ridge)."""
+        info, eta = self.target.linear_part()
+        Hn, gn = self.target.nonlinear_terms(mode)
+        return 0.5 * ((info + Hn) + (info + Hn).T), info @ mode - eta + gn
+
+    def _laplace_fits(self, z: np.ndarray, w: np.ndarray, lap) -> bool:
+        """Whether the weighted draws ``z, w`` look like the Laplace Gaussian along every
+        direction the clique's own terms inform (precision above ``INFORMED`` x the ridge's):
+        standardized mean below ``FIT_MEAN``, variances within ``FIT_VAR``."""
+        H, _ = self._true_hessian(lap[0])
+        vals, vecs = np.linalg.eigh(H)
+        keep = vals > INFORMED * float(np.linalg.eigvalsh(self.ridge).max())
+        if not keep.any():
+            return False
+        u = (z - lap[0]) @ (vecs[:, keep] * np.sqrt(vals[keep]))
+        mean, cov = weighted_moments(u, w)
+        var = np.linalg.eigvalsh(cov)
+        return bool(np.abs(mean).max() < FIT_MEAN and FIT_VAR[0] < var.min() and var.max() < FIT_VAR[1])
+
+    def _laplace_message(self, lap) -> GaussianMessage:
+        """The Gaussian message of the clique's Laplace approximation: the Schur complement of
+        ``-log pi``'s Gauss-Newton quadratic at the mode onto the separator."""
+        mode = lap[0]
+        H, grad = self._true_hessian(mode)
+        eta = H @ mode - grad
+        f, sidx = self.layout.index(self.frontals), self.sep_index
+        H_ff = H[np.ix_(f, f)]
+        H_ff = H_ff + 1e-12 * np.trace(H_ff) / max(len(f), 1) * np.eye(len(f))
+        H_sf = H[np.ix_(sidx, f)]
+        K = np.linalg.solve(H_ff, H_sf.T).T
+        info = H[np.ix_(sidx, sidx)] - K @ H_sf.T
+        return GaussianMessage(Layout(self.separator, self.layout.dims), 0.5 * (info + info.T), eta[sidx] - K @ eta[f])
 
     # ---- downward ---------------------------------------------------------------------
     def downward(self, separator_belief: JointMixture | None, rng) -> JointMixture:
@@ -286,18 +333,41 @@ class ParticleClique:
         # random-walk steps on the scale of the local spread (the KDE kernel), not the global one
         step = np.linalg.cholesky(kernel * (2.38**2 / d) + 1e-12 * np.eye(d) * (1.0 + np.trace(kernel)))
         logt = self.target.log_density(z)
+        indep = self._conditional_laplace(moving)
         accepted = 0
-        for _ in range(MOVES):
+        for move in range(MOVES):
             prop = z.copy()
-            prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
+            log_ratio = np.zeros(z.shape[0])
+            if indep is not None and move % 2 == 0:
+                # independence Metropolis-Hastings from the Laplace conditional of the moving block
+                prop[:, moving] = indep.sample(z, rng)
+                log_ratio = indep.logpdf(z, z[:, moving]) - indep.logpdf(prop, prop[:, moving])
+            else:
+                prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
             logp = self.target.log_density(prop)
-            ok = (np.log(rng.random(z.shape[0])) < logp - logt) & np.isfinite(logp)
+            ok = (np.log(rng.random(z.shape[0])) < logp - logt + log_ratio) & np.isfinite(logp)
             z = np.where(ok[:, None], prop, z)
             logt = np.where(ok, logp, logt)
             accepted += int(ok.sum())
         self.acceptance = accepted / (MOVES * z.shape[0])
         joint = kde(z)
         return JointMixture(self.layout, joint.means, joint.shared_covariance, joint.log_weights, particles=z)
+
+    def _conditional_laplace(self, moving: np.ndarray) -> "_Conditional | None":
+        """The Laplace approximation's Gaussian of the ``moving`` coordinates given the rest
+        (widened ``LAPLACE_WIDEN``x), or None without a Laplace approximation."""
+        if self.lap is None:
+            return None
+        mode, cov = self.lap
+        rest = np.setdiff1d(np.arange(self.layout.size), moving)
+        c_mm = cov[np.ix_(moving, moving)]
+        if rest.size:
+            c_mr, c_rr = cov[np.ix_(moving, rest)], cov[np.ix_(rest, rest)]
+            gain = np.linalg.solve(c_rr, c_mr.T).T
+            c_mm = c_mm - gain @ c_mr.T
+        else:
+            gain = np.zeros((moving.size, 0))
+        return _Conditional(mode, moving, rest, gain, LAPLACE_WIDEN**2 * 0.5 * (c_mm + c_mm.T))
 
     def _near(self, s: np.ndarray, w: np.ndarray, rng) -> np.ndarray:
         """For each separator draw ``s_i``, an upward draw j with probability ``w_j K(s_i - s_j)``
@@ -310,6 +380,25 @@ class ParticleClique:
             logits = np.log(w)[None, :] - 0.5 * d2
         gumbel = -np.log(-np.log(rng.random(logits.shape)))
         return np.argmax(logits + gumbel, axis=1)
+
+
+class _Conditional:
+    """A Gaussian of ``z[:, moving]`` given ``z[:, rest]``: mean ``mode_m + gain (z_r - mode_r)``, covariance ``cov``."""
+
+    def __init__(self, mode, moving, rest, gain, cov):
+        self.mode, self.moving, self.rest, self.gain = mode, moving, rest, gain
+        self.chol = np.linalg.cholesky(cov + 1e-300 * np.eye(len(moving)))
+        self.log_norm = -np.log(np.diag(self.chol)).sum() - 0.5 * len(moving) * np.log(2.0 * np.pi)
+
+    def _mean(self, z):
+        return self.mode[self.moving] + (z[:, self.rest] - self.mode[self.rest]) @ self.gain.T
+
+    def sample(self, z, rng) -> np.ndarray:
+        return self._mean(z) + rng.standard_normal((z.shape[0], len(self.moving))) @ self.chol.T
+
+    def logpdf(self, z, x) -> np.ndarray:
+        u = np.linalg.solve(self.chol, (x - self._mean(z)).T)
+        return self.log_norm - 0.5 * (u**2).sum(0)
 
 
 class _Defensive:
