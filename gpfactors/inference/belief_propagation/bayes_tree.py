@@ -83,7 +83,9 @@ class CliqueInfo(NamedTuple):
     """One clique of a Bayes-tree run: its keys, dimension, kind (``"gaussian"`` or
     ``"particles"``) and, for particle cliques, the effective sample size of the upward
     weights (out of ``4 n_particles`` draws), how many distinct upward draws started the
-    downward chains (out of ``n_particles``) and their Metropolis acceptance rate."""
+    downward chains (out of ``n_particles``) and their Metropolis acceptance rate;
+    ``laplace_fit`` when its weighted draws fit its Laplace approximation, which then gives
+    its message and its joint belief (no downward chains: ``distinct`` 0)."""
 
     frontals: tuple[int, ...]
     separator: tuple[int, ...]
@@ -92,6 +94,7 @@ class CliqueInfo(NamedTuple):
     ess_up: float = float("nan")
     distinct: int = 0
     acceptance: float = float("nan")
+    laplace_fit: bool = False
 
 
 def factor_free_keys(graph, evidence: Mapping[int, np.ndarray]) -> dict[int, list[int]]:
@@ -255,6 +258,10 @@ class BayesTreeProblem:
         for k in self.variables:
             self.base[k] = self.spaces[k].read(result, k)
 
+    def _ridge(self, layout: Layout, scale: float) -> np.ndarray:
+        """The weak ``(D, D)`` precision of a particle clique's proposal where nothing constrains a direction."""
+        return _ridge_of(self, layout, scale)
+
     # ---- the two passes -------------------------------------------------------------------
     def run(self, rng) -> Beliefs:
         """One upward and one downward pass: ``Beliefs`` of every free key."""
@@ -277,7 +284,7 @@ class BayesTreeProblem:
                                       [self.nonlinear[i] for i in c.factors if i in self.nonlinear], msgs,
                                       rotations={k: rotation_index(self.spaces[k]) for k in c.keys})
                 pc = ParticleClique(target, c.frontals, c.separator, opts.n_particles,
-                                    ridge_scale * np.eye(layout.size), opts.max_newton)
+                                    self._ridge(layout, ridge_scale), opts.max_newton)
                 samplers[c.index] = pc
                 up[c.index] = pc.upward(rng)
         joints = {}
@@ -301,12 +308,26 @@ class BayesTreeProblem:
             pc = samplers.get(c.index)
             infos.append(CliqueInfo(c.frontals, c.separator, self.clique_dim(c),
                                     "particles" if pc is not None else "gaussian",
-                                    *((pc.ess_up, pc.distinct, pc.acceptance) if pc is not None else ())))
+                                    *((pc.ess_up, pc.distinct, pc.acceptance, pc.gaussian) if pc is not None else ())))
         dt = time.perf_counter() - t0
         n_messages = sum(1 for c in self.cliques if c.parent is not None)
         diag = NBPDiagnostics(1, (0.0,), True, "bayes_tree", not self.loopy, n_messages, (dt,), {}, 0,
                               cliques=tuple(infos))
         return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence)
+
+
+#: a particle clique's proposal holds the rotation of a Pose key that nothing below fixes
+#: within this many radians (sd) of its linearization point: the chart's densities repeat
+#: beyond pi, and the relative constraints of a pose graph bend with the common rotation
+ROTATION_SD = 0.3
+
+
+def _ridge_of(problem, layout: Layout, scale: float) -> np.ndarray:
+    diag = np.full(layout.size, scale)
+    for k in layout.keys:
+        idx = layout.slice(k).start + rotation_index(problem.spaces[k])
+        diag[idx] = max(scale, ROTATION_SD**-2)
+    return np.diag(diag)
 
 
 class ViewTerm:

@@ -34,9 +34,11 @@ from scipy.special import logsumexp
 from gpfactors.errors import NumericalError
 from gpfactors.factors.base import key_name
 from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
+    GaussianConditional,
     GaussianMessage,
     JointMixture,
     Layout,
+    extend_down,
 )
 from gpfactors.inference.kernel_density import (
     effective_sample_size,
@@ -184,7 +186,7 @@ class ParticleClique:
         self.distinct = 0
         self.acceptance = float("nan")
         self.lap = None
-        self.message_kind = "none"
+        self.gaussian = False  # the weighted draws fit the Laplace approximation: Gaussian message and belief
 
     @property
     def name(self) -> str:
@@ -267,14 +269,18 @@ class ParticleClique:
             warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
                           f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
                           "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
+        self.gaussian = lap is not None and self._laplace_fits(z, w, lap)
+        if self.gaussian and self.reference is None:
+            try:
+                np.linalg.cholesky(self._true_hessian(lap[0])[0])
+            except np.linalg.LinAlgError:  # an improper direction at a root: keep the particles
+                self.gaussian = False
         if self.reference is None:
             self.kde_sep = None
             return None
         s = z[systematic_indices(w, self.n, rng)][:, self.sep_index]
         self.kde_sep = kde(s)
-        self.message_kind = "particles"
-        if lap is not None and self._laplace_fits(z, w, lap):
-            self.message_kind = "laplace"
+        if self.gaussian:
             return self._laplace_message(lap)
         return ParticleMessage(Layout(self.separator, self.layout.dims), self.kde_sep, self.reference)
 
@@ -290,13 +296,23 @@ class ParticleClique:
         standardized mean below ``FIT_MEAN``, variances within ``FIT_VAR``."""
         H, _ = self._true_hessian(lap[0])
         vals, vecs = np.linalg.eigh(H)
-        keep = vals > INFORMED * float(np.linalg.eigvalsh(self.ridge).max())
+        keep = vals > INFORMED * float(np.linalg.eigvalsh(self.ridge).min())
         if not keep.any():
             return False
         u = (z - lap[0]) @ (vecs[:, keep] * np.sqrt(vals[keep]))
         mean, cov = weighted_moments(u, w)
         var = np.linalg.eigvalsh(cov)
         return bool(np.abs(mean).max() < FIT_MEAN and FIT_VAR[0] < var.min() and var.max() < FIT_VAR[1])
+
+    def _laplace_conditional(self) -> GaussianConditional:
+        """``p(F | S)`` of the Laplace approximation (at a root, the joint Gaussian)."""
+        mode = self.lap[0]
+        H, grad = self._true_hessian(mode)
+        eta = H @ mode - grad
+        f, sidx = self.layout.index(self.frontals), self.sep_index
+        cov = _inverse(H[np.ix_(f, f)], self.name)
+        gain = -cov @ H[np.ix_(f, sidx)] if len(sidx) else np.zeros((len(f), 0))
+        return GaussianConditional(gain, cov @ eta[f], cov)
 
     def _laplace_message(self, lap) -> GaussianMessage:
         """The Gaussian message of the clique's Laplace approximation: the Schur complement of
@@ -316,6 +332,8 @@ class ParticleClique:
     def downward(self, separator_belief: JointMixture | None, rng) -> JointMixture:
         """The clique's joint belief: ``s ~ p(S)`` from the parent, then ``F | s`` by Metropolis
         on ``pi(F, s)`` started from upward draws near ``s`` (at a root: every variable moves)."""
+        if self.gaussian:
+            return extend_down(self.layout, self._laplace_conditional(), separator_belief)
         w = np.exp(self.log_w - logsumexp(self.log_w))
         if separator_belief is None:
             start = systematic_indices(w, self.n, rng)
