@@ -159,6 +159,7 @@ class BayesTreeProblem:
         if not isinstance(initial, gtsam.Values):
             raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
         self.options = options
+        self._args = (graph, evidence, ordering)
         self.evidence, self.evidence_charts = _check_evidence(evidence)
         self.factor_keys = factor_free_keys(graph, self.evidence)
         self.variables = sorted({k for keys in self.factor_keys.values() for k in keys})
@@ -263,8 +264,31 @@ class BayesTreeProblem:
         return _ridge_of(self, layout, scale)
 
     # ---- the two passes -------------------------------------------------------------------
-    def run(self, rng) -> Beliefs:
-        """One upward and one downward pass: ``Beliefs`` of every free key."""
+    def run(self, rng, relinearize: bool = True) -> Beliefs:
+        """One upward and one downward pass: ``Beliefs`` of every free key.
+
+        When some particle clique fits its Laplace approximation (``CliqueInfo.laplace_fit``),
+        those cliques were linearized at their own modes, which for a clique that nothing
+        below anchors (a stretch of a pose graph) is its keys' initial values. Then one more
+        pass runs with the keys of such cliques at the first pass's belief means (the others
+        keep their linearization points), and its beliefs are returned.
+        """
+        t0 = time.perf_counter()
+        beliefs, fitted = self._pass(rng)
+        if not (relinearize and fitted):
+            return beliefs
+        graph, evidence, ordering = self._args
+        moved = gtsam.Values()
+        for k in self.variables:
+            self.spaces[k].insert(moved, k, beliefs[k].mean() if k in fitted else self.base[k])
+        again = BayesTreeProblem(graph, moved, self.options, evidence=evidence, ordering=ordering)
+        out = again.run(rng, relinearize=False)
+        d = out.diagnostics
+        out.diagnostics = d._replace(seconds=(time.perf_counter() - t0,))
+        return out
+
+    def _pass(self, rng) -> tuple[Beliefs, set]:
+        """The two passes: beliefs, and the keys of the particle cliques that fit their Laplace approximation."""
         t0 = time.perf_counter()
         opts = self.options
         ridge_scale = opts.null_precision / opts.prior_scale**2
@@ -313,20 +337,27 @@ class BayesTreeProblem:
         n_messages = sum(1 for c in self.cliques if c.parent is not None)
         diag = NBPDiagnostics(1, (0.0,), True, "bayes_tree", not self.loopy, n_messages, (dt,), {}, 0,
                               cliques=tuple(infos))
-        return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence)
+        fitted = {k for c in self.cliques if c.index in samplers and samplers[c.index].gaussian for k in c.keys}
+        return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence), fitted
 
 
-#: a particle clique's proposal holds the rotation of a Pose key that nothing below fixes
-#: within this many radians (sd) of its linearization point: the chart's densities repeat
-#: beyond pi, and the relative constraints of a pose graph bend with the common rotation
-ROTATION_SD = 0.3
+#: a particle clique's proposal holds a Pose key that nothing below fixes within this
+#: many radians (rotation) and metres (translation) of its linearization point (sd): the
+#: chart's densities repeat beyond pi, and in the chart the relative constraints of a pose
+#: graph bend with a common rotation and translation
+ROTATION_SD = 0.05
+TRANSLATION_SD = 0.5
 
 
 def _ridge_of(problem, layout: Layout, scale: float) -> np.ndarray:
     diag = np.full(layout.size, scale)
     for k in layout.keys:
-        idx = layout.slice(k).start + rotation_index(problem.spaces[k])
-        diag[idx] = max(scale, ROTATION_SD**-2)
+        space = problem.spaces[k]
+        if space.is_vector:
+            continue
+        block = layout.slice(k)
+        diag[block] = max(scale, TRANSLATION_SD**-2)
+        diag[block.start + rotation_index(space)] = max(scale, ROTATION_SD**-2)
     return np.diag(diag)
 
 

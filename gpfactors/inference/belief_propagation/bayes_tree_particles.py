@@ -67,8 +67,8 @@ LAPLACE_WIDEN = 1.2
 #: below FIT_MEAN, variances within FIT_VAR, along the directions with precision above
 #: INFORMED x the ridge) sends the Laplace approximation's Gaussian message
 INFORMED = 100.0
-FIT_MEAN = 0.3
-FIT_VAR = (0.6, 1.6)
+FIT_MEAN = 1.0
+FIT_VAR = (0.5, 2.0)
 #: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
 #: modes apart) on at most this many of the draws, scaled to their number by Silverman's n^(-1/(d+4))
 LOO_DRAWS = 250
@@ -213,8 +213,9 @@ class ParticleClique:
 
     def _laplace(self, z, info, eta):
         """Damped Gauss-Newton on ``-log pi`` (linear part plus nonlinear residuals) from ``z``."""
-        if not self.target.nonlinear:
-            return None
+        if not self.target.nonlinear:  # the linear part (messages by their information) is the whole quadratic
+            cov = _inverse(info, self.name)
+            return cov @ eta, cov
         f = -self.target.log_density(z[None])[0]
         lam = 1e-3
         try:
