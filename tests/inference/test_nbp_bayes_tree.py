@@ -277,3 +277,21 @@ def test_laplace_takes_no_evidence():
     with pytest.raises(ValueError, match="laplace"):
         nbp(graph, initial, schedule="bayes_tree", evidence={keys[1]: np.zeros(2)},
             options=NBPOptions(clique_mode="laplace"))
+
+
+def test_particle_cliques_on_a_pose2_chain_match_marginals():
+    """``clique_mode="auto"`` on a 12-pose chain with one loop closure (benchmarks/nbp_loopy.py's
+    ``pose2_chain(12, 1)``, small noise): every clique is sampled, fits its Laplace
+    approximation and sends its Gaussian message; after the relinearizing pass every mean is
+    within 0.1 sd and every variance within 10% of ``gtsam.Marginals`` (seed 0, 200 particles)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from nbp_loopy import errors, exact, pose2_chain
+
+    graph, initial, keys = pose2_chain(12, 1)
+    result, covs = exact(graph, initial, keys)
+    beliefs = nbp(graph, initial, n_particles=200, seed=0, schedule="bayes_tree")
+    cliques = beliefs.diagnostics.cliques
+    assert {c.kind for c in cliques} == {"particles"} and all(c.laplace_fit for c in cliques)
+    assert min(c.ess_up for c in cliques) > 0.2 * 4 * 200
+    z, rel, _, _ = errors(beliefs, result, covs, pose=True)
+    assert z < 0.1 and rel < 0.1, (z, rel)

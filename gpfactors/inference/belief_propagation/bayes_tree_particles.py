@@ -65,7 +65,8 @@ LAPLACE_SHARE = 0.5
 LAPLACE_WIDEN = 1.2
 #: a clique whose weighted upward draws fit its Laplace approximation (standardized mean
 #: below FIT_MEAN, variances within FIT_VAR, along the directions with precision above
-#: INFORMED x the ridge) sends the Laplace approximation's Gaussian message
+#: INFORMED x the ridge) sends the Laplace approximation's Gaussian message and takes
+#: its Gaussian joint belief
 INFORMED = 100.0
 FIT_MEAN = 1.0
 FIT_VAR = (0.5, 2.0)
@@ -270,7 +271,10 @@ class ParticleClique:
             warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
                           f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
                           "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
-        self.gaussian = lap is not None and self._laplace_fits(z, w, lap)
+        # a particle message's non-Gaussian shape can hide behind Gaussian moments: only a
+        # clique whose messages are all Gaussian may fit its Laplace approximation
+        self.gaussian = (lap is not None and not any(isinstance(m, ParticleMessage) for m in self.target.messages)
+                         and self._laplace_fits(z, w, lap))
         if self.gaussian and self.reference is None:
             try:
                 np.linalg.cholesky(self._true_hessian(lap[0])[0])
