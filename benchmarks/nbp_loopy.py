@@ -2,10 +2,12 @@
 
 Linear-Gaussian loopy graphs: n x n grids of 2-D points (n = 3, 6, 10; a prior at a
 corner, sigma 0.3; ``BetweenFactorVector`` to the right and lower neighbours, sigma
-0.2) and a ``Pose2`` chain of 50 poses with 5 loop closures (small noise; needs the
-``clique_mode="laplace"``;
-the full run adds a 20-pose chain with particle cliques, ``clique_mode="auto"``, which
-is not a target row).
+0.2) and a ``Pose2`` chain of 50 poses with 5 loop closures (small noise), twice:
+``clique_mode="laplace"`` (every clique Gaussian at the MAP) and the default
+``clique_mode="auto"`` (every clique sampled: importance sampling with a Laplace mixture
+proposal, then the Laplace message and belief where the weighted draws fit it, and one
+relinearizing pass; ``particle_cliques``, ``laplace_fit_cliques`` and ``min_ess_share``,
+the smallest upward effective sample size over the ``4 n`` draws, say how it went).
 For every marginal: ``|mean - gtsam mean| / gtsam sd`` (largest over keys and
 coordinates) and ``|var / gtsam var - 1|`` (diagonal of the covariance, largest), for
 ``schedule="bayes_tree"`` and for the loopy ``"forward-backward"`` schedule (10
@@ -28,7 +30,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import sys  # noqa: E402
 import time  # noqa: E402
-import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import gtsam  # noqa: E402
@@ -134,9 +135,12 @@ def run_case(name, graph, initial, keys, n, schedules, pose=False, options=None)
         sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         z, rel, lo, hi = errors(beliefs, result, covs, pose)
         cliques = beliefs.diagnostics.cliques
+        sampled = [c for c in cliques if c.kind == "particles"]
         rows.append({"problem": name, "keys": len(keys), "schedule": beliefs.diagnostics.schedule,
                      "clique_mode": opts.clique_mode if schedule == "bayes_tree" else "-",
                      "cliques": len(cliques), "largest_clique_dim": max((c.dim for c in cliques), default=0),
+                     "particle_cliques": len(sampled), "laplace_fit_cliques": sum(c.laplace_fit for c in sampled),
+                     "min_ess_share": min((c.ess_up / (4 * n) for c in sampled), default=None),
                      "seconds": sec, "cpu_seconds": cpu, "max_mean_err_sd": z, "max_rel_var_err": rel,
                      "var_ratio_min": lo, "var_ratio_max": hi,
                      "meets": bool(z <= MEAN_TARGET and rel <= VAR_TARGET)})
@@ -157,17 +161,13 @@ def main() -> int:
     graph, initial, keys = pose2_chain(20 if args.quick else 50, 2 if args.quick else 5)
     rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True,
                      options=NBPOptions(clique_mode="laplace"))
-    if not args.quick:  # particle cliques on poses, for the record (see BENCHMARKS.md)
-        graph, initial, keys = pose2_chain(20, 2)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True)
+    rows += run_case(f"Pose2 chain {len(keys)}", graph, initial, keys, n, ("bayes_tree",), pose=True)
     extra_cases = {"range_only": run_range_only(n_particles=n),
                    "plaza2": {"status": "skipped in --quick"} if args.quick else run_plaza()}
     print_table(rows)
     for name, figures in extra_cases.items():
         print(name, figures)
-    bt = [r for r in rows if r["schedule"] == "bayes_tree" and not r["problem"].startswith("Pose2 chain 20")]
+    bt = [r for r in rows if r["schedule"] == "bayes_tree"]
     largest = [r for r in bt if r["problem"].startswith("grid") and r["keys"] == max(s * s for s in sizes)]
     summary = {"particles": n, "mean_target_sd": MEAN_TARGET, "var_target_rel": VAR_TARGET,
                "bayes_tree_meets_accuracy": all(r["meets"] for r in bt),

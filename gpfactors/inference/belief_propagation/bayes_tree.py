@@ -17,10 +17,12 @@ Inside a clique:
   every belief equals ``gtsam.Marginals`` to rounding.
 - *Particles* otherwise (``bayes_tree_particles``): importance sampling over the
   clique's variables with the factors' densities (``FactorView.log_density``; gtsam's
-  ``error`` for a gtsam factor), messages kept as kernel density estimates. They suit
-  small non-Gaussian cliques (a bimodal or ring-shaped key among a few others); on a pose
-  graph the weights of its 6-D and 9-D cliques degenerate (a RuntimeWarning says so; see
-  BENCHMARKS.md, section nbp_loopy): use ``clique_mode="laplace"`` there.
+  ``error`` for a gtsam factor) and a Laplace mixture proposal, messages kept as kernel
+  density estimates. A particle clique without particle messages whose weighted draws
+  fit its Laplace approximation sends that Gaussian message and takes that Gaussian
+  belief (``CliqueInfo.laplace_fit``); one more pass then relinearizes those cliques at
+  the first pass's means (``BayesTreeProblem.run``). On a small-noise pose graph every
+  clique fits, and the beliefs match ``gtsam.Marginals`` (BENCHMARKS.md, nbp_loopy).
 - ``NBPOptions.clique_mode="laplace"`` linearizes every factor at the MAP estimate
   (gtsam's Levenberg-Marquardt from ``initial``, relative and absolute error tolerances
   1e-14) and keeps every clique Gaussian: the Laplace approximation, exact where the

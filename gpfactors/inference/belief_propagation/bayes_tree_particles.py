@@ -4,22 +4,29 @@ A clique with a factor that is not linear-Gaussian (or a child whose message is 
 particle message) is sampled jointly over its stacked tangent coordinates ``z = [F; S]``.
 Its upward target is ``pi(z) = prod_factors f(z) prod_children m_c(s_c)``.
 
-Upward (``ParticleClique.upward``): population Monte Carlo. The first proposal ``q0``
-mixes two Gaussians, the *linear part* (linear factors, Gaussian messages, the moments of
-particle messages, a weak ridge where nothing constrains a direction) widened 1.5x, and
-the Laplace approximation of the whole target (damped Gauss-Newton from the linear
-part's mean) widened 2x; each later round proposes from ``0.8 KDE(resampled draws) + 0.2
-q0``. Draws are weighted by ``pi(z) rho(s) / q(z)``, where ``rho`` is ``q0``'s
-(broad) separator marginal, so the weighted separator draws estimate ``m(s) rho(s)``:
-the message to the parent is ``KDE_S(s) / rho(s)`` (``ParticleMessage``), proper or not.
+Upward (``ParticleClique.upward``): population Monte Carlo. ``q0`` mixes two Gaussians,
+the *linear part* (linear factors, Gaussian messages, particle messages by their
+information net of their reference, a weak ridge where nothing constrains a direction;
+for a Pose key a tighter one, ``bayes_tree.ROTATION_SD`` / ``TRANSLATION_SD``) widened
+1.5x, and the Laplace approximation of the whole target (damped Gauss-Newton) widened 2x.
+Every round draws half from the Laplace component (widened ``LAPLACE_WIDEN``x, re-centred
+at the best draw when that beats its mode) and half from a broad proposal that keeps the
+modes the Laplace misses (``q0``, then ``0.8 KDE(resampled draws) + 0.2 q0``). Draws are
+weighted by ``pi(z) rho(s) / q(z)``, ``rho`` being ``q0``'s separator marginal, so the
+weighted separator draws estimate ``m(s) rho(s)``: the message is ``KDE_S(s) / rho(s)``
+(``ParticleMessage``). A Pose key's rotation offset stays below pi (the chart's one cover).
 
-Downward (``ParticleClique.downward``): the clique's joint belief is
-``p(s) pi(F | s)`` with ``p`` the separator's belief from the parent (its joint
-marginal, drawn ``n_particles`` times) and ``pi(F | s)`` the clique's own conditional.
-Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
-``w_j K(s_i - s_j)`` (the separator KDE's kernel), which a few random-walk Metropolis
-steps on ``pi(F, s_i)`` then correct; at a root every variable moves. The draws are kept
-as a variance-preserving KDE (``JointMixture`` with one shared kernel).
+A clique without particle messages whose weighted draws fit its Laplace approximation
+(``_laplace_fits``: standardized mean and variances along the directions its terms inform)
+is nearly Gaussian: it sends the Laplace's Gaussian message (Schur complement onto the
+separator) and takes ``p(s)`` times the Laplace conditional as its joint belief.
+
+Downward otherwise (``ParticleClique.downward``): the clique's joint belief is
+``p(s) pi(F | s)``, ``p`` the separator's belief from the parent, drawn ``n_particles``
+times. Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
+``w_j K(s_i - s_j)``, then Metropolis moves on ``pi(F, s_i)`` alternate independence
+proposals from the Laplace conditional with random-walk steps; at a root every variable
+moves. The draws are kept as a variance-preserving KDE (``JointMixture``).
 """
 
 from __future__ import annotations
@@ -270,7 +277,8 @@ class ParticleClique:
         if self.ess_up < DEGENERATE * m:
             warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
                           f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
-                          "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
+                          "small noise) NBPOptions(clique_mode='laplace') linearizes at the MAP", RuntimeWarning,
+                          stacklevel=2)
         # a particle message's non-Gaussian shape can hide behind Gaussian moments: only a
         # clique whose messages are all Gaussian may fit its Laplace approximation
         self.gaussian = (lap is not None and not any(isinstance(m, ParticleMessage) for m in self.target.messages)
