@@ -17,10 +17,12 @@ Inside a clique:
   every belief equals ``gtsam.Marginals`` to rounding.
 - *Particles* otherwise (``bayes_tree_particles``): importance sampling over the
   clique's variables with the factors' densities (``FactorView.log_density``; gtsam's
-  ``error`` for a gtsam factor), messages kept as kernel density estimates. They suit
-  small non-Gaussian cliques (a bimodal or ring-shaped key among a few others); on a pose
-  graph the weights of its 6-D and 9-D cliques degenerate (a RuntimeWarning says so; see
-  BENCHMARKS.md, section nbp_loopy): use ``clique_mode="laplace"`` there.
+  ``error`` for a gtsam factor) and a Laplace mixture proposal, messages kept as kernel
+  density estimates. A particle clique without particle messages whose weighted draws
+  fit its Laplace approximation sends that Gaussian message and takes that Gaussian
+  belief (``CliqueInfo.laplace_fit``); one more pass then relinearizes those cliques at
+  the first pass's means (``BayesTreeProblem.run``). On a small-noise pose graph every
+  clique fits, and the beliefs match ``gtsam.Marginals`` (BENCHMARKS.md, nbp_loopy).
 - ``NBPOptions.clique_mode="laplace"`` linearizes every factor at the MAP estimate
   (gtsam's Levenberg-Marquardt from ``initial``, relative and absolute error tolerances
   1e-14) and keeps every clique Gaussian: the Laplace approximation, exact where the
@@ -69,6 +71,7 @@ from gpfactors.inference.belief_propagation.bayes_tree_structure import (
 from gpfactors.inference.belief_propagation.bayes_tree_values import (
     belief_of,
     chart_offset,
+    rotation_index,
     space_of,
 )
 from gpfactors.inference.belief_propagation.factor_view import FactorView
@@ -82,7 +85,9 @@ class CliqueInfo(NamedTuple):
     """One clique of a Bayes-tree run: its keys, dimension, kind (``"gaussian"`` or
     ``"particles"``) and, for particle cliques, the effective sample size of the upward
     weights (out of ``4 n_particles`` draws), how many distinct upward draws started the
-    downward chains (out of ``n_particles``) and their Metropolis acceptance rate."""
+    downward chains (out of ``n_particles``) and their Metropolis acceptance rate;
+    ``laplace_fit`` when its weighted draws fit its Laplace approximation, which then gives
+    its message and its joint belief (no downward chains: ``distinct`` 0)."""
 
     frontals: tuple[int, ...]
     separator: tuple[int, ...]
@@ -91,6 +96,7 @@ class CliqueInfo(NamedTuple):
     ess_up: float = float("nan")
     distinct: int = 0
     acceptance: float = float("nan")
+    laplace_fit: bool = False
 
 
 def factor_free_keys(graph, evidence: Mapping[int, np.ndarray]) -> dict[int, list[int]]:
@@ -155,6 +161,7 @@ class BayesTreeProblem:
         if not isinstance(initial, gtsam.Values):
             raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
         self.options = options
+        self._args = (graph, evidence, ordering)
         self.evidence, self.evidence_charts = _check_evidence(evidence)
         self.factor_keys = factor_free_keys(graph, self.evidence)
         self.variables = sorted({k for keys in self.factor_keys.values() for k in keys})
@@ -254,9 +261,36 @@ class BayesTreeProblem:
         for k in self.variables:
             self.base[k] = self.spaces[k].read(result, k)
 
+    def _ridge(self, layout: Layout, scale: float) -> np.ndarray:
+        """The weak ``(D, D)`` precision of a particle clique's proposal where nothing constrains a direction."""
+        return _ridge_of(self, layout, scale)
+
     # ---- the two passes -------------------------------------------------------------------
-    def run(self, rng) -> Beliefs:
-        """One upward and one downward pass: ``Beliefs`` of every free key."""
+    def run(self, rng, relinearize: bool = True) -> Beliefs:
+        """One upward and one downward pass: ``Beliefs`` of every free key.
+
+        When some particle clique fits its Laplace approximation (``CliqueInfo.laplace_fit``),
+        those cliques were linearized at their own modes, which for a clique that nothing
+        below anchors (a stretch of a pose graph) is its keys' initial values. Then one more
+        pass runs with the keys of such cliques at the first pass's belief means (the others
+        keep their linearization points), and its beliefs are returned.
+        """
+        t0 = time.perf_counter()
+        beliefs, fitted = self._pass(rng)
+        if not (relinearize and fitted):
+            return beliefs
+        graph, evidence, ordering = self._args
+        moved = gtsam.Values()
+        for k in self.variables:
+            self.spaces[k].insert(moved, k, beliefs[k].mean() if k in fitted else self.base[k])
+        again = BayesTreeProblem(graph, moved, self.options, evidence=evidence, ordering=ordering)
+        out = again.run(rng, relinearize=False)
+        d = out.diagnostics
+        out.diagnostics = d._replace(seconds=(time.perf_counter() - t0,))
+        return out
+
+    def _pass(self, rng) -> tuple[Beliefs, set]:
+        """The two passes: beliefs, and the keys of the particle cliques that fit their Laplace approximation."""
         t0 = time.perf_counter()
         opts = self.options
         ridge_scale = opts.null_precision / opts.prior_scale**2
@@ -273,9 +307,10 @@ class BayesTreeProblem:
                 conds[c.index], up[c.index] = eliminate(layout, c.frontals, c.separator, info, eta)
             else:
                 target = CliqueTarget(layout, [self.linear[i] for i in c.factors if i in self.linear],
-                                      [self.nonlinear[i] for i in c.factors if i in self.nonlinear], msgs)
+                                      [self.nonlinear[i] for i in c.factors if i in self.nonlinear], msgs,
+                                      rotations={k: rotation_index(self.spaces[k]) for k in c.keys})
                 pc = ParticleClique(target, c.frontals, c.separator, opts.n_particles,
-                                    ridge_scale * np.eye(layout.size), opts.max_newton)
+                                    self._ridge(layout, ridge_scale), opts.max_newton)
                 samplers[c.index] = pc
                 up[c.index] = pc.upward(rng)
         joints = {}
@@ -299,12 +334,33 @@ class BayesTreeProblem:
             pc = samplers.get(c.index)
             infos.append(CliqueInfo(c.frontals, c.separator, self.clique_dim(c),
                                     "particles" if pc is not None else "gaussian",
-                                    *((pc.ess_up, pc.distinct, pc.acceptance) if pc is not None else ())))
+                                    *((pc.ess_up, pc.distinct, pc.acceptance, pc.gaussian) if pc is not None else ())))
         dt = time.perf_counter() - t0
         n_messages = sum(1 for c in self.cliques if c.parent is not None)
         diag = NBPDiagnostics(1, (0.0,), True, "bayes_tree", not self.loopy, n_messages, (dt,), {}, 0,
                               cliques=tuple(infos))
-        return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence)
+        fitted = {k for c in self.cliques if c.index in samplers and samplers[c.index].gaussian for k in c.keys}
+        return Beliefs({k: beliefs[k] for k in self.variables}, diag, self.evidence), fitted
+
+
+#: a particle clique's proposal holds a Pose key that nothing below fixes within this
+#: many radians (rotation) and metres (translation) of its linearization point (sd): the
+#: chart's densities repeat beyond pi, and in the chart the relative constraints of a pose
+#: graph bend with a common rotation and translation
+ROTATION_SD = 0.05
+TRANSLATION_SD = 0.5
+
+
+def _ridge_of(problem, layout: Layout, scale: float) -> np.ndarray:
+    diag = np.full(layout.size, scale)
+    for k in layout.keys:
+        space = problem.spaces[k]
+        if space.is_vector:
+            continue
+        block = layout.slice(k)
+        diag[block] = max(scale, TRANSLATION_SD**-2)
+        diag[block.start + rotation_index(space)] = max(scale, ROTATION_SD**-2)
+    return np.diag(diag)
 
 
 class ViewTerm:

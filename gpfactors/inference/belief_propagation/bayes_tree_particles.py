@@ -4,22 +4,29 @@ A clique with a factor that is not linear-Gaussian (or a child whose message is 
 particle message) is sampled jointly over its stacked tangent coordinates ``z = [F; S]``.
 Its upward target is ``pi(z) = prod_factors f(z) prod_children m_c(s_c)``.
 
-Upward (``ParticleClique.upward``): population Monte Carlo. The first proposal ``q0``
-mixes two Gaussians, the *linear part* (linear factors, Gaussian messages, the moments of
-particle messages, a weak ridge where nothing constrains a direction) widened 1.5x, and
-the Laplace approximation of the whole target (damped Gauss-Newton from the linear
-part's mean) widened 2x; each later round proposes from ``0.8 KDE(resampled draws) + 0.2
-q0``. Draws are weighted by ``pi(z) rho(s) / q(z)``, where ``rho`` is ``q0``'s
-(broad) separator marginal, so the weighted separator draws estimate ``m(s) rho(s)``:
-the message to the parent is ``KDE_S(s) / rho(s)`` (``ParticleMessage``), proper or not.
+Upward (``ParticleClique.upward``): population Monte Carlo. ``q0`` mixes two Gaussians,
+the *linear part* (linear factors, Gaussian messages, particle messages by their
+information net of their reference, a weak ridge where nothing constrains a direction;
+for a Pose key a tighter one, ``bayes_tree.ROTATION_SD`` / ``TRANSLATION_SD``) widened
+1.5x, and the Laplace approximation of the whole target (damped Gauss-Newton) widened 2x.
+Every round draws half from the Laplace component (widened ``LAPLACE_WIDEN``x, re-centred
+at the best draw when that beats its mode) and half from a broad proposal that keeps the
+modes the Laplace misses (``q0``, then ``0.8 KDE(resampled draws) + 0.2 q0``). Draws are
+weighted by ``pi(z) rho(s) / q(z)``, ``rho`` being ``q0``'s separator marginal, so the
+weighted separator draws estimate ``m(s) rho(s)``: the message is ``KDE_S(s) / rho(s)``
+(``ParticleMessage``). A Pose key's rotation offset stays below pi (the chart's one cover).
 
-Downward (``ParticleClique.downward``): the clique's joint belief is
-``p(s) pi(F | s)`` with ``p`` the separator's belief from the parent (its joint
-marginal, drawn ``n_particles`` times) and ``pi(F | s)`` the clique's own conditional.
-Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
-``w_j K(s_i - s_j)`` (the separator KDE's kernel), which a few random-walk Metropolis
-steps on ``pi(F, s_i)`` then correct; at a root every variable moves. The draws are kept
-as a variance-preserving KDE (``JointMixture`` with one shared kernel).
+A clique without particle messages whose weighted draws fit its Laplace approximation
+(``_laplace_fits``: standardized mean and variances along the directions its terms inform)
+is nearly Gaussian: it sends the Laplace's Gaussian message (Schur complement onto the
+separator) and takes ``p(s)`` times the Laplace conditional as its joint belief.
+
+Downward otherwise (``ParticleClique.downward``): the clique's joint belief is
+``p(s) pi(F | s)``, ``p`` the separator's belief from the parent, drawn ``n_particles``
+times. Each draw ``s_i`` starts its frontals at an upward draw chosen with probability
+``w_j K(s_i - s_j)``, then Metropolis moves on ``pi(F, s_i)`` alternate independence
+proposals from the Laplace conditional with random-walk steps; at a root every variable
+moves. The draws are kept as a variance-preserving KDE (``JointMixture``).
 """
 
 from __future__ import annotations
@@ -34,9 +41,11 @@ from scipy.special import logsumexp
 from gpfactors.errors import NumericalError
 from gpfactors.factors.base import key_name
 from gpfactors.inference.belief_propagation.bayes_tree_gaussian import (
+    GaussianConditional,
     GaussianMessage,
     JointMixture,
     Layout,
+    extend_down,
 )
 from gpfactors.inference.kernel_density import (
     effective_sample_size,
@@ -56,6 +65,18 @@ MOVES = 5
 DEGENERATE = 0.01
 #: share of the first proposal kept in every later proposal (defensive mixture)
 DEFENSIVE = 0.2
+#: share of every upward proposal drawn from the clique's Laplace approximation (the rest
+#: from the broad proposal, which keeps the modes the Laplace component misses)
+LAPLACE_SHARE = 0.5
+#: the Laplace component's covariance is this factor squared times the inverse Hessian
+LAPLACE_WIDEN = 1.2
+#: a clique whose weighted upward draws fit its Laplace approximation (standardized mean
+#: below FIT_MEAN, variances within FIT_VAR, along the directions with precision above
+#: INFORMED x the ridge) sends the Laplace approximation's Gaussian message and takes
+#: its Gaussian joint belief
+INFORMED = 100.0
+FIT_MEAN = 1.0
+FIT_VAR = (0.5, 2.0)
 #: the clique KDEs' bandwidth is chosen by leave-one-out likelihood (which keeps separate
 #: modes apart) on at most this many of the draws, scaled to their number by Silverman's n^(-1/(d+4))
 LOO_DRAWS = 250
@@ -75,6 +96,20 @@ class ParticleMessage:
     def moments(self) -> tuple[np.ndarray, np.ndarray]:
         return self.kde.mean(), self.kde.covariance()
 
+    def information(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gaussian information ``(L (d, d), eta (d,))`` of the message: the KDE's moments
+        less the reference's (``m = KDE / rho``), negative curvature clipped to zero."""
+        p_kde, e_kde = _information(*self.moments())
+        p_ref, e_ref = _information(self.reference.mean(), self.reference.covariance())
+        info = 0.5 * ((p_kde - p_ref) + (p_kde - p_ref).T)
+        vals, vecs = np.linalg.eigh(info)
+        if vals.min() < 0.0:
+            # keep the mean the KDE / rho ratio implies along the kept directions
+            mean = np.linalg.lstsq(info, e_kde - e_ref, rcond=1e-12)[0]
+            info = (vecs * np.maximum(vals, 0.0)) @ vecs.T
+            return info, info @ mean
+        return info, e_kde - e_ref
+
 
 class CliqueTarget:
     """``log pi(z)`` of a clique over ``layout``, and its Gauss-Newton terms at one point.
@@ -83,10 +118,15 @@ class CliqueTarget:
     nonlinear : terms with ``keys``, ``log_density({key: (M, d)}) -> (M,)`` and
         ``residual_jacobian({key: (d,)}) -> (r (m,), {key: J (m, d)})`` (tangent offsets).
     messages : ``GaussianMessage`` / ``ParticleMessage`` over subsets of the layout.
+    rotations : key -> indices of its rotation coordinates (Pose keys); ``pi`` is zero where
+        one key's rotation offset has norm ``>= pi`` (outside the chart's one cover of the
+        poses, where the factors' densities would repeat).
     """
 
-    def __init__(self, layout: Layout, linear, nonlinear, messages):
+    def __init__(self, layout: Layout, linear, nonlinear, messages, rotations=None):
         self.layout, self.linear, self.nonlinear, self.messages = layout, list(linear), list(nonlinear), list(messages)
+        self.rotations = [self.layout.slice(k).start + np.asarray(idx, dtype=int)
+                          for k, idx in (rotations or {}).items() if k in layout.keys and len(idx)]
 
     def _split(self, z, keys):
         return {k: z[:, self.layout.slice(k)] for k in keys}
@@ -100,6 +140,8 @@ class CliqueTarget:
             out += term.log_density(self._split(z, term.keys))
         for msg in self.messages:
             out += msg.log_potential(z[:, self.layout.index(msg.layout.keys)])
+        for idx in self.rotations:
+            out[np.einsum("mi,mi->m", z[:, idx], z[:, idx]) >= np.pi**2] = -np.inf
         return out
 
     def linear_part(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,12 +160,9 @@ class CliqueTarget:
                 info[np.ix_(idx, idx)] += msg.info
                 eta[idx] += msg.eta
             else:
-                mean, cov = msg.moments()
-                vals, vecs = np.linalg.eigh(cov)
-                vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
-                prec = (vecs / vals) @ vecs.T
+                prec, e = msg.information()
                 info[np.ix_(idx, idx)] += prec
-                eta[idx] += prec @ mean
+                eta[idx] += e
         return info, eta
 
     def nonlinear_terms(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,13 +193,17 @@ class ParticleClique:
         self.ess_up = float("nan")
         self.distinct = 0
         self.acceptance = float("nan")
+        self.lap = None
+        self.gaussian = False  # the weighted draws fit the Laplace approximation: Gaussian message and belief
 
     @property
     def name(self) -> str:
         return ", ".join(key_name(k) for k in self.frontals)
 
     # ---- the first proposal ------------------------------------------------------------
-    def _first_proposal(self) -> GaussianMixture:
+    def _first_proposal(self) -> tuple[GaussianMixture, tuple | None, tuple]:
+        """``q0`` (see the module docstring), the Laplace approximation ``(mode, cov)`` or
+        None, and the linear part's ``(info, eta)`` (ridged)."""
         info, eta = self.target.linear_part()
         info = 0.5 * (info + info.T)
         vals, vecs = np.linalg.eigh(info)
@@ -174,12 +217,13 @@ class ParticleClique:
         if lap is not None:
             parts.append(GaussianMixture.gaussian(lap[0], 2.0**2 * lap[1]))
             weights.append(1.0)
-        return GaussianMixture.combine(parts, np.asarray(weights) / sum(weights))
+        return GaussianMixture.combine(parts, np.asarray(weights) / sum(weights)), lap, (info, eta)
 
     def _laplace(self, z, info, eta):
         """Damped Gauss-Newton on ``-log pi`` (linear part plus nonlinear residuals) from ``z``."""
-        if not self.target.nonlinear:
-            return None
+        if not self.target.nonlinear:  # the linear part (messages by their information) is the whole quadratic
+            cov = _inverse(info, self.name)
+            return cov @ eta, cov
         f = -self.target.log_density(z[None])[0]
         lam = 1e-3
         try:
@@ -203,39 +247,106 @@ class ParticleClique:
 
     # ---- upward -----------------------------------------------------------------------
     def upward(self, rng) -> ParticleMessage | None:
-        q0 = self._first_proposal()
+        q0, lap, (info, eta) = self._first_proposal()
         self.reference = None
         if len(self.sep_index):
             idx = self.sep_index
             self.reference = GaussianMixture.gaussian(q0.mean()[idx], q0.covariance()[np.ix_(idx, idx)])
-        q = q0
+        broad = q0
         m = OVERSAMPLE * self.n
+        self.ess_rounds = []
         for r in range(ROUNDS):
+            q = broad if lap is None else _Defensive(broad, _laplace_component(lap), 1.0 - LAPLACE_SHARE)
             z = q.sample(m, rng)
-            log_w = self.target.log_density(z) - q.logpdf(z)
+            log_t = self.target.log_density(z)
+            log_w = log_t - q.logpdf(z)
             if self.reference is not None:
                 log_w = log_w + self.reference.logpdf(z[:, self.sep_index])
             w = _normalized(log_w, self.name)
+            self.ess_rounds.append(effective_sample_size(w))
             if r + 1 < ROUNDS:
                 keep = z[systematic_indices(w, self.n, rng)]
-                q = _Defensive(GaussianMixture.kde(keep), q0)
+                broad = _Defensive(GaussianMixture.kde(keep), q0)
+                if lap is not None:  # re-centre the Laplace component at the best draw when it beats the mode
+                    best = int(np.argmax(np.where(np.isfinite(log_t), log_t, -np.inf)))
+                    if log_t[best] > self.target.log_density(lap[0][None])[0] + 1e-9:
+                        lap = self._laplace(z[best], info, eta) or lap
+        self.lap = lap
         self.z, self.log_w = z, np.log(np.maximum(w, 1e-300))
         self.ess_up = effective_sample_size(w)
         if self.ess_up < DEGENERATE * m:
             warnings.warn(f"clique of {self.name}: the upward importance weights are degenerate (effective sample "
                           f"size {self.ess_up:.1f} of {m} draws); for a nearly Gaussian clique (a pose graph with "
-                          "small noise) use NBPOptions(clique_mode='laplace')", RuntimeWarning, stacklevel=2)
+                          "small noise) NBPOptions(clique_mode='laplace') linearizes at the MAP", RuntimeWarning,
+                          stacklevel=2)
+        # a particle message's non-Gaussian shape can hide behind Gaussian moments: only a
+        # clique whose messages are all Gaussian may fit its Laplace approximation
+        self.gaussian = (lap is not None and not any(isinstance(m, ParticleMessage) for m in self.target.messages)
+                         and self._laplace_fits(z, w, lap))
+        if self.gaussian and self.reference is None:
+            try:
+                np.linalg.cholesky(self._true_hessian(lap[0])[0])
+            except np.linalg.LinAlgError:  # an improper direction at a root: keep the particles
+                self.gaussian = False
         if self.reference is None:
             self.kde_sep = None
             return None
         s = z[systematic_indices(w, self.n, rng)][:, self.sep_index]
         self.kde_sep = kde(s)
+        if self.gaussian:
+            return self._laplace_message(lap)
         return ParticleMessage(Layout(self.separator, self.layout.dims), self.kde_sep, self.reference)
+
+    def _true_hessian(self, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton ``(H (D, D), grad (D,))`` of ``-log pi`` at ``mode`` (no ridge)."""
+        info, eta = self.target.linear_part()
+        Hn, gn = self.target.nonlinear_terms(mode)
+        return 0.5 * ((info + Hn) + (info + Hn).T), info @ mode - eta + gn
+
+    def _laplace_fits(self, z: np.ndarray, w: np.ndarray, lap) -> bool:
+        """Whether the weighted draws ``z, w`` look like the Laplace Gaussian along every
+        direction the clique's own terms inform (precision above ``INFORMED`` x the ridge's):
+        standardized mean below ``FIT_MEAN``, variances within ``FIT_VAR``."""
+        H, _ = self._true_hessian(lap[0])
+        vals, vecs = np.linalg.eigh(H)
+        keep = vals > INFORMED * float(np.linalg.eigvalsh(self.ridge).min())
+        if not keep.any():
+            return False
+        u = (z - lap[0]) @ (vecs[:, keep] * np.sqrt(vals[keep]))
+        mean, cov = weighted_moments(u, w)
+        var = np.linalg.eigvalsh(cov)
+        return bool(np.abs(mean).max() < FIT_MEAN and FIT_VAR[0] < var.min() and var.max() < FIT_VAR[1])
+
+    def _laplace_conditional(self) -> GaussianConditional:
+        """``p(F | S)`` of the Laplace approximation (at a root, the joint Gaussian)."""
+        mode = self.lap[0]
+        H, grad = self._true_hessian(mode)
+        eta = H @ mode - grad
+        f, sidx = self.layout.index(self.frontals), self.sep_index
+        cov = _inverse(H[np.ix_(f, f)], self.name)
+        gain = -cov @ H[np.ix_(f, sidx)] if len(sidx) else np.zeros((len(f), 0))
+        return GaussianConditional(gain, cov @ eta[f], cov)
+
+    def _laplace_message(self, lap) -> GaussianMessage:
+        """The Gaussian message of the clique's Laplace approximation: the Schur complement of
+        ``-log pi``'s Gauss-Newton quadratic at the mode onto the separator."""
+        mode = lap[0]
+        H, grad = self._true_hessian(mode)
+        eta = H @ mode - grad
+        f, sidx = self.layout.index(self.frontals), self.sep_index
+        H_ff = H[np.ix_(f, f)]
+        H_ff = H_ff + 1e-12 * np.trace(H_ff) / max(len(f), 1) * np.eye(len(f))
+        H_sf = H[np.ix_(sidx, f)]
+        K = np.linalg.solve(H_ff, H_sf.T).T
+        info = H[np.ix_(sidx, sidx)] - K @ H_sf.T
+        return GaussianMessage(Layout(self.separator, self.layout.dims), 0.5 * (info + info.T), eta[sidx] - K @ eta[f])
 
     # ---- downward ---------------------------------------------------------------------
     def downward(self, separator_belief: JointMixture | None, rng) -> JointMixture:
         """The clique's joint belief: ``s ~ p(S)`` from the parent, then ``F | s`` by Metropolis
         on ``pi(F, s)`` started from upward draws near ``s`` (at a root: every variable moves)."""
+        if self.gaussian:
+            return extend_down(self.layout, self._laplace_conditional(), separator_belief)
         w = np.exp(self.log_w - logsumexp(self.log_w))
         if separator_belief is None:
             start = systematic_indices(w, self.n, rng)
@@ -253,18 +364,41 @@ class ParticleClique:
         # random-walk steps on the scale of the local spread (the KDE kernel), not the global one
         step = np.linalg.cholesky(kernel * (2.38**2 / d) + 1e-12 * np.eye(d) * (1.0 + np.trace(kernel)))
         logt = self.target.log_density(z)
+        indep = self._conditional_laplace(moving)
         accepted = 0
-        for _ in range(MOVES):
+        for move in range(MOVES):
             prop = z.copy()
-            prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
+            log_ratio = np.zeros(z.shape[0])
+            if indep is not None and move % 2 == 0:
+                # independence Metropolis-Hastings from the Laplace conditional of the moving block
+                prop[:, moving] = indep.sample(z, rng)
+                log_ratio = indep.logpdf(z, z[:, moving]) - indep.logpdf(prop, prop[:, moving])
+            else:
+                prop[:, moving] += rng.standard_normal((z.shape[0], d)) @ step.T
             logp = self.target.log_density(prop)
-            ok = (np.log(rng.random(z.shape[0])) < logp - logt) & np.isfinite(logp)
+            ok = (np.log(rng.random(z.shape[0])) < logp - logt + log_ratio) & np.isfinite(logp)
             z = np.where(ok[:, None], prop, z)
             logt = np.where(ok, logp, logt)
             accepted += int(ok.sum())
         self.acceptance = accepted / (MOVES * z.shape[0])
         joint = kde(z)
         return JointMixture(self.layout, joint.means, joint.shared_covariance, joint.log_weights, particles=z)
+
+    def _conditional_laplace(self, moving: np.ndarray) -> "_Conditional | None":
+        """The Laplace approximation's Gaussian of the ``moving`` coordinates given the rest
+        (widened ``LAPLACE_WIDEN``x), or None without a Laplace approximation."""
+        if self.lap is None:
+            return None
+        mode, cov = self.lap
+        rest = np.setdiff1d(np.arange(self.layout.size), moving)
+        c_mm = cov[np.ix_(moving, moving)]
+        if rest.size:
+            c_mr, c_rr = cov[np.ix_(moving, rest)], cov[np.ix_(rest, rest)]
+            gain = np.linalg.solve(c_rr, c_mr.T).T
+            c_mm = c_mm - gain @ c_mr.T
+        else:
+            gain = np.zeros((moving.size, 0))
+        return _Conditional(mode, moving, rest, gain, LAPLACE_WIDEN**2 * 0.5 * (c_mm + c_mm.T))
 
     def _near(self, s: np.ndarray, w: np.ndarray, rng) -> np.ndarray:
         """For each separator draw ``s_i``, an upward draw j with probability ``w_j K(s_i - s_j)``
@@ -279,27 +413,58 @@ class ParticleClique:
         return np.argmax(logits + gumbel, axis=1)
 
 
-class _Defensive:
-    """``(1 - DEFENSIVE) main + DEFENSIVE fallback``: two mixtures kept apart (each evaluated
-    with its own shared or per-component kernels)."""
+class _Conditional:
+    """A Gaussian of ``z[:, moving]`` given ``z[:, rest]``: mean ``mode_m + gain (z_r - mode_r)``, covariance ``cov``."""
 
-    def __init__(self, main: GaussianMixture, fallback: GaussianMixture):
-        self.main, self.fallback = main, fallback
+    def __init__(self, mode, moving, rest, gain, cov):
+        self.mode, self.moving, self.rest, self.gain = mode, moving, rest, gain
+        self.chol = np.linalg.cholesky(cov + 1e-300 * np.eye(len(moving)))
+        self.log_norm = -np.log(np.diag(self.chol)).sum() - 0.5 * len(moving) * np.log(2.0 * np.pi)
+
+    def _mean(self, z):
+        return self.mode[self.moving] + (z[:, self.rest] - self.mode[self.rest]) @ self.gain.T
+
+    def sample(self, z, rng) -> np.ndarray:
+        return self._mean(z) + rng.standard_normal((z.shape[0], len(self.moving))) @ self.chol.T
+
+    def logpdf(self, z, x) -> np.ndarray:
+        u = np.linalg.solve(self.chol, (x - self._mean(z)).T)
+        return self.log_norm - 0.5 * (u**2).sum(0)
+
+
+class _Defensive:
+    """``(1 - share) main + share fallback`` (``share`` default ``DEFENSIVE``): two mixtures
+    kept apart (each evaluated with its own shared or per-component kernels)."""
+
+    def __init__(self, main, fallback, share: float = DEFENSIVE):
+        self.main, self.fallback, self.share = main, fallback, float(share)
 
     def sample(self, m: int, rng) -> np.ndarray:
-        k = int(rng.binomial(m, DEFENSIVE))
+        k = int(rng.binomial(m, self.share))
         return rng.permutation(np.vstack([self.main.sample(m - k, rng), self.fallback.sample(max(k, 1), rng)[:k]]))
 
     def logpdf(self, z: np.ndarray) -> np.ndarray:
-        return np.logaddexp(np.log1p(-DEFENSIVE) + self.main.logpdf(z), np.log(DEFENSIVE) + self.fallback.logpdf(z))
+        return np.logaddexp(np.log1p(-self.share) + self.main.logpdf(z), np.log(self.share) + self.fallback.logpdf(z))
+
+
+def _laplace_component(lap: tuple[np.ndarray, np.ndarray]) -> GaussianMixture:
+    """The Laplace approximation ``(mode, cov)`` widened ``LAPLACE_WIDEN``x."""
+    return GaussianMixture.gaussian(lap[0], LAPLACE_WIDEN**2 * lap[1])
 
 
 def kde(z: np.ndarray) -> GaussianMixture:
     """Variance-preserving KDE of equally weighted (shuffled) draws ``z: (n, d)``, leave-one-out bandwidth."""
     n, d = z.shape
-    m = min(n, LOO_DRAWS)
+    # repeated rows (resampled draws, rejected moves) carry no new information and would
+    # drive the leave-one-out bandwidth to zero: it is chosen on the distinct rows
+    _, first = np.unique(z, axis=0, return_index=True)
+    distinct = z[np.sort(first)]
+    u = distinct.shape[0]
     cov = floor_covariance(weighted_moments(z)[1], 1e-12)
-    h = _loo_factor(z[:m], cov) * (m / n) ** (1.0 / (d + 4.0))
+    if u < 2:
+        return GaussianMixture.kde(z, bandwidth=1.0)
+    m = min(u, LOO_DRAWS)
+    h = _loo_factor(distinct[:m], cov) * (m / u) ** (1.0 / (d + 4.0))
     return GaussianMixture.kde(z, bandwidth=h)
 
 
@@ -338,6 +503,14 @@ def _normalized(log_w: np.ndarray, name: str) -> np.ndarray:
     if not np.any(np.isfinite(log_w)):
         raise NumericalError(f"clique of {name}: every importance weight is zero")
     return np.exp(log_w - logsumexp(log_w))
+
+
+def _information(mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(cov^-1, cov^-1 mean)``, tiny eigenvalues floored."""
+    vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    vals = np.maximum(vals, 1e-12 * max(float(vals.max()), 1e-300))
+    prec = (vecs / vals) @ vecs.T
+    return prec, prec @ mean
 
 
 def _inverse(info: np.ndarray, name: str) -> np.ndarray:
