@@ -200,3 +200,54 @@ def test_the_remaining_slices_dbn_ties_a0_to_the_action_executed_last(demos):
     assert da - db == pytest.approx(0.5 * (0.1 / noise.sigma_a) ** 2 - broad, rel=1e-9)
     with pytest.raises(ValueError, match="previous_action"):
         build_imitation_graph(space, m, previous_action=np.zeros(3))
+
+
+def test_expected_balance_counts_the_predictive_variance(learned):
+    from gpfactors.models.imitation.planning import expected_balance
+
+    fwd, noise, plan = learned.models.forward, learned.config.noise, learned.actions[0]
+    s0 = learned.start_state
+    mean_only = expected_balance(fwd, noise, s0, plan[:3], 0.0)
+    weighted = expected_balance(fwd, noise, s0, plan[:3], 4.0)
+    # by hand: the mean rollout, -(mu^2 + w V) / (2 sigma^2) on the balance-evidence entries
+    d = plan.shape[1]
+    sig = np.asarray(noise.balance, dtype=np.float64)
+    used = np.nonzero(np.isfinite(sig))[0]
+    s, ref, var = s0, 0.0, 0.0
+    for a in plan[:3]:
+        m, v = fwd.mean_var(np.concatenate([s, a])[None])
+        ref -= float(np.sum(m[0, d + used] ** 2 / (2 * sig[used] ** 2)))
+        var -= float(np.sum(v[0, d + used] / (2 * sig[used] ** 2)))
+        s = m[0]
+    assert mean_only == pytest.approx(ref, rel=1e-12)
+    assert weighted == pytest.approx(ref + 4.0 * var, rel=1e-12) and var < 0
+
+
+def test_trust_test_keeps_the_plan_unless_the_replan_scores_better(learned):
+    from gpfactors.models.imitation.planning import expected_balance
+
+    plan = learned.actions[0]
+    s = trial_states(learned.space, learned.start_joints[None], learned.start_state[None, 4:], 1)[0]
+    s[4] += 1.0
+    free, _ = replan_actions(learned, 3, s, learned.start_joints, plan[2], plan, np.random.default_rng(0))
+    loop = LoopSettings(trust_test=True, trust_steps=(0.5, 1.0))
+    st = replace(learned, config=replace(learned.config, loop=loop))
+    got, _ = replan_actions(st, 3, s, learned.start_joints, plan[2], plan, np.random.default_rng(0))
+    np.testing.assert_array_equal(got[:3], plan[:3])
+
+    def score(x):
+        return expected_balance(learned.models.forward, learned.config.noise, s, x[3:], 4.0)
+
+    options = [plan, plan + 0.5 * (free - plan), free]
+    assert score(got) == pytest.approx(max(score(x) for x in options), rel=1e-12)
+    assert any(np.allclose(got, x, atol=1e-12) for x in options)
+
+
+def test_trust_settings_are_checked():
+    assert LoopSettings(trust_steps=[1, 0.5]).trust_steps == (1.0, 0.5)
+    with pytest.raises(ValueError, match="trust_variance_weight"):
+        LoopSettings(trust_variance_weight=-1.0)
+    with pytest.raises(ValueError, match="trust_steps"):
+        LoopSettings(trust_steps=(0.0,))
+    with pytest.raises(ValueError, match="trust_test"):
+        LoopSettings(trust_test=1)
