@@ -232,6 +232,10 @@ class LoopSettings:
         f in ``trust_steps``, or the current plan.
     trust_variance_weight : weight of the predictive variance in that score (>= 0).
     trust_steps : step fractions of the re-plan scored by the trust test (each in (0, 1]).
+    trust_horizon : slices the trust test scores (None: all re-planned slices).
+    replan_gate : re-infer only when the measured state leaves the forward model's one-slice
+        prediction from the previous measured state by more than this many predictive sds
+        in some d entry (None: re-infer every ``replan_every`` slices).
     """
 
     mode: str = "closed"
@@ -242,6 +246,8 @@ class LoopSettings:
     trust_test: bool = False
     trust_variance_weight: float = 4.0
     trust_steps: tuple = (1.0,)
+    trust_horizon: int | None = None
+    replan_gate: float | None = None
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -259,6 +265,10 @@ class LoopSettings:
         if not steps or not all(0 < f <= 1 for f in steps):
             raise ValueError(f"trust_steps: expected fractions in (0, 1], got {self.trust_steps!r}")
         object.__setattr__(self, "trust_steps", steps)
+        if self.trust_horizon is not None:
+            _int("trust_horizon", self.trust_horizon, 1)
+        if self.replan_gate is not None:
+            _positive("replan_gate", self.replan_gate)
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``

@@ -187,11 +187,11 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
         if cfg.loop.trust_test and np.all(np.isfinite(actions)):
             # keep the current plan unless a step towards the re-plan scores better under
             # the model, its predictive variance counted (the re-plan stays where data are)
-            w = cfg.loop.trust_variance_weight
-            best, best_score = init, expected_balance(models.forward, cfg.noise, s_t, init, w)
+            w, n = cfg.loop.trust_variance_weight, cfg.loop.trust_horizon or h
+            best, best_score = init, expected_balance(models.forward, cfg.noise, s_t, init[:n], w)
             for f in cfg.loop.trust_steps:
                 cand = init + f * (actions - init)
-                sc = expected_balance(models.forward, cfg.noise, s_t, cand, w)
+                sc = expected_balance(models.forward, cfg.noise, s_t, cand[:n], w)
                 if sc > best_score:
                     best, best_score = cand, sc
             actions = best
