@@ -177,14 +177,6 @@ def _slice_steps(prev: np.ndarray, post: np.ndarray, stride: int) -> np.ndarray:
     return (prev[None, None] + frac * (post - prev)[None, None]).reshape(stride, -1)
 
 
-def _off_prediction(state, s_all: np.ndarray, action: np.ndarray, z: float) -> bool:
-    # the measured d at this boundary against the one-slice prediction from the last one
-    d = action.shape[0]
-    mean, var = state.models.forward.mean_var(np.concatenate([s_all[-2], action])[None])
-    dev = np.abs(s_all[-1][d:] - mean[0, d:]) / np.sqrt(var[0, d:])
-    return bool(np.max(dev) > z)
-
-
 def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pushes: Sequence[Push] = (),
                     rng: np.random.Generator | None = None, seed: int | None = None) -> ClosedLoopTrial:
     """Execute the slice actions ``plan: (T, d)`` from ``state.start_pose``, re-inferring the
@@ -209,14 +201,8 @@ def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pu
     targets, executed, seconds, plans = [], [], [], [plan.copy()]
     posts = space.decode(plan)      # decoded as a whole, as slice_targets does (bit-identical targets)
     for t in range(T):
-        pass_slice = False
         if closed and t > 0 and t % k == 0 and not trial.fallen:
             s_all = trial_states(space, trial.q, trial.d, stride, cfg.forward_model.average_sensors)
-            if cfg.loop.replan_gate is not None and not _off_prediction(state, s_all, executed[-1], cfg.loop.replan_gate):
-                pass_slice = True
-            else:
-                pass_slice = False
-        if closed and t > 0 and t % k == 0 and not trial.fallen and not pass_slice:
             plan, secs = replan_actions(state, t, s_all[-1], trial.q[-1], executed[-1], plan, rng)
             seconds.append(secs)
             plans.append(plan.copy())

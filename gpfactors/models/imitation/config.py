@@ -224,18 +224,6 @@ class LoopSettings:
     plan_sigma : MAP re-inference: sd (latent units) of a Gaussian factor pulling each
         remaining action towards the current plan (None: none), so that a re-inference
         corrects the plan where the measured state asks for it instead of re-deciding it.
-    trust_test : MAP re-inference: keep the re-inferred actions only where their expected
-        balance score (``planning.expected_balance``: the forward GP's mean rollout from the
-        measured state, the balance evidence on its predicted d with the predictive variance
-        counted ``trust_variance_weight`` times) beats that of the current plan's remaining
-        actions from the same state; else the best of the steps ``plan + f (re-plan - plan)``,
-        f in ``trust_steps``, or the current plan.
-    trust_variance_weight : weight of the predictive variance in that score (>= 0).
-    trust_steps : step fractions of the re-plan scored by the trust test (each in (0, 1]).
-    trust_horizon : slices the trust test scores (None: all re-planned slices).
-    replan_gate : re-infer only when the measured state leaves the forward model's one-slice
-        prediction from the previous measured state by more than this many predictive sds
-        in some d entry (None: re-infer every ``replan_every`` slices).
     """
 
     mode: str = "closed"
@@ -243,11 +231,6 @@ class LoopSettings:
     max_iterations: int = 8
     horizon: int | None = None
     plan_sigma: float | None = None
-    trust_test: bool = False
-    trust_variance_weight: float = 4.0
-    trust_steps: tuple = (1.0,)
-    trust_horizon: int | None = None
-    replan_gate: float | None = None
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -257,18 +240,6 @@ class LoopSettings:
             _int("horizon", self.horizon, 1)
         if self.plan_sigma is not None:
             _positive("plan_sigma", self.plan_sigma)
-        if not isinstance(self.trust_test, bool):
-            raise ValueError(f"trust_test: expected a bool, got {self.trust_test!r}")
-        if not (np.isfinite(self.trust_variance_weight) and self.trust_variance_weight >= 0):
-            raise ValueError(f"trust_variance_weight: expected >= 0, got {self.trust_variance_weight}")
-        steps = tuple(float(f) for f in self.trust_steps)
-        if not steps or not all(0 < f <= 1 for f in steps):
-            raise ValueError(f"trust_steps: expected fractions in (0, 1], got {self.trust_steps!r}")
-        object.__setattr__(self, "trust_steps", steps)
-        if self.trust_horizon is not None:
-            _int("trust_horizon", self.trust_horizon, 1)
-        if self.replan_gate is not None:
-            _positive("replan_gate", self.replan_gate)
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``

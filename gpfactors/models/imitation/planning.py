@@ -35,7 +35,7 @@ from gpfactors.models.imitation.forward_models import ForwardModels
 from gpfactors.models.imitation.records import TrialRecord
 from gpfactors.models.imitation.sequence_selection import PlanningState, select_action_sequence
 
-__all__ = ["RemainingSlices", "best_trial", "constrained_dbn", "expected_balance", "infer_actions", "replan_actions"]
+__all__ = ["RemainingSlices", "best_trial", "constrained_dbn", "infer_actions", "replan_actions"]
 
 
 def best_trial(trials: Sequence[TrialRecord]) -> int:
@@ -93,26 +93,6 @@ def infer_actions(state: PlanningState, rng: np.random.Generator):
         else:
             actions = np.stack([beliefs[k].mode() for k in dbn.actions])
     return actions, time.perf_counter() - t0, dbn
-
-
-def expected_balance(forward, noise, s0: np.ndarray, actions: np.ndarray, variance_weight: float) -> float:
-    """The balance score of ``actions: (h, d)`` from the state ``s0: (n,)``: along the forward
-    GP's mean rollout, ``sum_t sum_i -(mu_i^2 + w V_i) / (2 sigma_i^2)`` over the predicted
-    ``d_{t+1}`` (mean mu, variance V, balance sds sigma of ``noise``; w =
-    ``variance_weight``), as the NBP sequence selection scores balance."""
-    actions = np.asarray(actions, dtype=np.float64)
-    d = actions.shape[1]
-    sig = np.asarray(noise.balance, dtype=np.float64)
-    used = np.nonzero(np.isfinite(sig))[0]
-    w_bal = 0.5 / sig[used] ** 2
-    s = np.asarray(s0, dtype=np.float64)
-    score = 0.0
-    for a in actions:
-        mean, var = forward.mean_var(np.concatenate([s, a])[None])
-        dd, vv = mean[0, d + used], var[0, d + used]
-        score -= float((dd * dd + variance_weight * vv) @ w_bal)
-        s = mean[0]
-    return score
 
 
 @dataclass
@@ -184,17 +164,6 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
                 dbn.graph.add(LinearGaussianFactor(k, np.eye(d), var, measured=a))
         values = optimize(dbn.graph, dbn.initial, OptimizeOptions(max_iterations=cfg.loop.max_iterations))
         actions = np.stack([values.atVector(k) for k in dbn.actions])
-        if cfg.loop.trust_test and np.all(np.isfinite(actions)):
-            # keep the current plan unless a step towards the re-plan scores better under
-            # the model, its predictive variance counted (the re-plan stays where data are)
-            w, n = cfg.loop.trust_variance_weight, cfg.loop.trust_horizon or h
-            best, best_score = init, expected_balance(models.forward, cfg.noise, s_t, init[:n], w)
-            for f in cfg.loop.trust_steps:
-                cand = init + f * (actions - init)
-                sc = expected_balance(models.forward, cfg.noise, s_t, cand[:n], w)
-                if sc > best_score:
-                    best, best_score = cand, sc
-            actions = best
     else:
         beliefs = nbp(dbn.graph, dbn.initial, n_particles=cfg.nbp.particles, iterations=cfg.nbp.iterations,
                       seed=int(rng.integers(2**31)), ordering=dbn.ordering)
