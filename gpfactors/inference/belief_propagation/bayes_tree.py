@@ -76,7 +76,7 @@ from gpfactors.inference.belief_propagation.bayes_tree_values import (
 )
 from gpfactors.inference.belief_propagation.factor_view import FactorView
 from gpfactors.inference.belief_propagation.options import NBPOptions
-from gpfactors.inference.belief_propagation.problem import _check_evidence
+from gpfactors.inference.belief_propagation.problem import _check_evidence, checked_arguments
 from gpfactors.inference.belief_propagation.results import Beliefs, NBPDiagnostics
 from gpfactors.inference.mixture import GaussianMixture
 
@@ -153,13 +153,7 @@ class BayesTreeProblem:
 
     def __init__(self, graph, initial, options: NBPOptions | None = None, *,
                  evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None):
-        options = NBPOptions() if options is None else options
-        if not isinstance(options, NBPOptions):
-            raise ValueError(f"options must be an NBPOptions, got {type(options).__name__}")
-        if not isinstance(graph, gtsam.NonlinearFactorGraph):
-            raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
-        if not isinstance(initial, gtsam.Values):
-            raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
+        options = checked_arguments(graph, initial, options)
         self.options = options
         self._args = (graph, evidence, ordering)
         self.evidence, self.evidence_charts = _check_evidence(evidence)

@@ -23,6 +23,19 @@ from gpfactors.inference.mixture import GaussianMixture
 EVIDENCE_OVERSAMPLE = 4
 
 
+def checked_arguments(graph, initial, options: NBPOptions | None) -> NBPOptions:
+    """The options to use (``NBPOptions()`` for None); ValueError naming ``options``,
+    ``graph`` or ``initial`` where one is not of its type. Shared by every NBP problem."""
+    options = NBPOptions() if options is None else options
+    if not isinstance(options, NBPOptions):
+        raise ValueError(f"options must be an NBPOptions, got {type(options).__name__}")
+    if not isinstance(graph, gtsam.NonlinearFactorGraph):
+        raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
+    if not isinstance(initial, gtsam.Values):
+        raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
+    return options
+
+
 class NBPProblem:
     """The graph seen by NBP, with its evidence, sweep order and options (built once).
 
@@ -70,13 +83,7 @@ class NBPProblem:
 
     def __init__(self, graph, initial, options: NBPOptions | None = None, *,
                  evidence: Mapping[int, Sequence[float]] | None = None, ordering: Sequence[int] | None = None):
-        options = NBPOptions() if options is None else options
-        if not isinstance(options, NBPOptions):
-            raise ValueError(f"options must be an NBPOptions, got {type(options).__name__}")
-        if not isinstance(graph, gtsam.NonlinearFactorGraph):
-            raise ValueError(f"graph must be a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
-        if not isinstance(initial, gtsam.Values):
-            raise ValueError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
+        options = checked_arguments(graph, initial, options)
         if options.schedule == "bayes_tree":
             raise ValueError("schedule='bayes_tree' runs in one pass through nbp(...) (or "
                              "BayesTreeProblem(...).run(rng)), not through NBPProblem and nbp_step")
