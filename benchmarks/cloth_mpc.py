@@ -13,7 +13,8 @@ as the same controller's model for comparison, the linear latent baseline, all f
 those trajectories. The trained models are cached under ``--cache`` (default: a folder in
 the system's temp directory) and reused by later runs with the same settings.
 
-References: large swings that end in a hold, seed 3 (never seen in training), 105 steps
+References: large swings that end in a hold, seed 3 (``--reference-seed``; training uses
+seeds 1 and 2, so a reference is never seen in training), 105 steps
 (3.5 s). World: mass x1.3, stiffness x0.7 (damping x1). For each reference: *track* and
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
@@ -55,6 +56,8 @@ def _extra(parser):
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "gpfactors_cloth_mpc",
                         help="folder of cached trained models (default: %(default)s)")
     parser.add_argument("--references", type=int, default=None, help="reference trajectories (default 2, quick 1)")
+    parser.add_argument("--reference-seed", type=int, default=3,
+                        help="seed of the reference swings (default: %(default)s; training uses seeds 1 and 2)")
     parser.add_argument("--amplitude", choices=["large", "small"], default="large",
                         help="swing preset of the training swings and the references (default: %(default)s)")
 
@@ -118,7 +121,7 @@ def main() -> int:
     t_start = time.perf_counter()
     data = training_data(s)
     plants, train_info = train_models(s, args.cache, data)
-    refs = simulate_paths("swing", n_refs, seed=3, n_steps=s["ref_steps"], amplitude=s["swings"][2])
+    refs = simulate_paths("swing", n_refs, seed=args.reference_seed, n_steps=s["ref_steps"], amplitude=s["swings"][2])
     base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
     cases = []
     for task in ("track", "reach"):
@@ -156,6 +159,7 @@ def main() -> int:
     for name, ok in targets.items():
         print(f"{'met' if ok else 'NOT met'}: {name}")
     write_json(args.json, {"quick": args.quick, "settings": s, "mismatch": MISMATCH, "references": n_refs,
+                           "reference_seed": args.reference_seed,
                            "training": train_info, "rows": rows, "targets": targets,
                            "loadavg": os.getloadavg()[0], "wall_s": time.perf_counter() - t_start})
     return 0

@@ -13,7 +13,8 @@ the training data) that minimise
 reference's lower corners, or the target for *reach*; ``i_t``: integral action, the
 clipped running sum of the observed lower corners' error to the reference times
 ``integral_gain``, which removes the steady offset a mismatched cloth leaves (a heavier,
-softer cloth sags lower); ``d_t``: an optional output-disturbance estimate, a low-pass of
+softer cloth sags lower), started at that offset as seen on the cloth at rest before the
+first step (``calibrate``); ``d_t``: an optional output-disturbance estimate, a low-pass of
 what the observed lower corners differ from the model's readout, off by default
 (``disturbance_gain=0``: on the large swings the readout's own error at speed makes it
 noisy)), executes the first and repeats. Two solvers (``MPCOptions.solver``):
@@ -77,6 +78,10 @@ class MPCOptions:
         Integral action on the observed lower corners' error to the reference (>= 0, per
         step; 0 disables it); the integral is clipped at ``integral_limit`` metres.
     integral_limit : float
+    calibrate : bool
+        Start the integral action at the offset of the observed lower corners of the cloth
+        at rest from the reference's first frame (:meth:`MPCController.calibrate`; the
+        tasks call it before the first step), instead of at zero.
     obs_sigma : float
         Metres of observation noise assumed on top of ``obs_noise`` (the mapping's model error).
     corner_sigma : float
@@ -94,10 +99,11 @@ class MPCOptions:
     track_sigma: float = 0.005
     control_sigma: float = 3.0
     smooth_sigma: float = 0.4
-    explore_sigma: float = 1.0
+    explore_sigma: float = 0.7
     temperature: float = 0.2
     history: int = 3
     disturbance_gain: float = 0.0
+    calibrate: bool = True
     integral_gain: float = 0.06
     integral_limit: float = 0.03
     obs_sigma: float = 0.002
@@ -123,6 +129,8 @@ class MPCOptions:
             raise ValueError(f"integral_gain: expected a number >= 0, got {self.integral_gain!r}")
         if not (math.isfinite(self.integral_limit) and self.integral_limit > 0):
             raise ValueError(f"integral_limit: expected a positive number, got {self.integral_limit!r}")
+        if not isinstance(self.calibrate, (bool, np.bool_)):
+            raise ValueError(f"calibrate: expected True or False, got {self.calibrate!r}")
         if not 0.0 <= self.disturbance_gain <= 1.0:
             raise ValueError(f"disturbance_gain: expected a number in [0, 1], got {self.disturbance_gain!r}")
 
@@ -225,6 +233,15 @@ class MPCController:
         self._wanted_now = None
         self.v_prev = self.planner.v_still.copy()
         self.costs = []
+
+    def calibrate(self, Y, expected_lower) -> None:
+        """Start the integral action at the offset of the observed lower corners (``Y: (D,)``,
+        the cloth at rest) from where the model's world would hold them, ``expected_lower:
+        (6,)`` (clipped at ``integral_limit``); nothing when the lower corners are not observed."""
+        if self.lower_observed:
+            err = np.asarray(Y, dtype=np.float64)[self._lower_cols] - np.asarray(expected_lower, dtype=np.float64)
+            lim = self.options.integral_limit
+            self.integral = np.clip(err, -lim, lim)
 
     def decide(self, Y, corners, targets) -> np.ndarray:
         """The next raw control ``(c,)`` from the observation ``Y: (D,)`` (entries outside

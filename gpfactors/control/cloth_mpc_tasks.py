@@ -161,6 +161,9 @@ def run_task(plant, reference_states, reference_controls, task: str = "track", o
     rng = np.random.default_rng(np.random.SeedSequence(int(seed)))
     controller = MPCController(plant, options, obs_noise=obs_noise, observed=mask)
     with SimWorld(params, corner_a, context=f"mpc {task}") as world:
+        if options.calibrate:
+            Y0 = world.observe()
+            controller.calibrate(Y0 + obs_noise * rng.standard_normal(Y0.size) if obs_noise > 0 else Y0, ref_lower[0])
         mpc = run_episode(world, T, controller, wanted, noise=obs_noise, rng=rng)
     with SimWorld(params, corner_a, context="replay") as world:
         replay = run_episode(world, T, controls=np.asarray(reference_controls, dtype=np.float64))

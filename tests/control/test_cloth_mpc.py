@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mpc_model import reference, tiny_model
 
-from gpfactors.control.cloth_mpc import MPCController, MPCOptions
+from gpfactors.control.cloth_mpc import MPCController, MPCOptions, SimWorld
 from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
 from gpfactors.control.cloth_mpc_plant import ClothPlant
 from gpfactors.control.cloth_mpc_tasks import lower_corners, observed_mask, parse_mismatch, run_task
@@ -139,6 +139,46 @@ def test_graph_solver_runs_on_partial_noisy_observations(plant):
         r = run_task(plant, ref.states[:10], ref.controls[:10], "track", options, mismatch=MISMATCH,
                      obs_noise=0.002, observe="lower_edge", open_loop=False)
     assert math.isfinite(r["corner_rms_m"]) and r["corner_rms_m"] < 0.05
+
+
+def test_calibration_starts_the_integral_at_the_rest_offset(plant):
+    """The heavier, softer cloth at rest hangs below the reference's first frame; calibrate()
+    starts the integral there (clipped at integral_limit), and does nothing without the corners."""
+    from gpfactors.control.cloth_mpc_tasks import world_params
+
+    ref = reference()
+    params = world_params(ref.states.shape[1], parse_mismatch(MISMATCH))
+    corner_a = ref.states[0, 3 * params.corner_nodes[0]:3 * params.corner_nodes[0] + 3]
+    with SimWorld(params, corner_a) as world:
+        Y0 = world.observe()
+    expected = lower_corners(ref.states[:1], params.n_side)[0]
+    offset = Y0[[3 * n + i for n in plant.lower_nodes for i in range(3)]] - expected
+    assert offset[2] < -1e-3 and offset[5] < -1e-3, offset  # both lower corners sag (metres)
+    options = MPCOptions(integral_limit=0.5)
+    controller = MPCController(plant, options)
+    controller.calibrate(Y0, expected)
+    np.testing.assert_allclose(controller.integral, offset, atol=1e-12)
+    tight = MPCController(plant, MPCOptions(integral_limit=1e-3))
+    tight.calibrate(Y0, expected)
+    assert np.max(np.abs(tight.integral)) == pytest.approx(1e-3)
+    n = params.n_side
+    blind = MPCController(plant, options, observed=observed_mask(ref.states.shape[1], range(n * (n // 2), n * n)))
+    blind.calibrate(Y0, expected)
+    assert not blind.integral.any()
+
+
+def test_calibration_lowers_the_early_tracking_error(plant):
+    ref = reference()
+    early = []
+    for calibrate in (False, True):
+        options = MPCOptions(samples=32, iterations=2, calibrate=calibrate)
+        with limited_threads(1):
+            r = run_task(plant, ref.states, ref.controls, "track", options, mismatch=MISMATCH, open_loop=False)
+        X = r["episodes"]["mpc"].states
+        n = int(round(np.sqrt(X.shape[1] // 3)))
+        e = lower_corners(X[1:11], n) - lower_corners(ref.states[1:11], n)
+        early.append(float(np.sqrt(np.mean(e ** 2))))
+    assert early[1] < 0.8 * early[0], early
 
 
 def test_observed_mask_and_controller_checks(plant):
