@@ -40,9 +40,8 @@ It should be finite wherever the samplers may probe it.
 Keys
 ----
 Keys hold *vector* values (``gtsam.Values.insert(key, np.ndarray)``, read with
-``atVector``); a key holding another type is a ValueError naming it when the factor is
-evaluated. Manifold keys (``Point2``, ``Point3``, ``Pose2``) are not accepted yet: they
-come with the issue that gives NBP manifold keys.
+``atVector``); a key holding another type (``Point2``, ``Pose2``, ...) is a ValueError
+naming it when the factor is evaluated.
 
 Noise
 -----
@@ -58,19 +57,24 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import inspect
 import warnings
-import weakref
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gpfactors.factors.base import BatchedFactor, as_generator, key_name
 from gpfactors.factors.noise_whitening import Whitening
-
-if TYPE_CHECKING:
-    import torch
+from gpfactors.factors.torch_kernel import (
+    KERNELS,
+    Kernel,
+    ResidualError,
+    as_constant,
+    as_shape,
+    as_tensor,
+    check_signature,
+    probe_point,
+    torch_module,
+)
 
 __all__ = ["TorchFactor", "TorchResidual", "torch_factor"]
 
@@ -86,16 +90,9 @@ RESERVED_NAMES = ("residual_dim", "constant_shapes", "samplers", "jacobian", "na
 EVALUATION_THREADS: int | None = 1
 
 
-def _torch():
-    """torch, imported on first use (importing the factors does not import torch)."""
-    import torch
-
-    return torch
-
-
 @contextlib.contextmanager
 def _evaluation_threads():
-    torch = _torch()
+    torch = torch_module()
     want = EVALUATION_THREADS
     have = torch.get_num_threads()
     if want is None or want == have:
@@ -106,186 +103,6 @@ def _evaluation_threads():
         yield
     finally:
         torch.set_num_threads(have)
-
-
-class _ResidualError(ValueError):
-    """Raised inside the transformed residual; the factor prefixes its own name."""
-
-
-def _probe_point(dim: int) -> np.ndarray:
-    """The fixed point the residual is first evaluated at: components in (0.25, 0.75)."""
-    return 0.5 + 0.25 * np.sin(np.arange(1, dim + 1))
-
-
-def _tensor(a) -> torch.Tensor:
-    a = np.asarray(a, dtype=np.float64)
-    if not (a.flags.c_contiguous and a.flags.writeable):
-        a = np.array(a, dtype=np.float64, order="C")
-    return _torch().from_numpy(a)
-
-
-class _Kernel:
-    """One residual function vectorized and differentiated, shared by every factor that
-    has the same function, key dimensions and constant shapes."""
-
-    def __init__(self, fn, dims: tuple[int, ...], names: tuple[str, ...], shapes: tuple[tuple[int, ...], ...],
-                 jacobian: str):
-        self.fn, self.dims, self.names, self.shapes = fn, dims, names, shapes
-        self.n = len(dims)
-        self.requested_mode = jacobian
-        self.m: int | None = None
-        self.mode = "reverse"
-        self._transforms: dict = {}
-        self._eye: dict = {}
-
-    # ---- the residual, checked ------------------------------------------------------
-    def call(self, *args):
-        torch = _torch()
-        r = self.fn(*args[:self.n], **dict(zip(self.names, args[self.n:])))
-        want = f"({self.m},)" if self.m is not None else "(m,)"
-        if not isinstance(r, torch.Tensor):
-            raise _ResidualError(f"residual returned {type(r).__name__}, expected a torch.Tensor of shape {want}")
-        if r.dtype != torch.float64:
-            raise _ResidualError(f"residual returned a {r.dtype} tensor, expected torch.float64 (build its "
-                                 "constants and literals as float64)")
-        shape = tuple(r.shape)
-        if r.ndim == 0 and self.m in (None, 1):
-            r = r.reshape(1)
-        if r.ndim != 1 or (self.m is not None and r.shape[0] != self.m) or r.shape[0] == 0:
-            raise _ResidualError(f"residual returned shape {shape}, expected {want}")
-        return r
-
-    def _with_aux(self, *args):
-        r = self.call(*args)
-        return r, r
-
-    def set_dim(self, m: int) -> None:
-        self.m = int(m)
-        if self.requested_mode == "auto":
-            # reverse mode costs ~m vector-Jacobian products, forward mode ~sum(dims) JVPs
-            self.mode = "forward" if sum(self.dims) < self.m else "reverse"
-        else:
-            self.mode = self.requested_mode
-        self._transforms.clear()
-
-    def _transform(self, batched: tuple[bool, ...], jacobians: bool):
-        """``vmap`` of ``call`` over the particles (a constant with ``batched`` False is
-        shared by all), of its ``jacfwd`` / ``jacrev`` where ``jacobians``; cached."""
-        key = (batched, jacobians)
-        fn = self._transforms.get(key)
-        if fn is None:
-            from torch.func import jacfwd, jacrev, vmap
-
-            fn = self.call
-            if jacobians:
-                jac = jacfwd if self.mode == "forward" else jacrev
-                fn = jac(self._with_aux, argnums=tuple(range(self.n)), has_aux=True)
-            fn = vmap(fn, in_dims=(0,) * self.n + tuple(0 if b else None for b in batched))
-            self._transforms[key] = fn
-        return fn
-
-    def evaluate(self, xs: Sequence[torch.Tensor], consts: Sequence[torch.Tensor], jacobians: bool):
-        """``xs``: ``(S, d_k)`` each; ``consts``: ``(S or 1, *shape)`` each. Returns
-        ``r: (S, m)`` and, with ``jacobians``, one ``(S, m, d_k)`` array per key (numpy)."""
-        S = xs[0].shape[0]
-        with _evaluation_threads():
-            if S == 1:
-                return self._evaluate_one([x[0] for x in xs], [c[0] for c in consts], jacobians)
-            batched = tuple(c.shape[0] != 1 for c in consts)
-            fn = self._transform(batched, jacobians)
-            args = [*xs, *[c if b else c[0] for c, b in zip(consts, batched)]]
-            out = fn(*args)
-        # r is copied: a residual may return (a view of) its input
-        if jacobians:
-            jac, r = out
-            return r.detach().numpy().copy(), [j.detach().numpy() for j in jac]
-        return out.detach().numpy().copy(), None
-
-    def _evaluate_one(self, xs, consts, jacobians: bool):
-        """One particle (the gtsam callback path): the residual and its reverse-mode
-        Jacobian as m vector-Jacobian products in one batched ``torch.autograd.grad``
-        call -- the products ``jacrev`` computes, without the per-call cost of the
-        ``torch.func`` transforms, which dominates for a single small residual."""
-        torch = _torch()
-        if not jacobians:
-            with torch.no_grad():
-                return self.call(*xs, *consts).numpy()[None].copy(), None
-        leaves = [x.detach().requires_grad_(True) for x in xs]
-        with torch.enable_grad():
-            r = self.call(*leaves, *consts)
-        m = r.shape[0]
-        if r.requires_grad:
-            eye = self._eye.get(m)
-            if eye is None:
-                eye = self._eye[m] = torch.eye(m, dtype=torch.float64)
-            grads = torch.autograd.grad(r, leaves, eye, is_grads_batched=True, allow_unused=True,
-                                        materialize_grads=True)
-        else:  # the residual depends on no key
-            grads = [torch.zeros(m, d, dtype=torch.float64) for d in self.dims]
-        return r.detach().numpy()[None].copy(), [g.numpy()[None] for g in grads]
-
-
-#: kernels by (id(function), dims, constant names and shapes, mode); a kernel holds its
-#: function, so an entry's id stays valid while the entry lives
-_KERNELS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
-
-
-def _check_signature(fn, n_keys: int, names: Sequence[str], label: str) -> None:
-    """ValueError when ``fn`` cannot take ``n_keys`` values and the constants ``names``."""
-    try:
-        params = list(inspect.signature(fn).parameters.values())
-    except (TypeError, ValueError):
-        return  # no signature to read (a builtin): the probe evaluation checks the call
-    P = inspect.Parameter
-    positional = [p for p in params if p.kind in (P.POSITIONAL_ONLY, P.POSITIONAL_OR_KEYWORD)]
-    var_pos = any(p.kind == P.VAR_POSITIONAL for p in params)
-    var_kw = any(p.kind == P.VAR_KEYWORD for p in params)
-    if len(positional) < n_keys and not var_pos:
-        raise ValueError(f"{label}: residual takes {len(positional)} positional argument(s) but the factor has "
-                         f"{n_keys} key(s)")
-    key_params = positional[:n_keys]
-    rest = positional[n_keys:] + [p for p in params if p.kind == P.KEYWORD_ONLY]
-    for p in key_params:
-        if p.name in names:
-            raise ValueError(f"{label}: constant {p.name!r} names the residual's argument for key {key_params.index(p)}")
-    accepted = {p.name for p in rest if p.kind != P.POSITIONAL_ONLY}
-    for name in names:
-        if name not in accepted and not var_kw:
-            raise ValueError(f"{label}: constant {name!r} is not an argument of the residual "
-                             f"(it takes {sorted(accepted) or 'no constants'})")
-    for p in rest:
-        if p.default is P.empty and p.name not in names:
-            raise ValueError(f"{label}: residual needs the constant {p.name!r}, which was not given")
-
-
-def _as_constant(label: str, name: str, value, shape=None) -> np.ndarray:
-    torch = _torch()
-    if isinstance(value, torch.Tensor):
-        if value.is_complex() or value.dtype == torch.bool:
-            raise ValueError(f"{label}: constant {name!r} must be real numbers, got a {value.dtype} tensor")
-        value = value.detach().cpu().numpy()
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{label}: constant {name!r} must be an array of real numbers, got "
-                         f"{type(value).__name__}") from None
-    if shape is not None and arr.shape != tuple(shape):
-        raise ValueError(f"{label}: constant {name!r} must have shape {tuple(shape)}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{label}: constant {name!r} contains NaN or infinite values")
-    arr.flags.writeable = False
-    return arr
-
-
-def _as_shape(label: str, name: str, shape) -> tuple[int, ...]:
-    try:
-        out = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
-    except (TypeError, ValueError):
-        raise ValueError(f"{label}: the declared shape of constant {name!r} must be a tuple of ints, "
-                         f"got {shape!r}") from None
-    if any(s < 0 for s in out):
-        raise ValueError(f"{label}: the declared shape of constant {name!r} must be non-negative, got {out}")
-    return out
 
 
 class TorchFactor(BatchedFactor):
@@ -368,9 +185,9 @@ class TorchFactor(BatchedFactor):
         if any(int(d) < 1 for d in dims):
             raise ValueError(f"{label}: dims must be positive, got {dims}")
         names = tuple(constants)
-        _check_signature(residual, len(keys), names, label)
+        check_signature(residual, len(keys), names, label)
         if constant_shapes is not None:
-            declared = {str(n): _as_shape(label, str(n), s) for n, s in dict(constant_shapes).items()}
+            declared = {str(n): as_shape(label, str(n), s) for n, s in dict(constant_shapes).items()}
             for n in names:
                 if n not in declared:
                     raise ValueError(f"{label}: constant {n!r} is not declared (declared: {sorted(declared)})")
@@ -380,7 +197,7 @@ class TorchFactor(BatchedFactor):
         else:
             declared = {}
         self.constants: dict[str, np.ndarray] = {
-            n: _as_constant(label, n, v, declared.get(n)) for n, v in constants.items()}
+            n: as_constant(label, n, v, declared.get(n)) for n, v in constants.items()}
         shapes = tuple(self.constants[n].shape for n in names)
         dims_t = tuple(int(d) for d in dims)
 
@@ -416,21 +233,22 @@ class TorchFactor(BatchedFactor):
 
     # ---- the kernel (one per function and shapes) ------------------------------------
     @staticmethod
-    def _kernel(fn, dims, names, shapes, jacobian, m, label) -> _Kernel:
+    def _kernel(fn, dims, names, shapes, jacobian, m, label) -> Kernel:
         cache_key = (id(fn), dims, names, shapes, jacobian)
-        kernel = _KERNELS.get(cache_key)
+        kernel = KERNELS.get(cache_key)
         if kernel is not None and kernel.fn is fn:
             return kernel
-        kernel = _Kernel(fn, dims, names, shapes, jacobian)
-        xs = [_tensor(_probe_point(d)[None]) for d in dims]
+        kernel = Kernel(fn, dims, names, shapes, jacobian)
+        xs = [as_tensor(probe_point(d)[None]) for d in dims]
         consts = []
         for n, shape in zip(names, shapes):
             size = int(np.prod(shape)) if shape else 1
-            consts.append(_tensor(_probe_point(size).reshape(1, *shape)))
+            consts.append(as_tensor(probe_point(size).reshape(1, *shape)))
         consts_text = ", ".join(f"{n}: {s}" for n, s in zip(names, shapes)) or "none"
         try:
-            r, _ = kernel.evaluate(xs, consts, jacobians=False)
-        except _ResidualError as err:
+            with _evaluation_threads():
+                r, _ = kernel.evaluate(xs, consts, jacobians=False)
+        except ResidualError as err:
             raise ValueError(f"{label}: {err}") from None
         except Exception as err:  # the user's code: any failure here is a bad residual
             raise ValueError(f"{label}: residual failed on a probe evaluation (key dims {list(dims)}, constants "
@@ -444,14 +262,15 @@ class TorchFactor(BatchedFactor):
                 # first use, with a DeprecationWarning about torch's internals only
                 warnings.filterwarnings("ignore", message=".*torch.jit.script.* is deprecated",
                                         category=DeprecationWarning)
-                kernel.evaluate([x.repeat(2, 1) for x in xs], consts, jacobians=True)
-                kernel.evaluate(xs, consts, jacobians=True)
-        except _ResidualError as err:
+                with _evaluation_threads():
+                    kernel.evaluate([x.repeat(2, 1) for x in xs], consts, jacobians=True)
+                    kernel.evaluate(xs, consts, jacobians=True)
+        except ResidualError as err:
             raise ValueError(f"{label}: {err}") from None
         except Exception as err:
             raise ValueError(f"{label}: torch.func cannot vectorize and differentiate the residual "
                              f"({kernel.mode} mode, constants {consts_text}): {type(err).__name__}: {err}") from err
-        _KERNELS[cache_key] = kernel
+        KERNELS[cache_key] = kernel
         return kernel
 
     # ---- BatchedFactor -----------------------------------------------------------------
@@ -482,12 +301,13 @@ class TorchFactor(BatchedFactor):
         raise ValueError(f"{self._label}: {what} is not finite (NaN or inf) at particle {i} ({where})")
 
     def residual_rows(self, batch, rows, jacobians=False):
-        xs = [_tensor(batch[k]) for k in self.key_list]
+        xs = [as_tensor(batch[k]) for k in self.key_list]
         S = xs[0].shape[0]
-        consts = [_tensor(rows[n]).reshape(-1, *shape) for n, shape in zip(self._names, self._shapes)]
+        consts = [as_tensor(rows[n]).reshape(-1, *shape) for n, shape in zip(self._names, self._shapes)]
         try:
-            r, jac = self.kernel.evaluate(xs, consts, jacobians)
-        except _ResidualError as err:
+            with _evaluation_threads():
+                r, jac = self.kernel.evaluate(xs, consts, jacobians)
+        except ResidualError as err:
             stacked = any(np.shape(rows[n])[0] > 1 for n in rows)
             who = f"TorchFactor {self.name!r} (a stack of {S} factors)" if stacked else self._label
             raise ValueError(f"{who}: {err}") from None
@@ -560,13 +380,13 @@ class TorchResidual:
         if jacobian not in JACOBIAN_MODES:
             raise ValueError(f"{label}: jacobian must be one of {JACOBIAN_MODES}, got {jacobian!r}")
         self.residual, self.m, self.noise_model, self.jacobian = fn, None if m is None else int(m), noise_model, jacobian
-        self.constants = None if constants is None else {str(n): _as_shape(label, str(n), s)
+        self.constants = None if constants is None else {str(n): as_shape(label, str(n), s)
                                                          for n, s in dict(constants).items()}
         for n in self.constants or {}:
             if n in RESERVED_NAMES:
                 raise ValueError(f"{label}: constant name {n!r} is reserved ({RESERVED_NAMES})")
         if self.constants is not None:
-            _check_signature(fn, len(self.dims), tuple(self.constants), label)
+            check_signature(fn, len(self.dims), tuple(self.constants), label)
         self._samplers: dict[int, Callable] = {}
         functools.update_wrapper(self, fn)
 
