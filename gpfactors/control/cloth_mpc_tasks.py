@@ -82,6 +82,10 @@ def parse_mismatch(spec) -> dict[str, float]:
     return out
 
 
+#: readings of the resting cloth averaged by the calibration (1/3 s at 30 Hz)
+CALIBRATION_READINGS = 10
+
+
 def world_params(D: int, mismatch: dict, base: ClothParams | None = None) -> ClothParams:
     """The world's cloth: ``base`` (default ``ClothParams()``) with ``3 n^2 = D`` nodes and
     mass, stiffness and damping multiplied by ``mismatch``."""
@@ -161,9 +165,12 @@ def run_task(plant, reference_states, reference_controls, task: str = "track", o
     rng = np.random.default_rng(np.random.SeedSequence(int(seed)))
     controller = MPCController(plant, options, obs_noise=obs_noise, observed=mask)
     with SimWorld(params, corner_a, context=f"mpc {task}") as world:
-        if options.calibrate:
+        if options.calibrate:  # the cloth at rest, read CALIBRATION_READINGS times (its own noise stream)
             Y0 = world.observe()
-            controller.calibrate(Y0 + obs_noise * rng.standard_normal(Y0.size) if obs_noise > 0 else Y0, ref_lower[0])
+            if obs_noise > 0:
+                readings = np.random.default_rng([int(seed), 1]).standard_normal((CALIBRATION_READINGS, Y0.size))
+                Y0 = Y0 + obs_noise * readings.mean(0)
+            controller.calibrate(Y0, ref_lower[0])
         mpc = run_episode(world, T, controller, wanted, noise=obs_noise, rng=rng)
     with SimWorld(params, corner_a, context="replay") as world:
         replay = run_episode(world, T, controls=np.asarray(reference_controls, dtype=np.float64))
