@@ -17,7 +17,7 @@ from gtsam.symbol_shorthand import L, P, X
 from gpfactors.factors import BatchedFactor, TorchFactor, TorchResidual, torch_factor
 from gpfactors.inference import (DirichletProcessPrior, FactorLikelihood, GibbsSampler, NBPOptions, OptimizeOptions,
                                  nbp, optimize, optimize_with_info, run_gibbs)
-from gpfactors.inference.levenberg_marquardt import GraphEvaluator
+from gpfactors.inference.graph_evaluator import GraphEvaluator
 
 STRICT_RTOL = 1e-7
 DT = 0.1

@@ -153,7 +153,7 @@ def test_setting_keywords_and_return_info_are_deprecated_but_still_work():
 
 
 def test_stacked_evaluation_equals_gtsam_graph_evaluation():
-    from gpfactors.inference.levenberg_marquardt import GraphEvaluator
+    from gpfactors.inference.graph_evaluator import GraphEvaluator
 
     graph, initial = mixed_graph()
     evaluator = GraphEvaluator(graph)
