@@ -105,6 +105,7 @@ import numpy as np
 import torch
 
 from gpfactors.errors import NumericalError, TrainingInterrupted
+from gpfactors.models.gp.optimizer_state import adam_record, lbfgs_record, load_adam, load_lbfgs, to_numpy
 from gpfactors.models.gp.training_stages import (AdamStage, Evaluation, LBFGSStage, StageResult, TrainingResult,
                                                  TrainingState, _check_count)
 
@@ -114,10 +115,6 @@ __all__ = ["AdamStage", "LBFGSStage", "Evaluation", "StageResult", "TrainingResu
 def _signature(stages, params) -> tuple:
     kinds = tuple(("adam" if isinstance(s, AdamStage) else "lbfgs", s.name, s.budget) for s in stages)
     return kinds + tuple(tuple(int(n) for n in p.shape) for p in params)
-
-
-def _to_numpy(value) -> np.ndarray:
-    return value.detach().numpy().copy() if isinstance(value, torch.Tensor) else np.asarray(value)
 
 
 class _Converged(Exception):
@@ -168,7 +165,7 @@ class _Run:
         if not self.resumable:
             return
         self.latest = TrainingState(
-            int(stage_index), int(iteration), int(evaluations), tuple(_to_numpy(p) for p in self.params),
+            int(stage_index), int(iteration), int(evaluations), tuple(to_numpy(p) for p in self.params),
             tuple(b.detach().numpy() for b in self.best_state), float(self.best_loss), np.array(self.losses),
             tuple(self.finished), optimizer or {}, self.signature)
         if periodic and self.checkpoint is not None:
@@ -229,7 +226,7 @@ class _Run:
         tol = None if stage.tol is None else float(stage.tol)
         previous, start = None, 0
         if resume:
-            previous = _load_adam(opt, stage_params, resume)
+            previous = load_adam(opt, stage_params, resume)
             start = progress[0]
         for it in range(start, int(stage.steps)):
             self.evaluate(stage.name, index, stage_params, counter, it)
@@ -242,7 +239,7 @@ class _Run:
             if not all(bool(torch.isfinite(p).all()) for p in stage_params):
                 raise _Stop(f"non-finite parameters after an Adam step during {stage.name}")
             if self.resumable:
-                self.record(index, it + 1, counter[0], _adam_record(opt, stage_params, previous),
+                self.record(index, it + 1, counter[0], adam_record(opt, stage_params, previous),
                             periodic=(it + 1) % self.every == 0)
         return "max_iter"
 
@@ -266,7 +263,7 @@ class _Run:
         state = opt.state[stage_params[0]]  # torch keeps n_iter / func_evals on the first parameter
         continuing = False
         if resume:
-            _load_lbfgs(state, resume)
+            load_lbfgs(state, resume)
             continuing = True
         again = [False]  # the next closure call re-evaluates the point a block ended at
         last_iteration = [int(state.get("n_iter", 0))]  # n_iter at the last recorded evaluation
@@ -308,70 +305,13 @@ class _Run:
                 break
             continuing = True
             progress[0] = n_iter
-            self.record(index, n_iter, counter[0], _lbfgs_record(state, tol_change, counter[0]), periodic=True)
+            self.record(index, n_iter, counter[0], lbfgs_record(state, tol_change, counter[0]), periodic=True)
         progress[0] = int(state.get("n_iter", 0))
         if state.get("func_evals", 0) >= max_eval:
             return "max_eval"
         if state.get("n_iter", 0) < max_iter:
             return "converged"
         return "max_iter"
-
-
-def _adam_record(opt, stage_params, previous) -> dict:
-    arrays = {}
-    for i, p in enumerate(stage_params):
-        for key, value in opt.state.get(p, {}).items():
-            arrays[f"{i}/{key}"] = _to_numpy(value)
-    return {"kind": "adam", "meta": {"previous": previous, "n": len(stage_params)}, "arrays": arrays}
-
-
-def _load_adam(opt, stage_params, resume: dict) -> float | None:
-    if resume.get("kind") != "adam":
-        raise ValueError(f"resume: expected an Adam stage's state, got {resume.get('kind')!r}")
-    arrays = resume["arrays"]
-    for i, p in enumerate(stage_params):
-        entries = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.split("/", 1)[0] == str(i)}
-        if entries:
-            opt.state[p] = {k: torch.tensor(np.array(v)) for k, v in entries.items()}
-    previous = resume["meta"]["previous"]
-    return None if previous is None else float(previous)
-
-
-def _lbfgs_record(state, tol_change: float, evaluations: int) -> dict:
-    arrays = {"d": _to_numpy(state["d"]), "prev_flat_grad": _to_numpy(state["prev_flat_grad"])}
-    scalars = {}
-    for key in ("t", "H_diag"):
-        value = state[key]
-        if isinstance(value, torch.Tensor):
-            arrays[key] = _to_numpy(value)
-        else:
-            scalars[key] = value
-    for key in ("old_dirs", "old_stps", "ro"):
-        for j, v in enumerate(state[key]):
-            arrays[f"{key}/{j}"] = _to_numpy(v)
-    meta = {"n_iter": int(state["n_iter"]), "func_evals": int(state["func_evals"]),
-            "prev_loss": float(state["prev_loss"]),
-            "tol_change": float(tol_change), "evaluations": int(evaluations), "history": len(state["old_dirs"]),
-            "al": len(state["al"]) if "al" in state else None, "scalars": scalars}
-    return {"kind": "lbfgs", "meta": meta, "arrays": arrays}
-
-
-def _load_lbfgs(state, resume: dict) -> None:
-    if resume.get("kind") != "lbfgs":
-        raise ValueError(f"resume: expected an L-BFGS stage's state, got {resume.get('kind')!r}")
-    meta, arrays = resume["meta"], resume["arrays"]
-    tensor = lambda name: torch.tensor(np.array(arrays[name]))  # noqa: E731
-    state["n_iter"] = int(meta["n_iter"])
-    state["func_evals"] = int(meta["func_evals"])
-    state["prev_loss"] = float(meta["prev_loss"])
-    state["d"] = tensor("d")
-    state["prev_flat_grad"] = tensor("prev_flat_grad")
-    for key in ("t", "H_diag"):
-        state[key] = tensor(key) if key in arrays else meta["scalars"][key]
-    for key in ("old_dirs", "old_stps", "ro"):
-        state[key] = [tensor(f"{key}/{j}") for j in range(int(meta["history"]))]
-    if meta.get("al") is not None:
-        state["al"] = [None] * int(meta["al"])
 
 
 def _check_params(params) -> list:
