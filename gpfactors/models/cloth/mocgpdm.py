@@ -62,8 +62,8 @@ from gpfactors.models.cloth.mixture_objective import ExpertParameters, MixtureOb
 from gpfactors.models.cloth.mixture_predictor import MixtureGPPredictor
 from gpfactors.errors import TrainingInterrupted
 from gpfactors.models.cloth.cgpdm_training import check_checkpoint
-from gpfactors.models.cloth.mixture_training import (MixtureTraining, MoCGPDMReport, check_loop_settings,
-                                                     restore_objective)
+from gpfactors.models.cloth.mixture_records import MoCGPDMReport, check_loop_settings
+from gpfactors.models.cloth.mixture_training import MixtureTraining, restore_objective
 from gpfactors.models.cloth.model_files import (FORMAT_VERSION, check_resume_source, load_mocgpdm, read_mocgpdm_checkpoint,
                                                 save_mocgpdm, save_mocgpdm_checkpoint)
 from gpfactors.models.cloth.trajectory_set import TrajectorySet

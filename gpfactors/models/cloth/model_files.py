@@ -48,7 +48,8 @@ from gpfactors.files import atomic_write, read_npz
 from gpfactors.models.cloth.cgpdm_objective import CGPDMObjective
 from gpfactors.models.cloth.cgpdm_training import TrainingReport
 from gpfactors.models.cloth.controls import ControlReduction
-from gpfactors.models.cloth.mixture_training import LoopRecord, MoCGPDMReport, expert_arrays, restore_objective
+from gpfactors.models.cloth.mixture_records import LoopRecord, MoCGPDMReport
+from gpfactors.models.cloth.mixture_training import expert_arrays, restore_objective
 from gpfactors.models.cloth.observation_frame import ObservationFrame
 from gpfactors.models.cloth.trajectory_set import TrajectorySet
 
@@ -251,7 +252,7 @@ def save_mocgpdm(model, path) -> Path:
 
 def save_mocgpdm_checkpoint(model, data: TrajectorySet, record, schedule: dict, path) -> Path:
     """Write a MoCGPDM training's checkpoint to ``path`` (atomically): a MoCGPDM file of the
-    run at ``record`` (a :class:`~gpfactors.models.cloth.mixture_training.LoopRecord`;
+    run at ``record`` (a :class:`~gpfactors.models.cloth.mixture_records.LoopRecord`;
     its report's stop reason "unfinished"), readable by :func:`load_mocgpdm`, plus what
     resumes the run: ``meta["resume"]`` holds ``schedule``, the loop, the previous loss
     and the random generator's state."""
@@ -265,7 +266,7 @@ def save_mocgpdm_checkpoint(model, data: TrajectorySet, record, schedule: dict, 
 
 def read_mocgpdm_checkpoint(path):
     """``(meta, arrays, record)`` of a file written by :func:`save_mocgpdm_checkpoint`:
-    ``record`` the :class:`~gpfactors.models.cloth.mixture_training.LoopRecord` that resumes it."""
+    ``record`` the :class:`~gpfactors.models.cloth.mixture_records.LoopRecord` that resumes it."""
     meta, arrays = read_checkpoint(path, "mocgpdm")
     try:
         r = meta["resume"]
