@@ -152,5 +152,6 @@ plt.show()
 # reference's own controls or executing a plan made once from the start: feedback (the
 # latent state is estimated again from every observation, and an integral term on the
 # observed lower corners' error removes the steady sag offset of the heavier, softer
-# cloth) does what the model alone cannot. With the small model and the small swing here
+# cloth, starting from that offset as read on the resting cloth before the first step)
+# does what the model alone cannot. With the small model and the small swing here
 # the figures differ from those of `benchmarks/cloth_mpc.py` (large swings, larger models).
