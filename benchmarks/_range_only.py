@@ -95,6 +95,23 @@ def mode_masses(p: np.ndarray, ys: np.ndarray) -> tuple[float, float]:
     return upper, 1.0 - upper
 
 
+def mode_moments(p: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> dict:
+    """Per mode (half plane ``"upper"`` / ``"lower"`` of the beacons' line): the mean
+    ``[x, y]`` and the standard deviations ``[small, large]`` (square roots of the
+    covariance's eigenvalues) of the cell probabilities ``p``, as lists."""
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.stack([gx.ravel(), gy.ravel()], 1)
+    out = {"mean": {}, "sd": {}}
+    for side, mask in (("upper", pts[:, 1] > 0), ("lower", pts[:, 1] <= 0)):
+        w = p.ravel() * mask
+        w = w / w.sum()
+        mu = w @ pts
+        c = (pts - mu).T @ ((pts - mu) * w[:, None])
+        out["mean"][side] = [float(v) for v in mu]
+        out["sd"][side] = [float(v) for v in np.sqrt(np.linalg.eigvalsh(c))]
+    return out
+
+
 def kl_divergence(p: np.ndarray, q: np.ndarray) -> float:
     """``KL(p || q) = sum p log(p / q)`` over grid cells (q floored at 1e-300)."""
     m = p > 0
@@ -106,14 +123,18 @@ def run_range_only(quick: bool = False, *, n_particles: int | None = None, seed:
     """NBP on the synthetic problem against the grid reference: a dict of figures
     (``mass_upper``/``mass_lower`` of belief and reference, ``mass_error`` (the larger
     difference), ``kl`` (nats), ``seconds``); with ``arrays``, also ``xs``, ``ys``,
-    ``reference``, ``belief_grid`` and the ``belief`` itself, for plots.
+    ``reference``, ``belief_grid`` and the ``belief`` itself, for plots. ``mode_mean`` /
+    ``mode_sd`` (and ``reference_mode_mean`` / ``reference_mode_sd``): each mode's mean and
+    standard deviations on the grid (``mode_moments``).
 
     Defaults: 1000 particles on a 201 x 201 grid (``quick``: 300 on 121 x 121), sampled
-    ring messages with kernel bandwidth 0.05 (``NBPOptions(bandwidth=0.05)``).
+    ring messages with kernel bandwidth 0.05, and beliefs importance-corrected through
+    the ring messages with 256 beacon draws each
+    (``NBPOptions(bandwidth=0.05, belief_correction=256)``).
     """
     n_particles = n_particles or (300 if quick else 1000)
     grid = grid or (121 if quick else 201)
-    options = options or NBPOptions(bandwidth=0.05)
+    options = options or NBPOptions(bandwidth=0.05, belief_correction=256)
     graph, initial, _truth = range_only_problem()
     xs, ys, ref = reference_grid(n=grid)
     opts = (options or NBPOptions()).replace(n_particles=n_particles)
@@ -126,7 +147,10 @@ def run_range_only(quick: bool = False, *, n_particles: int | None = None, seed:
     out = {"n_particles": n_particles, "grid": grid, "seed": seed, "schedule": beliefs.diagnostics.schedule,
            "bandwidth": opts.bandwidth, "reference_mass_upper": ru, "reference_mass_lower": rl, "mass_upper": bu,
            "mass_lower": bl, "mass_error": max(abs(bu - ru), abs(bl - rl)), "kl": kl_divergence(ref, q),
-           "seconds": seconds}
+           "belief_correction": opts.belief_correction, "seconds": seconds}
+    for name, grid_p in (("", q), ("reference_", ref)):
+        moments = mode_moments(grid_p, xs, ys)
+        out[f"{name}mode_mean"], out[f"{name}mode_sd"] = moments["mean"], moments["sd"]
     if arrays:
         out.update(xs=xs, ys=ys, reference=ref, belief_grid=q, belief=beliefs[P(0)])
     return out

@@ -17,6 +17,17 @@ from scipy.special import logsumexp
 BANDWIDTH_RULES = ("silverman", "scott", "loo")
 
 
+def row_logsumexp(a: np.ndarray) -> np.ndarray:
+    """``log sum_j exp(a_ij)`` per row of ``a: (N, M)``: ``(N,)`` (-inf for an all -inf row).
+
+    Plain numpy (max-shifted), for the large dense arrays of NBP's belief corrections.
+    """
+    top = np.max(a, axis=1)
+    safe = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        return safe + np.log(np.sum(np.exp(a - safe[:, None]), axis=1))
+
+
 def systematic_indices(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` indices drawn by systematic resampling from normalized ``weights: (N,)``.
 

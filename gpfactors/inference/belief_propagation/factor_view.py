@@ -31,6 +31,7 @@ import gtsam
 import numpy as np
 
 from gpfactors.factors.base import BatchedFactor, key_name
+from gpfactors.inference.kernel_density import row_logsumexp
 
 
 class FactorView:
@@ -234,13 +235,51 @@ class FactorView:
             return self._ring_sample(target, full, rng)
         return np.asarray(self.factor.sample(target, full, rng), dtype=np.float64)
 
+    @property
+    def ring(self) -> bool:
+        """True for a gtsam range factor whose point keys ``sample`` draws on a ring (sphere)."""
+        return self._ring is not None
+
+    def _ring_centres(self, target: int, draws: np.ndarray) -> np.ndarray:
+        """The positions ``(S, d)`` of the other key's ``draws: (S, dim)`` (a Pose key's
+        translation at its chart coordinates), the centres of the target's rings."""
+        d = self._ring[2]
+        (centre_key,) = [k for k in self.keys if k != target]
+        if centre_key in self.charts:
+            space, base = self.charts[centre_key]
+            return np.array([np.asarray(p.translation(), dtype=np.float64)[:d] for p in space.retract_many(base, draws)])
+        return np.asarray(draws, dtype=np.float64)
+
+    def ring_log_message(self, target: int, x: np.ndarray, source: np.ndarray, chunk: int = 2_000_000) -> np.ndarray:
+        """Monte-Carlo log message of a ring factor at target points: ``(N,)``.
+
+        ``x: (N, d)`` points of ``target`` (a point key in ``sample_targets``), ``source:
+        (M, dim)`` draws of the other key from its message to the factor; returns
+        ``log (1/M) sum_s exp(-error(x_i, u_s))``, the factor's message to the target
+        up to a constant (the density ``sample`` draws from, averaged over the draws).
+        """
+        if self._ring is None or target not in self.sample_targets:
+            raise ValueError(f"{self.name}: ring_log_message needs a range factor's point key, got {key_name(target)}")
+        measured, sigma, d, _ = self._ring
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != d:
+            raise ValueError(f"x must have shape (N, {d}), got {x.shape}")
+        c = self._ring_centres(target, source)
+        m = c.shape[0]
+        cc = np.einsum("md,md->m", c, c)
+        out = np.empty(x.shape[0])
+        rows = max(1, chunk // max(m, 1))
+        for i in range(0, x.shape[0], rows):
+            xi = x[i:i + rows]
+            d2 = np.einsum("nd,nd->n", xi, xi)[:, None] + cc[None, :] - 2.0 * xi @ c.T
+            z = (np.sqrt(np.maximum(d2, 0.0)) - measured) / sigma
+            out[i:i + rows] = row_logsumexp(-0.5 * z * z)
+        return out - np.log(m)
+
     def _ring_sample(self, target, full, rng) -> np.ndarray:
         measured, sigma, d, _ = self._ring
         (centre_key,) = [k for k in self.keys if k != target]
-        x = full[centre_key]
-        if centre_key in self.charts:
-            space, base = self.charts[centre_key]
-            x = np.array([np.asarray(p.translation(), dtype=np.float64)[:d] for p in space.retract_many(base, x)])
+        x = self._ring_centres(target, full[centre_key])
         s = x.shape[0]
         rho = np.abs(measured + sigma * rng.standard_normal(2 * s))
         w = rho ** (d - 1)

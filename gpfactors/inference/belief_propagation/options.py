@@ -97,6 +97,17 @@ class NBPOptions:
     clique_dim_limit : int >= 1
         ``schedule="auto"`` runs ``"bayes_tree"`` on a graph with loops when its
         particle cliques have at most this many dimensions (Gaussian cliques: any).
+    belief_correction : int >= 0
+        Source draws M per sampled range-factor message in the importance correction
+        of the beliefs (loopy and forward-backward schedules; 0: off). A belief is
+        drawn from the product of its messages as usual, then each draw is weighted by
+        ``prod_g m_g(x) / m^_g(x)`` over its incoming messages from gtsam range factors
+        that ``sample`` it on a ring: ``m_g`` the ring density averaged over M fresh
+        draws of the other key (``FactorView.ring_log_message``), ``m^_g`` the kernel
+        density estimate the message holds. The kernels' widening and lumpiness of
+        the ring messages leave the belief (the product's kernel is kept); the
+        messages themselves are unchanged. See BENCHMARKS.md, section nbp_loopy
+        (two beacons).
     """
 
     n_particles: int = 500
@@ -115,6 +126,7 @@ class NBPOptions:
     integrate_kernels: bool | str = "linear"
     clique_mode: str = "auto"
     clique_dim_limit: int = 4
+    belief_correction: int = 0
 
     def __post_init__(self):
         def put(name, value):
@@ -172,6 +184,7 @@ class NBPOptions:
         if self.clique_mode not in CLIQUE_MODES:
             raise ValueError(f"clique_mode must be one of {CLIQUE_MODES}, got {self.clique_mode!r}")
         put("clique_dim_limit", _integer("clique_dim_limit", self.clique_dim_limit, 1))
+        put("belief_correction", _integer("belief_correction", self.belief_correction, 0))
 
     @property
     def belief_components(self) -> int:

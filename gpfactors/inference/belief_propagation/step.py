@@ -30,6 +30,7 @@ from gpfactors.inference.belief_propagation.evidence import apply_evidence, evid
 from gpfactors.inference.belief_propagation.messages import factor_message, linear_message
 from gpfactors.inference.belief_propagation.problem import EVIDENCE_OVERSAMPLE, NBPProblem
 from gpfactors.inference.belief_propagation.results import gaussian_hellinger
+from gpfactors.inference.belief_propagation.ring_correction import ring_corrected
 from gpfactors.inference.mixture import GaussianMixture
 from gpfactors.inference.products import product
 
@@ -239,6 +240,32 @@ class _Sweep:
         return apply_evidence(mix, linear_views, v, rng, max_iter=self.options.max_newton)
 
     def belief_at(self, v: int, rng) -> GaussianMixture | None:
+        """v's belief (``_belief_product``), importance-corrected through its ring messages
+        where ``options.belief_correction`` asks for it (``_ring_corrected``)."""
+        b = self._belief_product(v, rng)
+        if b is None or self.options.belief_correction == 0:
+            return b
+        return self._ring_corrected(v, b, rng)
+
+    def _ring_corrected(self, v: int, belief: GaussianMixture, rng) -> GaussianMixture:
+        """``belief`` importance-corrected through v's sampled ring messages
+        (``ring_correction.ring_corrected``, ``belief_correction`` draws of each factor's
+        other key from its message to the factor); as is where v has no such message."""
+        p, opts = self.problem, self.options
+        terms = []
+        for g in p.neighbours[v]:
+            view, msg = p.views[g], self.messages[(g, v)]
+            if msg is None or not view.ring or v not in view.sample_targets or not _sampled(view, opts.message_mode):
+                continue
+            (u,) = [k for k in view.free if k != v]
+            src = self.outgoing(u, g, rng)
+            if src is not None:
+                terms.append((view, v, msg, src))
+        if not terms:
+            return belief
+        return ring_corrected(belief, terms, opts.belief_correction, rng, what=f"belief of {key_name(v)}")
+
+    def _belief_product(self, v: int, rng) -> GaussianMixture | None:
         """v's belief: all its messages times its evidence, ``belief_components`` components.
 
         With exactly two messages and linear (or no) evidence, the belief is drawn as the
@@ -294,8 +321,7 @@ class _Sweep:
                 self.message_count += 1
                 return self._damped(factor, v, msg, rng)
         others, kernels = {}, {}
-        sampled = v in view.sample_targets and (opts.message_mode == "sample"
-                                                or (opts.message_mode == "auto" and not view.linear))
+        sampled = v in view.sample_targets and _sampled(view, opts.message_mode)
         for u in view.free:
             if u == v:
                 continue
@@ -359,6 +385,11 @@ class _Sweep:
             change = max(change, np.inf if old is None else gaussian_hellinger(old, b))
         self.beliefs = new
         return change
+
+
+def _sampled(view, mode: str) -> bool:
+    """True when ``mode`` has ``view`` send its messages to its ``sample_targets`` by sampling."""
+    return mode == "sample" or (mode == "auto" and not view.linear)
 
 
 def _precision_of(mix: GaussianMixture, fallback: np.ndarray) -> np.ndarray:
