@@ -61,7 +61,9 @@ runs it.
 Modules: ``options`` (``NBPOptions``), ``problem`` (``NBPProblem``), ``step``
 (``NBPState``, ``nbp_init``, ``nbp_step``), ``driver`` (``nbp``, ``nbp_run``), ``results``
 (``Beliefs``, ``NBPDiagnostics``); the messages themselves in ``factor_view``,
-``gauss_newton``, ``messages`` and ``evidence``; the Bayes-tree schedule in
+``gauss_newton``, ``messages`` and ``evidence``; the beliefs' importance correction
+through range factors' ring messages in ``ring_correction``
+(``NBPOptions.belief_correction``); the Bayes-tree schedule in
 ``bayes_tree`` (``BayesTreeProblem``), ``bayes_tree_structure`` (cliques),
 ``bayes_tree_gaussian`` (exact cliques), ``bayes_tree_particles`` (sampled cliques) and
 ``bayes_tree_values`` (key spaces and beliefs).

@@ -104,10 +104,12 @@ class NBPOptions:
         ``prod_g m_g(x) / m^_g(x)`` over its incoming messages from gtsam range factors
         that ``sample`` it on a ring: ``m_g`` the ring density averaged over M fresh
         draws of the other key (``FactorView.ring_log_message``), ``m^_g`` the kernel
-        density estimate the message holds. The kernels' widening and lumpiness of
-        the ring messages leave the belief (the product's kernel is kept); the
-        messages themselves are unchanged. See BENCHMARKS.md, section nbp_loopy
-        (two beacons).
+        density estimate the message holds. The widening and lumpiness of the ring
+        messages' kernels leave the belief, which keeps the product's kernel scaled by
+        leave-one-out likelihood; the messages themselves are unchanged (with
+        ``damping``, ``m_g`` is the undamped ring of the current draws). Module
+        ``belief_propagation.ring_correction``; BENCHMARKS.md, section nbp_loopy (two
+        beacons).
     """
 
     n_particles: int = 500
