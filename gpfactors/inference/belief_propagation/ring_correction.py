@@ -64,15 +64,17 @@ def ring_corrected(belief: GaussianMixture, terms: Sequence, n_source: int, rng:
 
 
 def loo_kernel_scale(x: np.ndarray, weights: np.ndarray, kernel: np.ndarray, rng: np.random.Generator,
-                     scales: Sequence[float] = KERNEL_SCALES, n_query: int = 600, cutoff: float = 7.0) -> float:
-    """The factor s of ``scales`` whose kernel ``s^2 kernel`` maximizes the weighted
-    leave-one-out log likelihood of ``x: (N, d)`` (``weights: (N,)``, normalized).
+                     scales: Sequence[float] = KERNEL_SCALES, n_query: int = 500, cutoff: float = 5.0) -> float:
+    """The factor s of ``scales`` for the kernel ``s^2 kernel`` of ``x: (N, d)``
+    (``weights: (N,)``, normalized), by weighted leave-one-out log likelihood: the widest
+    s whose likelihood is within one standard error (paired over the queries) of the
+    best s's.
 
     The likelihood is summed over ``n_query`` draws picked by systematic resampling of
     the weights (all N where fewer), each against all other draws within ``cutoff``
-    kernel standard deviations (KD-tree pairs in the kernel's whitened coordinates;
-    farther pairs add below ``exp(-cutoff^2 / 2)`` at s = 1); a query with no such pair
-    counts at the floor ``1e-300`` for every s.
+    scaled kernel standard deviations (KD-tree pairs in the kernel's whitened
+    coordinates; each farther pair adds below ``exp(-cutoff^2 / 2)`` of its weight); a
+    query with no such pair counts at the floor ``1e-300``.
     """
     n, d = x.shape
     winv = np.linalg.inv(np.linalg.cholesky(kernel))
@@ -89,14 +91,20 @@ def loo_kernel_scale(x: np.ndarray, weights: np.ndarray, kernel: np.ndarray, rng
     i, j, dist = pairs["i"], pairs["j"], pairs["v"]
     keep = query[i] != j
     i, j, d2 = i[keep], j[keep], dist[keep] ** 2
-    best, best_score = scales[0], -np.inf
+    loo = []
     for s in scales:
-        terms = weights[j] * np.exp(-0.5 * d2 / (s * s))
-        sums = np.bincount(i, weights=terms, minlength=len(query)) / np.maximum(1.0 - weights[query], 1e-12)
-        score = float(qw @ (np.log(np.maximum(sums, 1e-300)) - d * np.log(s)))
-        if score > best_score:
-            best, best_score = s, score
-    return float(best)
+        near = d2 < (cutoff * s) ** 2  # the pairs within cutoff sd of the scaled kernel
+        terms = weights[j[near]] * np.exp(-0.5 * d2[near] / (s * s))
+        sums = np.bincount(i[near], weights=terms, minlength=len(query)) / np.maximum(1.0 - weights[query], 1e-12)
+        loo.append(np.log(np.maximum(sums, 1e-300)) - d * np.log(s))
+    loo = np.array(loo)  # (scales, queries)
+    best = int(np.argmax(loo @ qw))
+    # the widest scale within one standard error of the best (paired over the queries)
+    diff = loo - loo[best]
+    mean = diff @ qw
+    se = np.sqrt(np.maximum(((diff - mean[:, None]) ** 2) @ qw, 0.0) / max(len(query) - 1, 1))
+    ok = [k for k in range(len(scales)) if mean[k] >= -se[k]]
+    return float(max(scales[k] for k in ok))
 
 
 def mixture_log_density(mix: GaussianMixture, x: np.ndarray, cutoff: float = 7.0) -> np.ndarray:
