@@ -13,8 +13,7 @@ from gtsam.symbol_shorthand import B, L, P, X
 
 from gpfactors.inference import nbp
 from gpfactors.inference.belief_propagation import NBPOptions, NBPProblem
-from gpfactors.inference.belief_propagation.ring_correction import KERNEL_SCALES as _KERNEL_SCALES
-from gpfactors.inference.belief_propagation.ring_correction import loo_kernel_scale, mixture_log_density
+from gpfactors.inference.belief_propagation.ring_correction import KERNEL_SCALES, loo_kernel_scale, mixture_log_density
 from gpfactors.inference.mixture import GaussianMixture
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
@@ -165,9 +164,9 @@ def test_loo_kernel_scale_follows_the_data():
     kernel = 0.3**2 * np.eye(2)
     narrow = 0.02 * rng.standard_normal((2000, 2))  # far narrower than the kernel: smallest scale
     w = np.full(2000, 1 / 2000)
-    assert loo_kernel_scale(narrow, w, kernel, rng) == min(_KERNEL_SCALES)
+    assert loo_kernel_scale(narrow, w, kernel, rng) == min(KERNEL_SCALES)
     wide = rng.standard_normal((300, 2))  # a kernel near the rule-of-thumb one: largest scale
-    assert loo_kernel_scale(wide, np.full(300, 1 / 300), kernel, rng) == max(_KERNEL_SCALES)
+    assert loo_kernel_scale(wide, np.full(300, 1 / 300), kernel, rng) == max(KERNEL_SCALES)
     middle = 0.3 * rng.standard_normal((3000, 2))  # Silverman's h ~ 0.27 of 0.3: s ~ 0.3
     s = loo_kernel_scale(middle, np.full(3000, 1 / 3000), kernel, rng)
     assert 0.2 < s < 0.5, s
