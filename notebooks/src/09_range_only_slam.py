@@ -62,7 +62,10 @@ N_RANGES = 30 if CI else 200         # Plaza2 ranges the beacon beliefs use
 # priors) and a weak prior centred slightly above the axis. The reference posterior is a
 # fine grid with the beacons integrated out by quadrature; the belief's own mixture
 # density is evaluated on the same grid. Sampled range messages are rings (kernel
-# bandwidth 0.05 of the ring's spread).
+# bandwidth 0.05 of the ring's spread), and the belief's draws from their product are
+# importance-weighted by each ring's exact density over its kernel estimate
+# (`NBPOptions(belief_correction=256)`, `run_range_only`'s default), which takes the
+# kernels' widening and lumpiness out of the modes.
 
 # %%
 t0 = time.perf_counter()
