@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gpfactors.errors import NumericalError
-from gpfactors.inference.kernel_density import row_logsumexp
+from gpfactors.inference.kernel_density import row_logsumexp, systematic_indices
 from gpfactors.inference.mixture import GaussianMixture
 
 __all__ = ["KERNEL_SCALES", "loo_kernel_scale", "mixture_log_density", "ring_corrected"]
@@ -83,8 +83,6 @@ def loo_kernel_scale(x: np.ndarray, weights: np.ndarray, kernel: np.ndarray, rng
         query = np.arange(n)
         qw = weights
     else:
-        from gpfactors.inference.kernel_density import systematic_indices
-
         query = np.unique(systematic_indices(weights, n_query, rng))
         qw = np.full(len(query), 1.0 / len(query))  # resampled by weight: equal weights
     pairs = cKDTree(z[query]).sparse_distance_matrix(cKDTree(z), cutoff, output_type="ndarray")
