@@ -196,7 +196,8 @@ def _refit(state: ImitationState) -> None:
     saved = torch.get_num_threads()
     try:
         state.models = ForwardModels.fit(data, state.config.n_components, state.models, optimise,
-                                         fm.gp_iterations, fm.separate_dynamics_gps, state.fit_failures)
+                                         fm.gp_iterations, fm.separate_dynamics_gps, state.fit_failures,
+                                         phase_slices=state.n_slices if fm.phase_input else None)
     finally:
         torch.set_num_threads(saved)
     state.fits += 1
@@ -324,7 +325,7 @@ def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> d
     saved = torch.get_num_threads()
     try:
         models = ForwardModels.fit(train, state.config.n_components, state.models, False, 0,
-                                   fm.separate_dynamics_gps)
+                                   fm.separate_dynamics_gps, phase_slices=state.n_slices if fm.phase_input else None)
     finally:
         torch.set_num_threads(saved)
     return k_slice_errors(models, state.data, last, ks)

@@ -8,7 +8,8 @@ inference method (``inference``) and one small frozen dataclass per concern::
         trials=TrialSettings(bootstrap=20, constrained=20, exploration_scale=1.0,
                              sensor_noise=1.0, workers=None),
         forward_model=ForwardModelSettings(max_points=300, reoptimize_every=5, gp_iterations=60,
-                                           average_sensors=False, separate_dynamics_gps=False),
+                                           average_sensors=False, separate_dynamics_gps=False,
+                                           phase_input=False),
         map=MAPSettings(variance_scale=0.01, max_iterations=50),
         nbp=NBPSettings(particles=100, iterations=1, action_message="forward", tempering=4.0,
                         state_draws=16, selection="sequence"),
@@ -107,6 +108,9 @@ class ForwardModelSettings:
         of the reading at the slice boundary.
     separate_dynamics_gps : one forward GP per component of d_{t+1} (own lengthscales)
         instead of one GP with shared lengthscales for all six.
+    phase_input : every GP gets the phase ``t / T`` of the tuple's slice t as one more
+        input (its own ARD lengthscale): the trials run the same slices in order, and
+        ``d_{t+1}`` depends on where in the motion the robot is (``ForwardModels.at``).
     """
 
     max_points: int = 300
@@ -114,9 +118,12 @@ class ForwardModelSettings:
     gp_iterations: int = 60
     average_sensors: bool = False
     separate_dynamics_gps: bool = False
+    phase_input: bool = False
 
     def __post_init__(self):
         _int("max_points", self.max_points, 1)
+        if not isinstance(self.phase_input, (bool, np.bool_)):
+            raise ValueError(f"phase_input: expected True or False, got {self.phase_input!r}")
         _int("reoptimize_every", self.reoptimize_every, 1)
         _int("gp_iterations", self.gp_iterations, 0)
 

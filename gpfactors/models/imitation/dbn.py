@@ -144,8 +144,10 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
     human_motion : (T, D) demonstration m_t (rad).
     noise : ImitationNoise.
     forward, backward_state, backward_action : GP predictors of the forward model and the
-        backward samplers (see ``ImitationDynamicsFactor``); without ``forward`` the graph
-        has the action variables only (the human-only beliefs of the bootstrap trials).
+        backward samplers (see ``ImitationDynamicsFactor``), one for every slice or a
+        sequence of T, one per slice (a forward model with a phase input,
+        ``ForwardModels.at``); without ``forward`` the graph has the action variables only
+        (the human-only beliefs of the bootstrap trials).
     start_joints : (D,) measured joint angles theta_0 of the start state (Eq. 4 factor).
     start_dynamics : (6,) measured d_0 (Gaussian sensor-model factor).
     balance : add the balance evidence P(b_t = 1 | d_t) (Eq. 3) for t = 1..T.
@@ -204,18 +206,22 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
         initial.insert(actions[t], initial_actions[t])
     states: list[int] = []
     if forward is not None:
-        if forward.input_dim != n + d or forward.output_dim != n:
-            raise ValueError(f"forward: expected input_dim {n + d} and output_dim {n}, got "
-                             f"{forward.input_dim} and {forward.output_dim}")
+        forwards = _per_slice("forward", forward, T)
+        backward_states = _per_slice("backward_state", backward_state, T)
+        backward_actions = _per_slice("backward_action", backward_action, T)
+        for f in forwards:
+            if f.input_dim != n + d or f.output_dim != n:
+                raise ValueError(f"forward: expected input_dim {n + d} and output_dim {n}, got "
+                                 f"{f.input_dim} and {f.output_dim}")
         states = [state_key(t) for t in range(T + 1)]
         proposals = [None] * T
         if action_message == "forward":
             pmean, pcov = kinematic_marginals(space, m, noise)
             proposals = [(pmean[t], proposal_scale**2 * pcov[t]) for t in range(T)]
         for t in range(T):
-            graph.add(ImitationDynamicsFactor(forward, states[t + 1], states[t], actions[t], state_dim=n,
-                                              action_dim=d, backward_state=backward_state,
-                                              backward_action=backward_action, action_proposal=proposals[t],
+            graph.add(ImitationDynamicsFactor(forwards[t], states[t + 1], states[t], actions[t], state_dim=n,
+                                              action_dim=d, backward_state=backward_states[t],
+                                              backward_action=backward_actions[t], action_proposal=proposals[t],
                                               message_variance_scale=message_variance_scale,
                                               state_draws=state_draws, message_tempering=message_tempering))
             counts["dynamics"] += 1
@@ -250,6 +256,16 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
     elif balance:
         raise ValueError("balance: the balance evidence needs the forward model (forward=...)")
     return ImitationDBN(graph, initial, actions, states, counts)
+
+
+def _per_slice(name: str, predictor, T: int) -> list:
+    """``predictor`` for each of the T slices: one predictor repeated, or a sequence of T."""
+    if predictor is None or hasattr(predictor, "mean_var"):
+        return [predictor] * T
+    out = list(predictor)
+    if len(out) != T:
+        raise ValueError(f"{name}: expected one predictor or a sequence of {T} (one per slice), got {len(out)}")
+    return out
 
 
 def kinematic_posterior(space: ActionSpace, human_motion, noise: ImitationNoise = ImitationNoise()):

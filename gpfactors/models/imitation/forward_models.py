@@ -6,6 +6,12 @@ Forward ``P(s_{t+1} | s_t, a_t)``: the k part as a change of ``k_t``, the d part
 ``P(a_t | s_t, s_{t+1})`` (as a change of ``k_{t+1}``): "rather than invert the Gaussian
 process we simply learn backward Gaussian processes" (Sec. V).
 
+With ``phase_slices`` (``ForwardModelSettings.phase_input``) every GP has one input more,
+the phase ``tau_t = t / T`` of the tuple's slice t (of T): every trial runs the same
+slices in order, and the dynamics depend on where in the motion the robot is.
+``ForwardModels.at(t)`` gives the predictors of slice t with the phase fixed, of the same
+inputs as without it.
+
 Each GP has an RBF (ARD, lengthscales started at twice the inputs' spread) plus linear
 kernel. A refit keeps the previous hyperparameters unless it re-optimises them; a fit
 whose optimisation fails outright keeps the ones it started from and is reported.
@@ -21,7 +27,7 @@ from gpfactors.errors import NumericalError
 from gpfactors.models.gp.kernels import LinearKernel, RBFKernel, SumKernel
 from gpfactors.models.gp.regression import GPRegression
 from gpfactors.models.imitation.dbn import DYNAMICS_DIM
-from gpfactors.models.imitation.predictors import ConcatPredictor
+from gpfactors.models.imitation.predictors import ConcatPredictor, FixedInputPredictor
 from gpfactors.models.imitation.records import TransitionData
 
 __all__ = ["ForwardModels", "fit_gp", "k_slice_errors"]
@@ -68,23 +74,37 @@ class ForwardModels:
     forward : ``P(s_{t+1} | s_t, a_t)``, input ``[s_t; a_t]: (n + d,)``, output ``(n,)``.
     backward_state : ``P(s_t | s_{t+1}, a_t)``, input ``[s_{t+1}; a_t]``, output ``(n,)``.
     backward_action : ``P(a_t | s_t, s_{t+1})``, input ``[s_t; s_{t+1}]``, output ``(d,)``.
+    phase_slices : None, or T of the phase input: then each predictor's input ends with
+        ``tau_t = t / T`` (one more input), and ``at(t)`` gives those of slice t.
     """
 
     gps: dict[str, GPRegression]
     forward: ConcatPredictor
     backward_state: ConcatPredictor
     backward_action: ConcatPredictor
+    phase_slices: int | None = None
 
     @classmethod
     def fit(cls, data: TransitionData, d: int, previous: "ForwardModels | None", optimise: bool,
-            iterations: int, separate_dynamics: bool = False, failures: list | None = None) -> "ForwardModels":
+            iterations: int, separate_dynamics: bool = False, failures: list | None = None,
+            phase_slices: int | None = None) -> "ForwardModels":
         """Fit every GP to ``data`` (d: latent action dimension). A GP that ``previous`` has
         starts from its hyperparameters and is re-optimised only with ``optimise``; a new
-        one is always optimised. ``failures`` collects the fits that failed (``fit_gp``)."""
+        one is always optimised. ``failures`` collects the fits that failed (``fit_gp``).
+        ``phase_slices``: T of the phase input ``data.slice_index / T`` (None: no phase)."""
+        if phase_slices is not None:
+            if isinstance(phase_slices, bool) or int(phase_slices) != phase_slices or phase_slices < 1:
+                raise ValueError(f"phase_slices: expected a positive integer or None, got {phase_slices!r}")
+            phase_slices = int(phase_slices)
+            if previous is not None and previous.phase_slices != phase_slices:
+                previous = None         # other inputs: the previous hyperparameters do not fit
+        elif previous is not None and previous.phase_slices is not None:
+            previous = None
         n = d + DYNAMICS_DIM
-        Zf = np.hstack([data.S, data.A])
-        Zb = np.hstack([data.S_next, data.A])
-        Za = np.hstack([data.S, data.S_next])
+        extra = [] if phase_slices is None else [(data.slice_index / phase_slices)[:, None]]
+        Zf = np.hstack([data.S, data.A, *extra])
+        Zb = np.hstack([data.S_next, data.A, *extra])
+        Za = np.hstack([data.S, data.S_next, *extra])
         targets = {
             "forward_k": (Zf, data.S_next[:, :d] - data.S[:, :d]),
             "backward_k": (Zb, data.S[:, :d] - data.S_next[:, :d]),
@@ -104,13 +124,38 @@ class ForwardModels:
         forward = ConcatPredictor([P["forward_k"], *[P[name] for name in d_names]], skip=skip_k)
         backward_state = ConcatPredictor([P["backward_k"], P["backward_d"]], skip=skip_k)
         backward_action = ConcatPredictor([P["action"]], skip=[n + i for i in range(d)])
-        return cls(gps, forward, backward_state, backward_action)
+        return cls(gps, forward, backward_state, backward_action, phase_slices)
 
-    def rollout(self, s0: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Mean rollout ``(T+1, n)`` of the forward model from ``s0: (n,)`` under ``actions: (T, d)``."""
+    def phase(self, t) -> np.ndarray:
+        """The phase input ``(1,)`` of slice ``t`` (``t / phase_slices``); needs the phase input."""
+        if self.phase_slices is None:
+            raise ValueError("phase_slices: these models have no phase input")
+        return np.array([float(t) / self.phase_slices])
+
+    def at(self, t: int):
+        """``(forward, backward_state, backward_action)`` of slice ``t``: the predictors with
+        the phase input fixed to slice t's (the predictors themselves without a phase input)."""
+        if self.phase_slices is None:
+            return self.forward, self.backward_state, self.backward_action
+        c = self.phase(t)
+        return (FixedInputPredictor(self.forward, c), FixedInputPredictor(self.backward_state, c),
+                FixedInputPredictor(self.backward_action, c))
+
+    def predict(self, states: np.ndarray, actions: np.ndarray, slices) -> tuple[np.ndarray, np.ndarray]:
+        """Forward mean and variance ``(S, n)`` at ``states: (S, n)``, ``actions: (S, d)`` of
+        slices ``slices`` (an int or ``(S,)``; unused without the phase input)."""
+        Z = np.hstack([np.asarray(states, dtype=np.float64), np.asarray(actions, dtype=np.float64)])
+        if self.phase_slices is not None:
+            tau = np.broadcast_to(np.asarray(slices, dtype=np.float64), (Z.shape[0],)) / self.phase_slices
+            Z = np.hstack([Z, tau[:, None]])
+        return self.forward.mean_var(Z)
+
+    def rollout(self, s0: np.ndarray, actions: np.ndarray, start: int = 0) -> np.ndarray:
+        """Mean rollout ``(T+1, n)`` of the forward model from ``s0: (n,)`` under ``actions: (T, d)``,
+        the first action that of slice ``start``."""
         out = [np.asarray(s0, dtype=np.float64)]
-        for a in actions:
-            m, _ = self.forward.mean_var(np.concatenate([out[-1], a])[None])
+        for i, a in enumerate(actions):
+            m, _ = self.predict(out[-1][None], np.asarray(a)[None], start + i)
             out.append(m[0])
         return np.stack(out)
 
@@ -129,26 +174,28 @@ def k_slice_errors(models: ForwardModels, data: TransitionData, trials, ks=(1, 5
     for tr in trials:
         idx = np.nonzero(data.trial == tr)[0]
         if idx.size:
-            seqs.append((data.S[idx], data.A[idx], data.S_next[idx]))
+            seqs.append((data.S[idx], data.A[idx], data.S_next[idx], data.slice_index[idx]))
     out: dict[str, float | None] = {}
     for k in ks:
         k = int(k)
         if k < 1:
             raise ValueError(f"ks: expected positive slice counts, got {k}")
-        starts, acts, ends = [], [], []
-        for S, A, S1 in seqs:
+        starts, acts, ends, first = [], [], [], []
+        for S, A, S1, J in seqs:
             n = S.shape[0]
             for j in range(n - k + 1):
                 starts.append(S[j])
                 acts.append(A[j:j + k])
                 ends.append(S1[j + k - 1])
+                first.append(J[j])
         if not starts:
             out[str(k)] = None
             continue
         s = np.stack(starts)
         A = np.stack(acts)
+        first = np.asarray(first)
         for i in range(k):
-            s, _ = models.forward.mean_var(np.hstack([s, A[:, i]]))
+            s, _ = models.predict(s, A[:, i], first + i)
         err = s - np.stack(ends)
         if not np.all(np.isfinite(err)):
             raise NumericalError(f"k_slice_errors: the {k}-slice prediction is not finite")

@@ -53,16 +53,23 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
     models = state.models
     if models is None or state.start_state is None:
         raise ValueError("state: the constrained DBN needs the fitted forward model (run the bootstrap first)")
-    forward = models.forward
+    forward, backward_state, backward_action = _slice_predictors(models, 0, state.n_slices)
     if cfg.inference == "map" and cfg.map.variance_scale != 1.0:
-        forward = ScaledVariancePredictor(forward, cfg.map.variance_scale)
+        forward = [ScaledVariancePredictor(f, cfg.map.variance_scale) for f in forward]
     return build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
-                                 backward_state=models.backward_state, backward_action=models.backward_action,
+                                 backward_state=backward_state, backward_action=backward_action,
                                  start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
                                  balance=True, initial_actions=initial_actions,
                                  initial_states=models.rollout(state.start_state, initial_actions),
                                  action_message=cfg.nbp.action_message, message_tempering=cfg.nbp.tempering,
                                  state_draws=cfg.nbp.state_draws)
+
+
+def _slice_predictors(models: ForwardModels, start: int, h: int):
+    """The forward, backward-state and backward-action predictors of slices ``start..start+h-1``
+    (lists of h; the same predictor h times without a phase input)."""
+    per = [models.at(start + i) for i in range(h)]
+    return [p[0] for p in per], [p[1] for p in per], [p[2] for p in per]
 
 
 def infer_actions(state: PlanningState, rng: np.random.Generator):
@@ -99,7 +106,8 @@ def infer_actions(state: PlanningState, rng: np.random.Generator):
 class RemainingSlices:
     """A ``PlanningState`` of the slices ``t..t+h-1`` of a running trial: the measured
     ``start_state: (n,)`` and ``start_joints: (D,)`` at slice boundary t, the human postures
-    ``slice_motion: (h, D)``; the rest as the loop's state."""
+    ``slice_motion: (h, D)``, ``first_slice`` = t (the phase input's slice of the first);
+    the rest as the loop's state."""
 
     config: ImitationConfig
     space: ActionSpace
@@ -109,6 +117,7 @@ class RemainingSlices:
     start_joints: np.ndarray
     trials: list
     actions: list
+    first_slice: int = 0
 
     @property
     def n_slices(self) -> int:
@@ -146,14 +155,14 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
     h = T - t if cfg.loop.horizon is None else min(cfg.loop.horizon, T - t)
     t0 = time.perf_counter()
     init = plan[t:t + h]
-    forward = models.forward
+    forward, backward_state, backward_action = _slice_predictors(models, t, h)
     is_map = cfg.inference == "map"
     if is_map and cfg.map.variance_scale != 1.0:
-        forward = ScaledVariancePredictor(forward, cfg.map.variance_scale)
+        forward = [ScaledVariancePredictor(f, cfg.map.variance_scale) for f in forward]
     dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise, forward=forward,
-                                backward_state=models.backward_state, backward_action=models.backward_action,
+                                backward_state=backward_state, backward_action=backward_action,
                                 start_joints=measured_joints, start_dynamics=s_t[d:], balance=True,
-                                initial_actions=init, initial_states=models.rollout(s_t, init),
+                                initial_actions=init, initial_states=models.rollout(s_t, init, start=t),
                                 action_message="backward" if is_map else cfg.nbp.action_message,
                                 message_tempering=cfg.nbp.tempering, state_draws=cfg.nbp.state_draws,
                                 previous_action=previous_action)
@@ -170,7 +179,8 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
         if cfg.nbp.selection == "sequence":
             sel = cfg.sequence
             view = RemainingSlices(cfg, state.space, state.slice_motion[t:t + h], models, s_t,
-                                   np.asarray(measured_joints, dtype=np.float64), state.trials, state.actions)
+                                   np.asarray(measured_joints, dtype=np.float64), state.trials, state.actions,
+                                   first_slice=t)
             actions = select_action_sequence(view, [beliefs[k] for k in dbn.actions], n=sel.candidates,
                                              anchors=[init], rounds=sel.rounds, rng=rng,
                                              variance_weight=sel.variance_weight, beam=sel.beam).actions

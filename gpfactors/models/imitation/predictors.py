@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["ConcatPredictor", "ScaledVariancePredictor"]
+__all__ = ["ConcatPredictor", "FixedInputPredictor", "ScaledVariancePredictor"]
 
 
 class ConcatPredictor:
@@ -82,3 +82,39 @@ class ScaledVariancePredictor:
     def mean_var_jacobian(self, Z):
         mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)
         return mean, var * self.scale, dmean, dvar * self.scale
+
+
+class FixedInputPredictor:
+    """A predictor whose last inputs are fixed: ``mean_var(Z) = predictor.mean_var([Z, c])``.
+
+    For the phase input of the forward model (``ForwardModelSettings.phase_input``): the GPs
+    are fitted on ``[s_t; a_t; phase_t]``, and the DBN's factor of slice t sees the
+    predictor of ``[s_t; a_t]`` with ``phase_t`` fixed. ``fixed: (F,)`` finite values;
+    ``input_dim = predictor.input_dim - F``; the Jacobians ``(S, D, input_dim)`` drop the
+    fixed columns.
+    """
+
+    def __init__(self, predictor, fixed):
+        c = np.atleast_1d(np.asarray(fixed, dtype=np.float64))
+        if c.ndim != 1 or c.size < 1 or not np.all(np.isfinite(c)):
+            raise ValueError(f"fixed: expected a finite (F,) vector, got {np.asarray(fixed)!r}")
+        if c.size >= predictor.input_dim:
+            raise ValueError(f"fixed: {c.size} fixed inputs leave none of the predictor's {predictor.input_dim}")
+        self.predictor = predictor
+        self.fixed = c
+        self.input_dim = int(predictor.input_dim) - c.size
+        self.output_dim = int(predictor.output_dim)
+
+    def _full(self, Z):
+        Z = np.asarray(Z, dtype=np.float64)
+        if Z.ndim != 2 or Z.shape[1] != self.input_dim:
+            raise ValueError(f"Z: expected shape (S, {self.input_dim}), got {Z.shape}")
+        return np.hstack([Z, np.broadcast_to(self.fixed, (Z.shape[0], self.fixed.size))])
+
+    def mean_var(self, Z):
+        return self.predictor.mean_var(self._full(Z))
+
+    def mean_var_jacobian(self, Z):
+        mean, var, dmean, dvar = self.predictor.mean_var_jacobian(self._full(Z))
+        q = self.input_dim
+        return mean, var, dmean[..., :q], dvar[..., :q]

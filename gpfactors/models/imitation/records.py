@@ -107,13 +107,26 @@ def slice_targets(space: ActionSpace, actions: np.ndarray, start_pose: np.ndarra
 # ---- data ------------------------------------------------------------------------------------
 @dataclass
 class TransitionData:
-    """Tuples ``(s_t, a_t, s_{t+1})``: ``S: (N, n)``, ``A: (N, d)``, ``S_next: (N, n)``, and
-    the trial each came from (``trial: (N,)``)."""
+    """Tuples ``(s_t, a_t, s_{t+1})``: ``S: (N, n)``, ``A: (N, d)``, ``S_next: (N, n)``, the
+    trial each came from (``trial: (N,)``) and its slice t (``slice_index: (N,)``; None:
+    each trial's tuples are its slices 0, 1, ... in order)."""
 
     S: np.ndarray
     A: np.ndarray
     S_next: np.ndarray
     trial: np.ndarray
+    slice_index: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.slice_index is None:
+            idx = np.zeros(len(self.trial), dtype=np.int64)
+            for tr in np.unique(self.trial):
+                rows = np.nonzero(self.trial == tr)[0]
+                idx[rows] = np.arange(rows.size)
+            self.slice_index = idx
+        self.slice_index = np.asarray(self.slice_index, dtype=np.int64)
+        if self.slice_index.shape != (len(self.trial),):
+            raise ValueError(f"slice_index: expected shape ({len(self.trial)},), got {self.slice_index.shape}")
 
     @classmethod
     def empty(cls, n: int, d: int) -> "TransitionData":
@@ -122,12 +135,15 @@ class TransitionData:
     def __len__(self) -> int:
         return int(self.S.shape[0])
 
-    def add(self, S, A, S_next, trial: int) -> "TransitionData":
+    def add(self, S, A, S_next, trial: int, slice_index=None) -> "TransitionData":
+        """These tuples of ``trial`` appended (``slice_index: (M,)``, default 0..M-1)."""
+        si = np.arange(len(S)) if slice_index is None else np.asarray(slice_index, dtype=np.int64)
         return TransitionData(np.vstack([self.S, S]), np.vstack([self.A, A]), np.vstack([self.S_next, S_next]),
-                              np.concatenate([self.trial, np.full(len(S), trial, dtype=np.int64)]))
+                              np.concatenate([self.trial, np.full(len(S), trial, dtype=np.int64)]),
+                              np.concatenate([self.slice_index, si]))
 
     def subset(self, idx) -> "TransitionData":
-        return TransitionData(self.S[idx], self.A[idx], self.S_next[idx], self.trial[idx])
+        return TransitionData(self.S[idx], self.A[idx], self.S_next[idx], self.trial[idx], self.slice_index[idx])
 
 
 def training_subset(data: TransitionData, max_points: int, rng: np.random.Generator) -> TransitionData:

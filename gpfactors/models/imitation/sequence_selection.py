@@ -136,7 +136,8 @@ def select_action_sequence(state: PlanningState, beliefs: Sequence, n: int | Non
     sig = np.asarray(noise.balance, dtype=np.float64)
     used = np.nonzero(np.isfinite(sig))[0]
     w_bal = 0.5 / sig[used] ** 2
-    forward = state.models.forward
+    models = state.models
+    first_slice = int(getattr(state, "first_slice", 0))     # the phase of a running trial's remaining slices
     chols = np.stack([np.linalg.cholesky(b.covariance() + 1e-12 * np.eye(d)) for b in beliefs])
     particles = base[:, 1:]
     cand = np.concatenate([fixed, particles], axis=1)
@@ -157,7 +158,7 @@ def select_action_sequence(state: PlanningState, beliefs: Sequence, n: int | Non
         pairwise = -0.5 * np.einsum("tijk,k->tij", diff * diff, inv_a)
 
         def transition(t, states, idx, cand=cand):
-            mean, var = forward.mean_var(np.concatenate([states, cand[t][idx]], axis=1))
+            mean, var = models.predict(states, cand[t][idx], first_slice + t)
             dd, vv = mean[:, d + used], var[:, d + used]
             return mean, -((dd * dd + variance_weight * vv) @ w_bal)
 
