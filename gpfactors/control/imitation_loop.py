@@ -187,6 +187,13 @@ def _record(state: ImitationState, index: int, phase: str, result, actions, targ
     return rec
 
 
+def _slice_settings(state: ImitationState) -> dict:
+    """``ForwardModels.fit``'s keywords of the phase input and the local linear mean."""
+    fm = state.config.forward_model
+    ll = None if fm.local_linear_width is None else (fm.local_linear_width, fm.local_linear_ridge)
+    return {"n_slices": state.n_slices, "phase": bool(fm.phase_input), "local_linear": ll}
+
+
 def _refit(state: ImitationState) -> None:
     """Refit the GPs to the data (a subset once it exceeds ``forward_model.max_points``)."""
     fm = state.config.forward_model
@@ -197,7 +204,7 @@ def _refit(state: ImitationState) -> None:
     try:
         state.models = ForwardModels.fit(data, state.config.n_components, state.models, optimise,
                                          fm.gp_iterations, fm.separate_dynamics_gps, state.fit_failures,
-                                         phase_slices=state.n_slices if fm.phase_input else None)
+                                         **_slice_settings(state))
     finally:
         torch.set_num_threads(saved)
     state.fits += 1
@@ -325,7 +332,7 @@ def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> d
     saved = torch.get_num_threads()
     try:
         models = ForwardModels.fit(train, state.config.n_components, state.models, False, 0,
-                                   fm.separate_dynamics_gps, phase_slices=state.n_slices if fm.phase_input else None)
+                                   fm.separate_dynamics_gps, **_slice_settings(state))
     finally:
         torch.set_num_threads(saved)
     return k_slice_errors(models, state.data, last, ks)

@@ -9,7 +9,8 @@ inference method (``inference``) and one small frozen dataclass per concern::
                              sensor_noise=1.0, workers=None),
         forward_model=ForwardModelSettings(max_points=300, reoptimize_every=5, gp_iterations=60,
                                            average_sensors=False, separate_dynamics_gps=False,
-                                           phase_input=False),
+                                           phase_input=False, local_linear_width=None,
+                                           local_linear_ridge=10.0),
         map=MAPSettings(variance_scale=0.01, max_iterations=50),
         nbp=NBPSettings(particles=100, iterations=1, action_message="forward", tempering=4.0,
                         state_draws=16, selection="sequence"),
@@ -111,6 +112,12 @@ class ForwardModelSettings:
     phase_input : every GP gets the phase ``t / T`` of the tuple's slice t as one more
         input (its own ARD lengthscale): the trials run the same slices in order, and
         ``d_{t+1}`` depends on where in the motion the robot is (``ForwardModels.at``).
+    local_linear_width : None (none), or the forward model's mean is a time-varying linear
+        model: for each slice t a ridge regression of ``s_{t+1}`` on ``[s_t; a_t]`` over the
+        tuples weighted by ``exp(-(t' - t)^2 / (2 width^2))`` (t' their slice), the forward
+        GPs fitted to its residuals (``gpfactors.models.imitation.local_linear``); > 0, in
+        slices.
+    local_linear_ridge : the ridge penalty of those regressions on the standardised inputs (> 0).
     """
 
     max_points: int = 300
@@ -119,11 +126,16 @@ class ForwardModelSettings:
     average_sensors: bool = False
     separate_dynamics_gps: bool = False
     phase_input: bool = False
+    local_linear_width: float | None = None
+    local_linear_ridge: float = 10.0
 
     def __post_init__(self):
         _int("max_points", self.max_points, 1)
         if not isinstance(self.phase_input, (bool, np.bool_)):
             raise ValueError(f"phase_input: expected True or False, got {self.phase_input!r}")
+        if self.local_linear_width is not None:
+            _positive("local_linear_width", self.local_linear_width)
+        _positive("local_linear_ridge", self.local_linear_ridge)
         _int("reoptimize_every", self.reoptimize_every, 1)
         _int("gp_iterations", self.gp_iterations, 0)
 

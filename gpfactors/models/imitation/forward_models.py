@@ -9,8 +9,10 @@ process we simply learn backward Gaussian processes" (Sec. V).
 With ``phase_slices`` (``ForwardModelSettings.phase_input``) every GP has one input more,
 the phase ``tau_t = t / T`` of the tuple's slice t (of T): every trial runs the same
 slices in order, and the dynamics depend on where in the motion the robot is.
-``ForwardModels.at(t)`` gives the predictors of slice t with the phase fixed, of the same
-inputs as without it.
+With ``local_linear`` (``ForwardModelSettings.local_linear_width``) the forward model's
+mean is a time-varying linear model of the slices near t (``local_linear``), the forward
+GPs fitted to its residuals. ``ForwardModels.at(t)`` gives the predictors of slice t (phase
+fixed, local mean added), of the same inputs as without either.
 
 Each GP has an RBF (ARD, lengthscales started at twice the inputs' spread) plus linear
 kernel. A refit keeps the previous hyperparameters unless it re-optimises them; a fit
@@ -27,6 +29,7 @@ from gpfactors.errors import NumericalError
 from gpfactors.models.gp.kernels import LinearKernel, RBFKernel, SumKernel
 from gpfactors.models.gp.regression import GPRegression
 from gpfactors.models.imitation.dbn import DYNAMICS_DIM
+from gpfactors.models.imitation.local_linear import TimeVaryingLinear
 from gpfactors.models.imitation.predictors import ConcatPredictor, FixedInputPredictor
 from gpfactors.models.imitation.records import TransitionData
 
@@ -76,6 +79,9 @@ class ForwardModels:
     backward_action : ``P(a_t | s_t, s_{t+1})``, input ``[s_t; s_{t+1}]``, output ``(d,)``.
     phase_slices : None, or T of the phase input: then each predictor's input ends with
         ``tau_t = t / T`` (one more input), and ``at(t)`` gives those of slice t.
+    local_linear : None, or the ``TimeVaryingLinear`` mean of the forward model: then
+        ``forward`` is the GP of what it leaves (no identity skip), and ``at(t)`` /
+        ``predict`` add slice t's mean.
     """
 
     gps: dict[str, GPRegression]
@@ -83,30 +89,43 @@ class ForwardModels:
     backward_state: ConcatPredictor
     backward_action: ConcatPredictor
     phase_slices: int | None = None
+    local_linear: TimeVaryingLinear | None = None
 
     @classmethod
     def fit(cls, data: TransitionData, d: int, previous: "ForwardModels | None", optimise: bool,
             iterations: int, separate_dynamics: bool = False, failures: list | None = None,
-            phase_slices: int | None = None) -> "ForwardModels":
+            n_slices: int | None = None, phase: bool = False,
+            local_linear: tuple[float, float] | None = None) -> "ForwardModels":
         """Fit every GP to ``data`` (d: latent action dimension). A GP that ``previous`` has
         starts from its hyperparameters and is re-optimised only with ``optimise``; a new
         one is always optimised. ``failures`` collects the fits that failed (``fit_gp``).
-        ``phase_slices``: T of the phase input ``data.slice_index / T`` (None: no phase)."""
-        if phase_slices is not None:
-            if isinstance(phase_slices, bool) or int(phase_slices) != phase_slices or phase_slices < 1:
-                raise ValueError(f"phase_slices: expected a positive integer or None, got {phase_slices!r}")
-            phase_slices = int(phase_slices)
-            if previous is not None and previous.phase_slices != phase_slices:
-                previous = None         # other inputs: the previous hyperparameters do not fit
-        elif previous is not None and previous.phase_slices is not None:
-            previous = None
+        ``n_slices``: the motion's T, needed by ``phase`` (the phase input
+        ``data.slice_index / T``) and ``local_linear = (width, ridge)`` (the forward model's
+        ``TimeVaryingLinear`` mean, the forward GPs fitted to its residuals)."""
+        if (phase or local_linear is not None) and (
+                isinstance(n_slices, bool) or not isinstance(n_slices, (int, np.integer)) or n_slices < 1):
+            raise ValueError(f"n_slices: expected a positive integer with phase or local_linear, got {n_slices!r}")
+        if local_linear is not None and len(local_linear) != 2:
+            raise ValueError(f"local_linear: expected (width, ridge), got {local_linear!r}")
+        phase_slices = int(n_slices) if phase else None
+        if previous is not None and (previous.phase_slices != phase_slices
+                                     or (previous.local_linear is None) != (local_linear is None)):
+            previous = None         # other inputs or targets: the previous hyperparameters do not fit
         n = d + DYNAMICS_DIM
         extra = [] if phase_slices is None else [(data.slice_index / phase_slices)[:, None]]
         Zf = np.hstack([data.S, data.A, *extra])
         Zb = np.hstack([data.S_next, data.A, *extra])
         Za = np.hstack([data.S, data.S_next, *extra])
+        tv = None
+        forward_target = data.S_next.copy()
+        forward_target[:, :d] -= data.S[:, :d]
+        if local_linear is not None:
+            width, ridge = local_linear
+            Z = np.hstack([data.S, data.A])
+            tv = TimeVaryingLinear.fit(Z, data.S_next, data.slice_index, int(n_slices), width, ridge, skip=d)
+            forward_target = data.S_next - tv.mean(Z, data.slice_index)
         targets = {
-            "forward_k": (Zf, data.S_next[:, :d] - data.S[:, :d]),
+            "forward_k": (Zf, forward_target[:, :d]),
             "backward_k": (Zb, data.S[:, :d] - data.S_next[:, :d]),
             "backward_d": (Zb, data.S[:, d:]),
             "action": (Za, data.A - data.S_next[:, :d]),
@@ -115,16 +134,17 @@ class ForwardModels:
         d_names = [f"forward_d{i}" for i in range(DYNAMICS_DIM)] if separate_dynamics else ["forward_d"]
         for i, name in enumerate(d_names):
             cols = slice(d + i, d + i + 1) if separate_dynamics else slice(d, n)
-            targets[name] = (Zf, data.S_next[:, cols])
+            targets[name] = (Zf, forward_target[:, cols])
         prev = previous.gps if previous is not None else {}
         gps = {name: fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name, failures)
                for name, (X, Y) in targets.items()}
         P = {name: gp.predictor() for name, gp in gps.items()}
         skip_k = list(range(d)) + [-1] * DYNAMICS_DIM
-        forward = ConcatPredictor([P["forward_k"], *[P[name] for name in d_names]], skip=skip_k)
+        forward = ConcatPredictor([P["forward_k"], *[P[name] for name in d_names]],
+                                  skip=skip_k if tv is None else None)
         backward_state = ConcatPredictor([P["backward_k"], P["backward_d"]], skip=skip_k)
         backward_action = ConcatPredictor([P["action"]], skip=[n + i for i in range(d)])
-        return cls(gps, forward, backward_state, backward_action, phase_slices)
+        return cls(gps, forward, backward_state, backward_action, phase_slices, tv)
 
     def phase(self, t) -> np.ndarray:
         """The phase input ``(1,)`` of slice ``t`` (``t / phase_slices``); needs the phase input."""
@@ -133,22 +153,31 @@ class ForwardModels:
         return np.array([float(t) / self.phase_slices])
 
     def at(self, t: int):
-        """``(forward, backward_state, backward_action)`` of slice ``t``: the predictors with
-        the phase input fixed to slice t's (the predictors themselves without a phase input)."""
-        if self.phase_slices is None:
-            return self.forward, self.backward_state, self.backward_action
-        c = self.phase(t)
-        return (FixedInputPredictor(self.forward, c), FixedInputPredictor(self.backward_state, c),
-                FixedInputPredictor(self.backward_action, c))
+        """``(forward, backward_state, backward_action)`` of slice ``t``, of inputs
+        ``[s_t; a_t]``, ``[s_{t+1}; a_t]``, ``[s_t; s_{t+1}]``: the phase input fixed to slice
+        t's, the forward GP plus slice t's local linear mean (the predictors themselves
+        without either)."""
+        fwd, bs, ba = self.forward, self.backward_state, self.backward_action
+        if self.phase_slices is not None:
+            c = self.phase(t)
+            fwd, bs, ba = FixedInputPredictor(fwd, c), FixedInputPredictor(bs, c), FixedInputPredictor(ba, c)
+        if self.local_linear is not None:
+            fwd = self.local_linear.predictor(t, fwd)
+        return fwd, bs, ba
 
     def predict(self, states: np.ndarray, actions: np.ndarray, slices) -> tuple[np.ndarray, np.ndarray]:
         """Forward mean and variance ``(S, n)`` at ``states: (S, n)``, ``actions: (S, d)`` of
-        slices ``slices`` (an int or ``(S,)``; unused without the phase input)."""
+        slices ``slices`` (an int or ``(S,)``; unused without the phase input and the local
+        linear mean)."""
         Z = np.hstack([np.asarray(states, dtype=np.float64), np.asarray(actions, dtype=np.float64)])
+        Zin = Z
         if self.phase_slices is not None:
             tau = np.broadcast_to(np.asarray(slices, dtype=np.float64), (Z.shape[0],)) / self.phase_slices
-            Z = np.hstack([Z, tau[:, None]])
-        return self.forward.mean_var(Z)
+            Zin = np.hstack([Z, tau[:, None]])
+        mean, var = self.forward.mean_var(Zin)
+        if self.local_linear is not None:
+            mean = mean + self.local_linear.mean(Z, slices)
+        return mean, var
 
     def rollout(self, s0: np.ndarray, actions: np.ndarray, start: int = 0) -> np.ndarray:
         """Mean rollout ``(T+1, n)`` of the forward model from ``s0: (n,)`` under ``actions: (T, d)``,
