@@ -200,3 +200,17 @@ def test_the_remaining_slices_dbn_ties_a0_to_the_action_executed_last(demos):
     assert da - db == pytest.approx(0.5 * (0.1 / noise.sigma_a) ** 2 - broad, rel=1e-9)
     with pytest.raises(ValueError, match="previous_action"):
         build_imitation_graph(space, m, previous_action=np.zeros(3))
+
+
+def test_a_loop_with_the_phase_input_and_the_local_linear_mean_replans(demos):
+    """Both slice-dependent forward-model settings through a closed-loop constrained trial:
+    the DBN of the remaining slices gets slice t's predictors, the replans are finite."""
+    fm = replace(TINY.forward_model, phase_input=True, local_linear_width=2.0)
+    state = imitation_init(demos, replace(TINY, forward_model=fm), seed=1)
+    state, _ = imitation_step(state)
+    assert state.models.phase_slices == state.n_slices and state.models.local_linear is not None
+    assert state.models.local_linear.n_slices == state.n_slices
+    state, (rec,) = imitation_step(state)
+    assert rec.phase == "constrained" and rec.replans >= 1 and np.all(np.isfinite(state.actions[-1]))
+    err = held_out_error(state)
+    assert err["1"] > 0 and err["10"] is None
