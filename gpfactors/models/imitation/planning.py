@@ -53,9 +53,8 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
     models = state.models
     if models is None or state.start_state is None:
         raise ValueError("state: the constrained DBN needs the fitted forward model (run the bootstrap first)")
-    forward, backward_state, backward_action = _slice_predictors(models, 0, state.n_slices)
-    if cfg.inference == "map" and cfg.map.variance_scale != 1.0:
-        forward = [ScaledVariancePredictor(f, cfg.map.variance_scale) for f in forward]
+    scale = cfg.map.variance_scale if cfg.inference == "map" else 1.0
+    forward, backward_state, backward_action = _slice_predictors(models, 0, state.n_slices, scale)
     return build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
                                  backward_state=backward_state, backward_action=backward_action,
                                  start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
@@ -65,11 +64,18 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
                                  state_draws=cfg.nbp.state_draws)
 
 
-def _slice_predictors(models: ForwardModels, start: int, h: int):
-    """The forward, backward-state and backward-action predictors of slices ``start..start+h-1``
-    (lists of h; the same predictor h times without a phase input)."""
+def _slice_predictors(models: ForwardModels, start: int, h: int, variance_scale: float = 1.0):
+    """The forward (predictive variance times ``variance_scale``), backward-state and
+    backward-action predictors of slices ``start..start+h-1``: lists of h with the phase
+    input or the local linear mean, else the models' own predictors (one object for every
+    slice, so that the DBN's dynamics factors stack into one batched GP call)."""
+    def scaled(f):
+        return f if variance_scale == 1.0 else ScaledVariancePredictor(f, variance_scale)
+
+    if models.phase_slices is None and models.local_linear is None:
+        return scaled(models.forward), models.backward_state, models.backward_action
     per = [models.at(start + i) for i in range(h)]
-    return [p[0] for p in per], [p[1] for p in per], [p[2] for p in per]
+    return [scaled(p[0]) for p in per], [p[1] for p in per], [p[2] for p in per]
 
 
 def infer_actions(state: PlanningState, rng: np.random.Generator):
@@ -155,10 +161,9 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
     h = T - t if cfg.loop.horizon is None else min(cfg.loop.horizon, T - t)
     t0 = time.perf_counter()
     init = plan[t:t + h]
-    forward, backward_state, backward_action = _slice_predictors(models, t, h)
     is_map = cfg.inference == "map"
-    if is_map and cfg.map.variance_scale != 1.0:
-        forward = [ScaledVariancePredictor(f, cfg.map.variance_scale) for f in forward]
+    forward, backward_state, backward_action = _slice_predictors(models, t, h,
+                                                                 cfg.map.variance_scale if is_map else 1.0)
     dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise, forward=forward,
                                 backward_state=backward_state, backward_action=backward_action,
                                 start_joints=measured_joints, start_dynamics=s_t[d:], balance=True,
