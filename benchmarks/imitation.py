@@ -20,6 +20,11 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
     python benchmarks/imitation.py [--quick] [--json PATH] [--loops closed,open] [--seeds 0,1,2]
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
+        [--phase-input] [--local-linear-width W] [--forward-variants]
+
+``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
+(``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
+the plain, phase-input and local-linear forward models refitted to the loop's data.
 """
 
 from __future__ import annotations
@@ -52,20 +57,30 @@ def extra(parser):
     parser.add_argument("--push-test", type=int, default=10, help="pushes of the push test (0 skips)")
     parser.add_argument("--runs", default="",
                         help="comma-separated motion:seed[:loop] jobs to run instead of the default set")
+    parser.add_argument("--phase-input", action="store_true",
+                        help="forward model: the slice's phase as a GP input (ForwardModelSettings.phase_input)")
+    parser.add_argument("--local-linear-width", type=float, default=None,
+                        help="forward model: time-varying local linear mean, Gaussian weights of this sd in slices")
+    parser.add_argument("--forward-variants", action="store_true",
+                        help="after each loop: k-slice errors of the plain, phase-input and local-linear forward "
+                             "models refitted (hyperparameters optimised) on the loop's data")
 
 
 def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = None, loop: str = "closed"):
     """The loop's ImitationConfig: the command line's settings, the rest the defaults
     (the motion's DBN variances, ``motion_preset``)."""
-    from gpfactors.models.imitation.config import (ImitationConfig, LoopSettings, NBPSettings, SequenceSelection,
-                                                   TrialSettings, motion_preset)
+    from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, NBPSettings,
+                                                   SequenceSelection, TrialSettings, motion_preset)
 
     nbp = {k: v for k, v in (("selection", args.nbp_selection), ("iterations", args.nbp_iterations)) if v is not None}
     seq = {k: v for k, v in (("rounds", args.nbp_rounds), ("variance_weight", args.nbp_variance_weight))
            if v is not None}
     top = {"inference": args.inference} if args.inference is not None else {}
+    fm = {k: v for k, v in (("phase_input", True if getattr(args, "phase_input", False) else None),
+                            ("local_linear_width", getattr(args, "local_linear_width", None))) if v is not None}
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
+                           forward_model=ForwardModelSettings(**fm),
                            nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq),
                            loop=LoopSettings(mode=loop))
 
@@ -103,6 +118,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         "durations": [t.balance_duration for t in res.trials],
         "push_test": pt,
     }
+    if args.forward_variants and res.state is not None:
+        row["forward_variants"] = forward_variants(res.state)
     if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
         from gpfactors.models.imitation.planning import infer_actions, replan_actions
 
@@ -115,6 +132,38 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         _, secs = replan_actions(st, t, st.start_state, st.start_joints, plan[t - 1], plan, np.random.default_rng(0))
         row["nbp_replan_s"] = round(secs, 2)
     return row, res
+
+
+#: the forward models of ``--forward-variants``: ForwardModels.fit keywords
+FORWARD_VARIANTS = {"plain": {}, "phase": {"phase": True}, "local_linear": {"local_linear": (2.0, 10.0)}}
+
+
+def forward_variants(state) -> dict:
+    """k-slice errors (``k_slice_errors``, k = 1, 5, 10) of each forward model of
+    ``FORWARD_VARIANTS`` on two held-out sets of the loop's data: the last 5 trials (fitted
+    to the others, a training subset drawn as ``held_out_error`` draws it) and bootstrap
+    trials 16-20 (fitted to trials 1-15); every GP's hyperparameters optimised
+    (``forward_model.gp_iterations``)."""
+    from gpfactors.models.imitation.forward_models import ForwardModels, k_slice_errors
+    from gpfactors.models.imitation.records import training_subset
+
+    fm = state.config.forward_model
+    data = state.data
+    trials = [t.index for t in state.trials]
+    splits = {"last5": (data, trials[-5:]),
+              "boot16-20": (data.subset(np.nonzero(data.trial <= 20)[0]), [i for i in trials if 16 <= i <= 20])}
+    out = {}
+    for split, (d, test) in splits.items():
+        keep = np.nonzero(~np.isin(d.trial, test))[0]
+        if not test or keep.size == 0:
+            continue
+        rng = np.random.default_rng(np.random.SeedSequence([state.seed, 17]))
+        train = training_subset(d.subset(keep), fm.max_points, rng)
+        for name, kw in FORWARD_VARIANTS.items():
+            m = ForwardModels.fit(train, state.config.n_components, None, True, fm.gp_iterations,
+                                  n_slices=state.n_slices, **kw)
+            out[f"{split}:{name}"] = {k: round(v, 3) for k, v in k_slice_errors(m, d, test).items()}
+    return out
 
 
 def targets(rows, n_boot):
@@ -170,7 +219,9 @@ def main():
             with limited_threads(1):
                 row, _ = run_one(motion, demos, seed, args, n_boot, n_con, loop)
             rows.append(row)
-            print({k: v for k, v in row.items() if k not in ("durations", "push_test")}, flush=True)
+            print({k: v for k, v in row.items() if k not in ("durations", "push_test", "forward_variants")}, flush=True)
+            for key, err in row.get("forward_variants", {}).items():
+                print(f"  forward model {key}: k-slice RMS {err}", flush=True)
             write_json(args.json, {"rows": rows, "partial": True})
     total = time.perf_counter() - t0
     cols = ["motion", "seed", "loop", "T", "replay", "first_full", "first_full_constrained", "full_bootstrap",
