@@ -214,3 +214,24 @@ def test_a_loop_with_the_phase_input_and_the_local_linear_mean_replans(demos):
     assert rec.phase == "constrained" and rec.replans >= 1 and np.all(np.isfinite(state.actions[-1]))
     err = held_out_error(state)
     assert err["1"] > 0 and err["10"] is None
+
+
+def test_without_slice_settings_the_dynamics_factors_share_one_predictor(learned, demos):
+    """The DBN of the default forward model gives every slice's dynamics factor the same
+    predictor object (the factors stack into one batched GP call, as without the settings);
+    with the phase input each slice has its own."""
+    from gpfactors.factors import ImitationDynamicsFactor
+    from gpfactors.models.imitation.planning import constrained_dbn
+
+    def predictors(state):
+        dbn = constrained_dbn(state, state.actions[0])
+        fs = [dbn.graph.at(i) for i in range(dbn.graph.size())]
+        return [f.predictor for f in fs if isinstance(f, ImitationDynamicsFactor)]
+
+    shared = predictors(learned)
+    assert len(shared) == learned.n_slices and all(p is shared[0] for p in shared)
+    fm = replace(learned.config.forward_model, phase_input=True)
+    state = imitation_init(demos, replace(learned.config, forward_model=fm), seed=1)
+    state, _ = imitation_step(state)
+    own = predictors(state)
+    assert len({id(p) for p in own}) == state.n_slices
