@@ -185,7 +185,7 @@ def read_npz(path, what: str = ".npz file") -> dict[str, np.ndarray]:
                                      f"not a valid {what}")
         raise BadFileError(path, f"{path} is not a {what}: it is not a .npz (zip) archive")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # fh closed on every error
             return {name: z[name] for name in z.files}
     except ValueError as exc:
         if "pickle" in str(exc):
