@@ -4,26 +4,24 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from imitation_setup import TINY, squat_demos
 
 from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
                                            run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
 from gpfactors.control.imitation_loop import held_out_error, imitation_init, imitation_step, run_imitation
-from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, NBPSettings,
-                                               TrialSettings)
+from gpfactors.models.imitation.config import ImitationConfig, LoopSettings
 from gpfactors.models.imitation.planning import infer_actions, replan_actions
 from gpfactors.models.imitation.records import trial_states
 from gpfactors.sim.demonstrations import make_demonstration
 from gpfactors.sim.humanoid import CONTROL_DT
 from gpfactors.sim.trials import run_trial, shared_world
 
-TINY = ImitationConfig(stride=3, trials=TrialSettings(bootstrap=3, constrained=1, workers=0),
-                       forward_model=ForwardModelSettings(gp_iterations=8), nbp=NBPSettings(particles=20))
 
 
 @pytest.fixture(scope="module")
 def demos():
-    return make_demonstration("squat", seed=0, length=24, n_repetitions=3).repetitions
+    return list(squat_demos())
 
 
 @pytest.fixture(scope="module")

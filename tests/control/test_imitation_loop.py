@@ -4,23 +4,20 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from imitation_setup import TINY, squat_demos
 
 from gpfactors.control.imitation_loop import imitation_init, imitation_step, run_imitation
-from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, NBPSettings, SequenceSelection,
-                                               TrialSettings)
+from gpfactors.models.imitation.config import SequenceSelection
 from gpfactors.models.imitation.dbn import state_key
 from gpfactors.models.imitation.planning import infer_actions
 from gpfactors.models.imitation.records import balance_loglik, human_motion, slice_targets
 from gpfactors.models.imitation.sequence_selection import select_action_sequence
-from gpfactors.sim.demonstrations import make_demonstration
 
-TINY = ImitationConfig(stride=3, trials=TrialSettings(bootstrap=3, constrained=1, workers=0),
-                       forward_model=ForwardModelSettings(gp_iterations=8), nbp=NBPSettings(particles=20))
 
 
 @pytest.fixture(scope="module")
 def demos():
-    return make_demonstration("squat", seed=0, length=24, n_repetitions=3).repetitions
+    return list(squat_demos())
 
 
 def _log(result):

@@ -14,27 +14,10 @@ from gpfactors.inference.belief_propagation.bayes_tree import BayesTreeProblem
 sys.path.insert(0, str(Path(__file__).parent))
 from _nbp_problems import SquaredMeasurement, exact_marginals, grid_kl, loopy_cycle  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from nbp_loopy import point_grid  # noqa: E402  (the benchmark's n x n grid of 2-D points)
+
 EXACT = 1e-8
-
-
-def point_grid(n: int, seed: int = 0):
-    """n x n grid of 2-D points: a prior at a corner (sigma 0.3), BetweenFactorVector to the
-    right and down neighbours (sigma 0.2), initial values off the truth."""
-    rng = np.random.default_rng(seed)
-    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
-
-    def key(i, j):
-        return X(i * n + j)
-
-    graph.add(gtsam.PriorFactorVector(key(0, 0), rng.normal(size=2) * 0.3, gtsam.noiseModel.Isotropic.Sigma(2, 0.3)))
-    for i in range(n):
-        for j in range(n):
-            initial.insert(key(i, j), np.array([i, j], float) + rng.normal(size=2) * 0.5)
-            for a, b in ((i + 1, j), (i, j + 1)):
-                if a < n and b < n:
-                    z = np.array([a - i, b - j], float) + rng.normal(size=2) * 0.2
-                    graph.add(gtsam.BetweenFactorVector(key(i, j), key(a, b), z, gtsam.noiseModel.Isotropic.Sigma(2, 0.2)))
-    return graph, initial, [key(i, j) for i in range(n) for j in range(n)]
 
 
 def assert_exact(beliefs, exact, tol=EXACT):
@@ -284,7 +267,6 @@ def test_particle_cliques_on_a_pose2_chain_match_marginals():
     ``pose2_chain(12, 1)``, small noise): every clique is sampled, fits its Laplace
     approximation and sends its Gaussian message; after the relinearizing pass every mean is
     within 0.1 sd and every variance within 10% of ``gtsam.Marginals`` (seed 0, 200 particles)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
     from nbp_loopy import errors, exact, pose2_chain
 
     graph, initial, keys = pose2_chain(12, 1)
