@@ -20,11 +20,14 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
     python benchmarks/imitation.py [--quick] [--json PATH] [--loops closed,open] [--seeds 0,1,2]
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
-        [--phase-input] [--local-linear-width W] [--forward-variants]
+        [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
 the plain, phase-input and local-linear forward models refitted to the loop's data.
+``--expected-balance W``: MAP plans and re-inferences add the balance cost of the forward
+model's predictive variance with weight W (``MAPSettings.expected_balance``, 1 = the
+expected cost).
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ def extra(parser):
                         help="forward model: the slice's phase as a GP input (ForwardModelSettings.phase_input)")
     parser.add_argument("--local-linear-width", type=float, default=None,
                         help="forward model: time-varying local linear mean, Gaussian weights of this sd in slices")
+    parser.add_argument("--expected-balance", type=float, default=None,
+                        help="MAP: weight of the balance cost of the forward model's predictive variance "
+                             "(MAPSettings.expected_balance; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
                         help="after each loop: k-slice errors of the plain, phase-input and local-linear forward "
                              "models refitted (hyperparameters optimised) on the loop's data")
@@ -69,8 +75,8 @@ def extra(parser):
 def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = None, loop: str = "closed"):
     """The loop's ImitationConfig: the command line's settings, the rest the defaults
     (the motion's DBN variances, ``motion_preset``)."""
-    from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, NBPSettings,
-                                                   SequenceSelection, TrialSettings, motion_preset)
+    from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, MAPSettings,
+                                                   NBPSettings, SequenceSelection, TrialSettings, motion_preset)
 
     nbp = {k: v for k, v in (("selection", args.nbp_selection), ("iterations", args.nbp_iterations)) if v is not None}
     seq = {k: v for k, v in (("rounds", args.nbp_rounds), ("variance_weight", args.nbp_variance_weight))
@@ -78,6 +84,8 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
     top = {"inference": args.inference} if args.inference is not None else {}
     fm = {k: v for k, v in (("phase_input", True if getattr(args, "phase_input", False) else None),
                             ("local_linear_width", getattr(args, "local_linear_width", None))) if v is not None}
+    if getattr(args, "expected_balance", None) is not None:
+        top["map"] = MAPSettings(expected_balance=args.expected_balance)
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
                            forward_model=ForwardModelSettings(**fm),

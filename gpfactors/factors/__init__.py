@@ -10,6 +10,7 @@ from gpfactors.factors.base import BatchedFactor, key_name
 from gpfactors.factors.protocols import GPPredictor
 
 from gpfactors.factors.balance_prior import BalancePrior
+from gpfactors.factors.expected_balance import ExpectedBalanceFactor
 from gpfactors.factors.gp_dynamics import GPDynamicsFactor
 from gpfactors.factors.gp_observation import GPObservationFactor
 from gpfactors.factors.imitation_dynamics import ImitationDynamicsFactor
@@ -20,6 +21,7 @@ from gpfactors.factors.torch_factor import TorchFactor, TorchResidual, torch_fac
 __all__ = [
     "BalancePrior",
     "BatchedFactor",
+    "ExpectedBalanceFactor",
     "GPDynamicsFactor",
     "GPObservationFactor",
     "GPPredictor",

@@ -148,13 +148,23 @@ class MAPSettings:
         the dynamics factors become near-equality constraints, so the balance evidence
         moves the actions instead of a free ``d_{t+1}``; 1: plain MAP).
     max_iterations : Levenberg-Marquardt iterations.
+    expected_balance : weight of the balance prior's cost in expectation over the forward
+        model's predictive variance (``ExpectedBalanceFactor`` on every slice; 0 leaves it
+        out, 1 is the expectation itself): keeps the plan where the forward model knows
+        the outcome. MAP only (in the plan and in every closed-loop re-inference); off by
+        default (BENCHMARKS.md, section imitation: squat seeds 0-2 balance 19 of 20
+        constrained trials with it, seeds 3-4 and the one-legged balance do not gain).
     """
 
     variance_scale: float = 0.01
     max_iterations: int = 50
+    expected_balance: float = 0.0
 
     def __post_init__(self):
         _positive("variance_scale", self.variance_scale)
+        if not (isinstance(self.expected_balance, (int, float)) and np.isfinite(self.expected_balance)
+                and self.expected_balance >= 0):
+            raise ValueError(f"expected_balance: expected a number >= 0, got {self.expected_balance!r}")
         _int("max_iterations", self.max_iterations, 1)
 
 

@@ -36,7 +36,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import A, S
 
-from gpfactors.factors import BalancePrior, ImitationDynamicsFactor, LinearGaussianFactor, SmoothnessFactor
+from gpfactors.factors import BalancePrior, ExpectedBalanceFactor, ImitationDynamicsFactor, LinearGaussianFactor, SmoothnessFactor
 from gpfactors.models.imitation.action_space import ActionSpace
 from gpfactors.models.imitation.predictors import ConcatPredictor, ScaledVariancePredictor
 
@@ -135,7 +135,8 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                           start_dynamics=None, balance: bool = False, initial_actions=None,
                           initial_states=None, action_message: str = "backward", proposal_scale: float = 2.0,
                           message_variance_scale: float = 1.0, state_draws: int = 16,
-                          message_tempering: float = 1.0, previous_action=None) -> ImitationDBN:
+                          message_tempering: float = 1.0, previous_action=None, expected_balance: float = 0.0,
+                          balance_forward=None) -> ImitationDBN:
     """The DBN of Fig. 1 for the T slices of ``human_motion``.
 
     Parameters
@@ -244,6 +245,12 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
             for t in range(1, T + 1):
                 graph.add(BalancePrior(states[t], n, d + used, sig[used]))
                 counts["balance"] += 1
+            if expected_balance > 0:
+                risk = _per_slice("balance_forward", forward if balance_forward is None else balance_forward, T)
+                for t in range(T):
+                    graph.add(ExpectedBalanceFactor(risk[t], states[t], actions[t], state_dim=n, action_dim=d,
+                                                    indices=d + used, sigmas=sig[used], weight=expected_balance))
+                counts["expected_balance"] = T
         if initial_states is None:
             initial_states = np.zeros((T + 1, n))
             if start_joints is not None:

@@ -61,7 +61,15 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
                                  balance=True, initial_actions=initial_actions,
                                  initial_states=models.rollout(state.start_state, initial_actions),
                                  action_message=cfg.nbp.action_message, message_tempering=cfg.nbp.tempering,
-                                 state_draws=cfg.nbp.state_draws)
+                                 state_draws=cfg.nbp.state_draws, **_expected_balance(cfg, models, 0, state.n_slices))
+
+
+def _expected_balance(cfg: ImitationConfig, models: ForwardModels, start: int, h: int) -> dict:
+    """``build_imitation_graph``'s expected-balance arguments of MAP inference (none for NBP,
+    whose messages need factors that sample): the weight and the unscaled forward models."""
+    if cfg.inference != "map" or cfg.map.expected_balance == 0:
+        return {}
+    return {"expected_balance": cfg.map.expected_balance, "balance_forward": _slice_predictors(models, start, h)[0]}
 
 
 def _slice_predictors(models: ForwardModels, start: int, h: int, variance_scale: float = 1.0):
@@ -170,7 +178,7 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
                                 initial_actions=init, initial_states=models.rollout(s_t, init, start=t),
                                 action_message="backward" if is_map else cfg.nbp.action_message,
                                 message_tempering=cfg.nbp.tempering, state_draws=cfg.nbp.state_draws,
-                                previous_action=previous_action)
+                                previous_action=previous_action, **_expected_balance(cfg, models, t, h))
     if is_map:
         if cfg.loop.plan_sigma is not None:
             var = np.full(d, cfg.loop.plan_sigma ** 2)

@@ -87,6 +87,8 @@ def test_defaults_and_presets():
     (lambda: ForwardModelSettings(local_linear_ridge=-1.0), "local_linear_ridge"),
     (lambda: MAPSettings(variance_scale=0.0), "variance_scale"),
     (lambda: MAPSettings(max_iterations=0), "max_iterations"),
+    (lambda: MAPSettings(expected_balance=-1.0), "expected_balance"),
+    (lambda: MAPSettings(expected_balance=math.inf), "expected_balance"),
     (lambda: NBPSettings(action_message="sideways"), "action_message"),
     (lambda: NBPSettings(tempering=math.nan), "tempering"),
     (lambda: NBPSettings(selection="best"), "selection"),

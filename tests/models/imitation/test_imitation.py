@@ -232,3 +232,31 @@ def test_nbp_balance_evidence_moves_the_action_beliefs_to_the_exact_posterior(se
         assert 0.6 < frac < 1.4, (t, frac)                  # NBP gets there (Monte Carlo, loopy)
         mode_frac = (b_held[k].mode() - before) @ shift / (shift @ shift)
         assert 0.5 < mode_frac < 1.5, (t, mode_frac)        # and so does the executed argmax
+
+
+def test_expected_balance_adds_the_forward_models_variance_cost_per_slice():
+    """With ``expected_balance=w`` the DBN has one ExpectedBalanceFactor per slice on
+    (s_t, a_t); the graph's error grows by w/2 sum_t sum_i var_i(z_t) / b_i^2, the
+    balance components' predictive variances of the unscaled forward model."""
+    from gpfactors.factors import ExpectedBalanceFactor
+    from gpfactors.models.imitation.dbn import ScaledVariancePredictor
+
+    space, m = _space(T=5)
+    forward, back_s, back_a = _models()
+    noise = ImitationNoise()
+    kw = dict(backward_state=back_s, backward_action=back_a, start_joints=m[0], start_dynamics=np.zeros(6),
+              balance=True)
+    plain = build_imitation_graph(space, m, noise, forward=ScaledVariancePredictor(forward, 0.01), **kw)
+    risk = build_imitation_graph(space, m, noise, forward=ScaledVariancePredictor(forward, 0.01), **kw,
+                                 expected_balance=2.0, balance_forward=forward)
+    assert risk.factor_counts["expected_balance"] == 5
+    added = [risk.graph.at(i) for i in range(risk.graph.size()) if isinstance(risk.graph.at(i), ExpectedBalanceFactor)]
+    assert [[int(k) for k in f.keys()] for f in added] == [[state_key(t), action_key(t)] for t in range(5)]
+    values = risk.initial
+    Z = np.stack([np.concatenate([values.atVector(state_key(t)), values.atVector(action_key(t))]) for t in range(5)])
+    _, var = forward.mean_var(Z)
+    sig = np.asarray(noise.balance, dtype=np.float64)
+    used = np.flatnonzero(np.isfinite(sig))
+    expected = 0.5 * 2.0 * (var[:, d + used] / sig[used] ** 2).sum()
+    assert risk.graph.error(values) - plain.graph.error(values) == pytest.approx(expected, rel=1e-9)
+    assert "expected_balance" not in plain.factor_counts or plain.factor_counts["expected_balance"] == 0
