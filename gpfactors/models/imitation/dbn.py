@@ -36,7 +36,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import A, S
 
-from gpfactors.factors import BalancePrior, ExpectedBalanceFactor, ImitationDynamicsFactor, LinearGaussianFactor, SmoothnessFactor
+from gpfactors.factors import (BalancePrior, ExpectedBalanceFactor, ImitationDynamicsFactor, LinearGaussianFactor,
+                               SmoothnessFactor)
 from gpfactors.models.imitation.action_space import ActionSpace
 from gpfactors.models.imitation.predictors import ConcatPredictor, ScaledVariancePredictor
 
