@@ -25,7 +25,9 @@ Factors:
   GP itself (``ImitationDynamicsFactor.sample_action_forward``; the action GP learns
   little more than ``a_t = k_{t+1}``, so its messages barely carry the balance evidence);
 - the balance evidence (Eq. 3, b_t = 1): ``BalancePrior`` on the ``d_t`` part of ``S(t)``,
-  t = 1..T, added only for constrained trials.
+  t = 1..T, added only for constrained trials; with ``expected_balance`` also its cost in
+  expectation over the forward model's predictive variance, ``ExpectedBalanceFactor`` on
+  ``(S(t), A(t))`` (not in the paper: its MAP reading drops that term).
 """
 
 from __future__ import annotations

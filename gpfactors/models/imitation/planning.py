@@ -6,7 +6,8 @@ longest balanced trial, the most likely on ties) and its forward model's mean ro
 Then, by ``ImitationConfig.inference``:
 
 - "map": ``gpfactors.inference.optimize`` (Levenberg-Marquardt) on the DBN, with the
-  forward model's predictive variance scaled by ``MAPSettings.variance_scale``; the
+  forward model's predictive variance scaled by ``MAPSettings.variance_scale`` (and, with
+  ``MAPSettings.expected_balance``, the balance cost of its unscaled variance); the
   actions are the mode's ``a_t``;
 - "nbp": ``gpfactors.inference.nbp``; the actions are the most probable sequence over the
   beliefs' particles (``select_action_sequence``) or each belief's mode
