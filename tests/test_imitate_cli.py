@@ -51,6 +51,7 @@ def test_imitate_rejects_bad_arguments(capsys):
     (["--loop", "half"], "argument --loop: "),
     (["--push-test", "-1"], "--push-test: "),
     (["--replan-every", "0"], "--replan-every: "),
+    (["--expected-balance", "-1"], "--expected-balance: "),
 ])
 def test_imitate_rejects_bad_loop_settings(capsys, argv, flag):
     try:

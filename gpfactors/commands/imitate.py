@@ -53,7 +53,7 @@ LOOP_MODES = ("closed", "open")
 
 #: library argument names -> the flags that feed them (for error messages)
 FLAGS = {"constrained": "--trials", "replan_every": "--replan-every", "push_test": "--push-test",
-         "mode": "--loop"}
+         "mode": "--loop", "expected_balance": "--expected-balance"}
 
 
 def add_arguments(parser) -> None:
@@ -76,6 +76,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--push-test", type=int, default=10, metavar="N",
                         help="after learning, execute the final motion under N fixed torso pushes, open and closed "
                              "loop (default: %(default)s; 0 skips)")
+    parser.add_argument("--expected-balance", type=float, default=0.0, metavar="W",
+                        help="MAP: add the balance cost of the forward model's predictive variance with weight W "
+                             "(1: the expected cost; default: %(default)s, off)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for the bootstrap trials (default: one per trial, at most the CPUs)")
     add_backend_arguments(parser, workers=False)
@@ -137,8 +140,8 @@ def kinematic_replay_of(motion: str, source: str, n_repetitions: int | None, see
 def run(args) -> int:
     from gpfactors.control.imitation_loop import run_imitation
     from gpfactors.files import write_json_atomic
-    from gpfactors.models.imitation.config import (ImitationConfig, LoopSettings, NBPSettings, TrialSettings,
-                                                   motion_preset)
+    from gpfactors.models.imitation.config import (ImitationConfig, LoopSettings, MAPSettings, NBPSettings,
+                                                   TrialSettings, motion_preset)
 
     # bad input raises ValueError naming its argument: gpfactors.cli reports it with the flag
     for name in ("trials", "bootstrap", "particles", "stride", "replan_every", "push_test"):
@@ -152,6 +155,7 @@ def run(args) -> int:
                              trials=TrialSettings(bootstrap=args.bootstrap, constrained=args.trials,
                                                   workers=args.workers),
                              nbp=NBPSettings(particles=args.particles),
+                             map=MAPSettings(expected_balance=args.expected_balance),
                              loop=LoopSettings(mode=args.loop, replan_every=args.replan_every))
     bar = None
     if not args.no_progress:
@@ -184,7 +188,8 @@ def run(args) -> int:
                "kinematic_replay_of": replayed, "n_repetitions": n_repetitions,
                "settings": {"bootstrap": args.bootstrap, "trials": args.trials, "particles": args.particles,
                             "inference": args.inference, "stride": args.stride, "loop": args.loop,
-                            "replan_every": args.replan_every, "push_test": args.push_test}}
+                            "replan_every": args.replan_every, "push_test": args.push_test,
+                            "expected_balance": args.expected_balance}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "
