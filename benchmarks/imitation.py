@@ -20,14 +20,14 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
     python benchmarks/imitation.py [--quick] [--json PATH] [--loops closed,open] [--seeds 0,1,2]
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
-        [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W]
+        [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
 the plain, phase-input and local-linear forward models refitted to the loop's data.
 ``--expected-balance W``: MAP plans and re-inferences add the balance cost of the forward
 model's predictive variance with weight W (``MAPSettings.expected_balance``, 1 = the
-expected cost).
+expected cost). ``--stride K``: control steps per DBN slice (default 3).
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ def extra(parser):
     parser.add_argument("--expected-balance", type=float, default=None,
                         help="MAP: weight of the balance cost of the forward model's predictive variance "
                              "(MAPSettings.expected_balance; default: ImitationConfig's)")
+    parser.add_argument("--stride", type=int, default=None,
+                        help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
                         help="after each loop: k-slice errors of the plain, phase-input and local-linear forward "
                              "models refitted (hyperparameters optimised) on the loop's data")
@@ -84,6 +86,8 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
     top = {"inference": args.inference} if args.inference is not None else {}
     fm = {k: v for k, v in (("phase_input", True if getattr(args, "phase_input", False) else None),
                             ("local_linear_width", getattr(args, "local_linear_width", None))) if v is not None}
+    if getattr(args, "stride", None) is not None:
+        top["stride"] = args.stride
     if getattr(args, "expected_balance", None) is not None:
         top["map"] = MAPSettings(expected_balance=args.expected_balance)
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
