@@ -21,7 +21,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from gpfactors.factors.base import BatchedFactor
-from gpfactors.factors.validation import as_key, as_positive, check_predictor
+from gpfactors.factors.validation import as_key, as_positive, as_vector, check_predictor
 
 __all__ = ["ExpectedBalanceFactor"]
 
@@ -37,14 +37,18 @@ class ExpectedBalanceFactor(BatchedFactor):
     indices : the balanced components of ``s_{t+1}`` (those of the ``BalancePrior``).
     sigmas : their balance standard deviations ``b_i`` (positive).
     weight : ``w`` (positive; 1: the expected cost).
+    control : ``(u,)`` fixed last inputs of the predictor (``z = [s_t; a_t; control]``, e.g.
+        the slice's phase); factors that differ only in it stack.
     """
 
     def __init__(self, predictor, state: int, action: int, *, state_dim: int, action_dim: int, indices, sigmas,
-                 weight: float = 1.0):
+                 weight: float = 1.0, control=None):
         n, d = int(state_dim), int(action_dim)
         q, _ = check_predictor("predictor", predictor)
-        if q != n + d:
-            raise ValueError(f"predictor: expected input_dim {n + d} (state_dim + action_dim), got {q}")
+        control = np.zeros(0) if control is None else as_vector("control", control)
+        if q != n + d + control.size:
+            raise ValueError(f"predictor: expected input_dim {n + d + control.size} (state_dim + action_dim + "
+                             f"control), got {q}")
         idx = np.asarray(indices)
         if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
             raise ValueError(f"indices: expected a non-empty list of component indices, got {indices!r}")
@@ -61,15 +65,24 @@ class ExpectedBalanceFactor(BatchedFactor):
         self.indices = idx.astype(np.intp)
         self.weight = w
         self._w = w / sig ** 2  # (k,)
+        self.control = control
+        self._rows = {"control": control[None]}
 
     def stack_key(self):
-        return (id(self.predictor), self.indices.tobytes(), self._w.tobytes())
+        return (id(self.predictor), self.indices.tobytes(), self._w.tobytes(), self.control.size)
+
+    def stack_rows(self):
+        return {"control": self.control}
 
     def residual(self, batch: Mapping[int, np.ndarray], jacobians: bool = False):
-        return self.residual_rows(batch, {}, jacobians)
+        return self.residual_rows(batch, self._rows, jacobians)
 
     def residual_rows(self, batch: Mapping[int, np.ndarray], rows, jacobians: bool = False):
-        Z = np.hstack([batch[self.state], batch[self.action]])
+        parts = [batch[self.state], batch[self.action]]
+        if self.control.size:
+            c, S = rows["control"], parts[0].shape[0]
+            parts.append(c if c.shape[0] == S else np.broadcast_to(c[0], (S, c.shape[1])))
+        Z = np.hstack(parts)
         if jacobians:
             _, var, _, dvar = self.predictor.mean_var_jacobian(Z)
         else:
@@ -85,4 +98,4 @@ class ExpectedBalanceFactor(BatchedFactor):
             return r, None
         # d sqrt(c) / dz = (dc / dz) / (2 sqrt(c)); c > 0 for a GP with noise, guarded anyway
         g = np.einsum("k,skq->sq", self._w, dvar[:, self.indices, :]) / (2.0 * np.maximum(r, 1e-12))
-        return r, [g[:, None, :self.n], g[:, None, self.n:]]
+        return r, [g[:, None, :self.n], g[:, None, self.n:self.n + self.d]]

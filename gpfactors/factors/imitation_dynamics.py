@@ -32,7 +32,7 @@ class ImitationDynamicsFactor(GPDynamicsFactor):
 
     Parameters
     ----------
-    forward : GPPredictor, input ``n + d``, output ``n`` (n = dim of s, d = dim of a).
+    forward : GPPredictor, input ``n + d`` (plus the control's), output ``n`` (n = dim of s, d = dim of a).
     next_state, state, action : keys of s_{t+1}, s_t, a_t.
     backward_state : GPPredictor, input ``n + d``, output ``n`` (optional).
     backward_action : GPPredictor, input ``2 n``, output ``d`` (optional).
@@ -40,13 +40,15 @@ class ImitationDynamicsFactor(GPDynamicsFactor):
         through the forward GP (``sample_action_forward``) with this proposal, instead of
         from ``backward_action``.
     message_variance_scale, newton_steps, state_draws, message_tempering : settings of ``sample_action_forward``.
+    control : ``(u,)`` fixed last inputs of the forward GP (``z = [s_t; a_t; control]``, e.g. the
+        slice's phase), as ``GPDynamicsFactor``'s: factors that differ only in it stack.
     """
 
     def __init__(self, forward, next_state: int, state: int, action: int, *, state_dim: int, action_dim: int,
                  backward_state=None, backward_action=None, action_proposal=None, message_variance_scale: float = 1.0,
-                 newton_steps: int = 3, state_draws: int = 16, message_tempering: float = 1.0):
+                 newton_steps: int = 3, state_draws: int = 16, message_tempering: float = 1.0, control=None):
         n, d = int(state_dim), int(action_dim)
-        super().__init__(forward, next_state, [state, action], input_dims=[n, d])
+        super().__init__(forward, next_state, [state, action], input_dims=[n, d], control=control)
         if forward.output_dim != n:
             raise ValueError(f"forward: expected output_dim {n} (the state), got {forward.output_dim}")
         if backward_state is not None and (backward_state.input_dim != n + d or backward_state.output_dim != n):
@@ -84,6 +86,10 @@ class ImitationDynamicsFactor(GPDynamicsFactor):
         if backward_action is not None or self.action_proposal is not None:
             targets.append(self.action)
         self.sample_targets = tuple(targets)
+
+    def _forward_inputs(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The forward GP's inputs ``[s_t, a_t, control]`` of ``states: (S, n)``, ``actions: (S, d)``."""
+        return self.gp_inputs({self.state: states, self.action: actions})
 
     def sample(self, target_key, batch, rng):
         """Draw the target ``(S, dim)`` given the other two keys' ``(S, dim)`` values.
@@ -141,16 +147,16 @@ class ImitationDynamicsFactor(GPDynamicsFactor):
         ridge = 1e-2 * pP
         a = np.broadcast_to(pm, (J, d)).copy()
         for _ in range(self.newton_steps):
-            mean, var, dmean, _ = self.predictor.mean_var_jacobian(np.concatenate([sj, a], axis=1))
+            mean, var, dmean, _ = self.predictor.mean_var_jacobian(self._forward_inputs(sj, a))
             if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(var)) and np.all(var > 0)):
                 raise NumericalError("forward GP of the action message: non-finite or non-positive prediction")
-            G = dmean[:, :, n:]                                     # (J, n, d)
+            G = dmean[:, :, n:n + d]                                # (J, n, d)
             W = self.message_tempering * np.linalg.inv(C[None] + self.message_variance_scale * var[:, :, None] * np.eye(n)[None])
             r = mean - m
             H = np.einsum("jki,jkl,jlm->jim", G, W, G) + ridge
             g = np.einsum("jki,jkl,jl->ji", G, W, r) + (a - pm) @ ridge
             a = a - np.linalg.solve(H, g[..., None])[..., 0]
-        mean, var = self.predictor.mean_var(np.concatenate([sj, a], axis=1))
+        mean, var = self.predictor.mean_var(self._forward_inputs(sj, a))
         cov = (C[None] + self.message_variance_scale * var[:, :, None] * np.eye(n)[None]) / self.message_tempering
         r = mean - m
         quad = np.einsum("ji,ji->j", r, np.linalg.solve(cov, r[..., None])[..., 0])

@@ -214,22 +214,37 @@ def test_a_loop_with_the_phase_input_and_the_local_linear_mean_replans(demos):
     assert err["1"] > 0 and err["10"] is None
 
 
-def test_without_slice_settings_the_dynamics_factors_share_one_predictor(learned, demos):
-    """The DBN of the default forward model gives every slice's dynamics factor the same
-    predictor object (the factors stack into one batched GP call, as without the settings);
-    with the phase input each slice has its own."""
+def test_the_dynamics_factors_share_one_predictor_with_and_without_the_phase_input(learned, demos):
+    """The DBN gives every slice's dynamics factor the same predictor object, so that the
+    factors stack into one batched GP call; with the phase input each factor holds its
+    slice's phase as the GP's fixed last input (``control``), and the graph's error is the
+    one of per-slice predictors with the phase fixed (``ForwardModels.at``)."""
     from gpfactors.factors import ImitationDynamicsFactor
+    from gpfactors.factors.base import stack_factors
+    from gpfactors.models.imitation.dbn import ScaledVariancePredictor, build_imitation_graph
     from gpfactors.models.imitation.planning import constrained_dbn
 
-    def predictors(state):
-        dbn = constrained_dbn(state, state.actions[0])
-        fs = [dbn.graph.at(i) for i in range(dbn.graph.size())]
-        return [f.predictor for f in fs if isinstance(f, ImitationDynamicsFactor)]
+    def dynamics(dbn):
+        return [f for f in (dbn.graph.at(i) for i in range(dbn.graph.size())) if isinstance(f, ImitationDynamicsFactor)]
 
-    shared = predictors(learned)
+    shared = [f.predictor for f in dynamics(constrained_dbn(learned, learned.actions[0]))]
     assert len(shared) == learned.n_slices and all(p is shared[0] for p in shared)
     fm = replace(learned.config.forward_model, phase_input=True)
     state = imitation_init(demos, replace(learned.config, forward_model=fm), seed=1)
     state, _ = imitation_step(state)
-    own = predictors(state)
-    assert len({id(p) for p in own}) == state.n_slices
+    dbn = constrained_dbn(state, state.actions[0])
+    fs = dynamics(dbn)
+    T = state.n_slices
+    assert len(fs) == T and all(f.predictor is fs[0].predictor for f in fs)
+    np.testing.assert_allclose([f.control[0] for f in fs], np.arange(T) / state.models.phase_slices, rtol=0, atol=0)
+    stacks, rest = stack_factors(fs)
+    assert len(stacks) == 1 and not rest
+    cfg, models = state.config, state.models
+    per = [models.at(t) for t in range(T)]
+    ref = build_imitation_graph(state.space, state.slice_motion, cfg.noise,
+                                forward=[ScaledVariancePredictor(p[0], cfg.map.variance_scale) for p in per],
+                                backward_state=[p[1] for p in per], backward_action=[p[2] for p in per],
+                                start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
+                                balance=True, initial_actions=state.actions[0],
+                                initial_states=models.rollout(state.start_state, state.actions[0]))
+    assert dbn.graph.error(dbn.initial) == pytest.approx(ref.graph.error(dbn.initial), rel=1e-12)

@@ -21,6 +21,14 @@ class TestExpectedBalance(FactorContract):
         return make(weight=0.7)
 
 
+class TestExpectedBalanceWithControl(FactorContract):
+    """A fixed last GP input (the slice's phase): ``z = [s_t; a_t; control]``."""
+
+    def make_factor(self):
+        return ExpectedBalanceFactor(trained_predictor(N + D + 1, N), S(0), A(0), state_dim=N, action_dim=D,
+                                     indices=[1], sigmas=[0.3], control=[0.25])
+
+
 def test_cost_is_the_balance_prior_in_expectation_minus_the_mean_term():
     """2 error = E[||BalancePrior residual||^2] - ||BalancePrior residual at the mean||^2,
     the expectation by Monte Carlo over the GP's predictive distribution (40000 draws;
@@ -71,6 +79,6 @@ def test_bad_input_names_the_argument(kwargs, match):
 
 
 def test_predictor_of_the_wrong_input_dimension_is_rejected():
-    with pytest.raises(ValueError, match=r"predictor: expected input_dim 5"):
+    with pytest.raises(ValueError, match=r"predictor: expected input_dim 5 "):
         ExpectedBalanceFactor(trained_predictor(4, N), S(0), A(0), state_dim=N, action_dim=D, indices=[0],
                               sigmas=[0.1])

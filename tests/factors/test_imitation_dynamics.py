@@ -53,6 +53,34 @@ class TestForwardOnly(FactorContract):
         return make()
 
 
+class TestWithControl(FactorContract):
+    """A fixed last GP input (the slice's phase): ``z = [s_t; a_t; control]``."""
+
+    def make_factor(self):
+        return make(forward=AnalyticPredictor(N + D + 1, N, seed=1), control=[0.4])
+
+
+def test_control_is_the_forward_gps_last_input_in_the_residual_and_the_action_message():
+    """With ``control=c`` the factor equals the same factor on the predictor with c fixed
+    (``FixedInputPredictor``), in its residual and Jacobians and in the forward-GP message
+    to a_t (same draws for the same seed)."""
+    from gpfactors.models.imitation.predictors import FixedInputPredictor
+
+    gp = AnalyticPredictor(N + D + 1, N, seed=5)
+    proposal = (np.zeros(D), np.eye(D))
+    with_control = make(forward=gp, control=[0.7], action_proposal=proposal)
+    fixed = make(forward=FixedInputPredictor(gp, [0.7]), action_proposal=proposal)
+    rng = np.random.default_rng(0)
+    batch = {S(1): rng.normal(size=(6, N)), S(0): rng.normal(size=(6, N)), A(0): rng.normal(size=(6, D))}
+    r1, J1 = with_control.residual(batch, jacobians=True)
+    r2, J2 = fixed.residual(batch, jacobians=True)
+    np.testing.assert_allclose(r1, r2, rtol=1e-12, atol=1e-12)
+    for a, b in zip(J1, J2):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    given = {S(0): batch[S(0)], S(1): batch[S(1)]}
+    np.testing.assert_allclose(with_control.sample(A(0), given, 3), fixed.sample(A(0), given, 3), rtol=1e-10)
+
+
 def test_layout_and_sample_targets():
     f = make()
     assert f.key_list == (S(1), S(0), A(0)) and f.sample_targets == (S(1),)

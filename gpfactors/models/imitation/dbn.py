@@ -139,7 +139,7 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                           initial_states=None, action_message: str = "backward", proposal_scale: float = 2.0,
                           message_variance_scale: float = 1.0, state_draws: int = 16,
                           message_tempering: float = 1.0, previous_action=None, expected_balance: float = 0.0,
-                          balance_forward=None) -> ImitationDBN:
+                          balance_forward=None, forward_controls=None) -> ImitationDBN:
     """The DBN of Fig. 1 for the T slices of ``human_motion``.
 
     Parameters
@@ -167,6 +167,15 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
     previous_action : (d,) the action executed just before slice 0 (a DBN of the remaining
         slices of a running trial): the prior on ``a_0`` is then the smoothness step of
         Eq. 5 from it, ``a_0 = previous_action + v_a``, instead of the broad prior.
+    expected_balance : with ``balance``, the weight of an ``ExpectedBalanceFactor`` on every
+        slice's ``(s_t, a_t)`` (0: none): the balance cost of the forward model's predictive
+        variance, from ``balance_forward`` (default ``forward``; one predictor or T, give
+        the unscaled ones where ``forward`` has its variance scaled for MAP).
+    forward_controls : ``(T, u)`` fixed last inputs of the forward predictors per slice
+        (``z_t = [s_t; a_t; forward_controls[t]]``, the phase input), for the dynamics and the
+        expected-balance factors; with one forward predictor for every slice their factors
+        then stack (one batched GP call). The backward predictors take ``[s_{t+1}; a_t]`` and
+        ``[s_t; s_{t+1}]`` as they are.
     """
     if action_message not in ("backward", "forward"):
         raise ValueError(f"action_message: expected 'backward' or 'forward', got {action_message!r}")
@@ -213,9 +222,16 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
         forwards = _per_slice("forward", forward, T)
         backward_states = _per_slice("backward_state", backward_state, T)
         backward_actions = _per_slice("backward_action", backward_action, T)
+        controls = [None] * T
+        u = 0
+        if forward_controls is not None:
+            fc = np.asarray(forward_controls, dtype=np.float64)
+            if fc.ndim != 2 or fc.shape[0] != T or not np.all(np.isfinite(fc)):
+                raise ValueError(f"forward_controls: expected a finite ({T}, u) array, got shape {fc.shape}")
+            controls, u = list(fc), fc.shape[1]
         for f in forwards:
-            if f.input_dim != n + d or f.output_dim != n:
-                raise ValueError(f"forward: expected input_dim {n + d} and output_dim {n}, got "
+            if f.input_dim != n + d + u or f.output_dim != n:
+                raise ValueError(f"forward: expected input_dim {n + d + u} and output_dim {n}, got "
                                  f"{f.input_dim} and {f.output_dim}")
         states = [state_key(t) for t in range(T + 1)]
         proposals = [None] * T
@@ -227,7 +243,8 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                                               action_dim=d, backward_state=backward_states[t],
                                               backward_action=backward_actions[t], action_proposal=proposals[t],
                                               message_variance_scale=message_variance_scale,
-                                              state_draws=state_draws, message_tempering=message_tempering))
+                                              state_draws=state_draws, message_tempering=message_tempering,
+                                              control=controls[t]))
             counts["dynamics"] += 1
         Ck = np.zeros((D, n))
         Ck[:, :d] = space.C
@@ -252,7 +269,8 @@ def build_imitation_graph(space: ActionSpace, human_motion, noise: ImitationNois
                 risk = _per_slice("balance_forward", forward if balance_forward is None else balance_forward, T)
                 for t in range(T):
                     graph.add(ExpectedBalanceFactor(risk[t], states[t], actions[t], state_dim=n, action_dim=d,
-                                                    indices=d + used, sigmas=sig[used], weight=expected_balance))
+                                                    indices=d + used, sigmas=sig[used], weight=expected_balance,
+                                                    control=controls[t]))
                 counts["expected_balance"] = T
         if initial_states is None:
             initial_states = np.zeros((T + 1, n))

@@ -55,9 +55,10 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
     if models is None or state.start_state is None:
         raise ValueError("state: the constrained DBN needs the fitted forward model (run the bootstrap first)")
     scale = cfg.map.variance_scale if cfg.inference == "map" else 1.0
-    forward, backward_state, backward_action = _slice_predictors(models, 0, state.n_slices, scale)
+    forward, backward_state, backward_action, controls = _slice_predictors(models, 0, state.n_slices, scale)
     return build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
                                  backward_state=backward_state, backward_action=backward_action,
+                                 forward_controls=controls,
                                  start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
                                  balance=True, initial_actions=initial_actions,
                                  initial_states=models.rollout(state.start_state, initial_actions),
@@ -75,16 +76,23 @@ def _expected_balance(cfg: ImitationConfig, models: ForwardModels, start: int, h
 
 def _slice_predictors(models: ForwardModels, start: int, h: int, variance_scale: float = 1.0):
     """The forward (predictive variance times ``variance_scale``), backward-state and
-    backward-action predictors of slices ``start..start+h-1``: lists of h with the phase
-    input or the local linear mean, else the models' own predictors (one object for every
-    slice, so that the DBN's dynamics factors stack into one batched GP call)."""
+    backward-action predictors of slices ``start..start+h-1`` and the forward inputs fixed
+    per slice, ``(forward, backward_state, backward_action, controls)``. The forward model is
+    one object for every slice, so that the DBN's dynamics factors stack into one batched GP
+    call: the models' own, with the phase input its GP of ``[s_t; a_t; phase]`` and
+    ``controls`` the slices' phases ``(h, 1)`` (else None); the backward predictors are
+    lists of h with the phase input. With the local linear mean every predictor is a list
+    of h (``ForwardModels.at``) and ``controls`` None."""
     def scaled(f):
         return f if variance_scale == 1.0 else ScaledVariancePredictor(f, variance_scale)
 
     if models.phase_slices is None and models.local_linear is None:
-        return scaled(models.forward), models.backward_state, models.backward_action
+        return scaled(models.forward), models.backward_state, models.backward_action, None
     per = [models.at(start + i) for i in range(h)]
-    return [scaled(p[0]) for p in per], [p[1] for p in per], [p[2] for p in per]
+    if models.local_linear is None:
+        controls = np.stack([models.phase(start + i) for i in range(h)])
+        return scaled(models.forward), [p[1] for p in per], [p[2] for p in per], controls
+    return [scaled(p[0]) for p in per], [p[1] for p in per], [p[2] for p in per], None
 
 
 def infer_actions(state: PlanningState, rng: np.random.Generator):
@@ -171,10 +179,11 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
     t0 = time.perf_counter()
     init = plan[t:t + h]
     is_map = cfg.inference == "map"
-    forward, backward_state, backward_action = _slice_predictors(models, t, h,
-                                                                 cfg.map.variance_scale if is_map else 1.0)
+    forward, backward_state, backward_action, controls = _slice_predictors(
+        models, t, h, cfg.map.variance_scale if is_map else 1.0)
     dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise, forward=forward,
                                 backward_state=backward_state, backward_action=backward_action,
+                                forward_controls=controls,
                                 start_joints=measured_joints, start_dynamics=s_t[d:], balance=True,
                                 initial_actions=init, initial_states=models.rollout(s_t, init, start=t),
                                 action_message="backward" if is_map else cfg.nbp.action_message,
