@@ -29,7 +29,7 @@ import numpy as np
 from gpfactors.factors import LinearGaussianFactor
 from gpfactors.inference import OptimizeOptions, nbp, optimize
 from gpfactors.models.imitation.dbn import ImitationDBN, build_imitation_graph
-from gpfactors.models.imitation.predictors import ScaledVariancePredictor
+from gpfactors.models.imitation.predictors import LastEvaluationPredictor, ScaledVariancePredictor
 from gpfactors.models.imitation.action_space import ActionSpace
 from gpfactors.models.imitation.config import ImitationConfig
 from gpfactors.models.imitation.forward_models import ForwardModels
@@ -54,45 +54,53 @@ def constrained_dbn(state: PlanningState, initial_actions: np.ndarray) -> Imitat
     models = state.models
     if models is None or state.start_state is None:
         raise ValueError("state: the constrained DBN needs the fitted forward model (run the bootstrap first)")
-    scale = cfg.map.variance_scale if cfg.inference == "map" else 1.0
-    forward, backward_state, backward_action, controls = _slice_predictors(models, 0, state.n_slices, scale)
-    return build_imitation_graph(state.space, state.slice_motion, cfg.noise, forward=forward,
-                                 backward_state=backward_state, backward_action=backward_action,
-                                 forward_controls=controls,
+    return build_imitation_graph(state.space, state.slice_motion, cfg.noise,
+                                 **_dbn_predictors(cfg, models, 0, state.n_slices),
                                  start_joints=state.start_joints, start_dynamics=state.start_state[cfg.n_components:],
                                  balance=True, initial_actions=initial_actions,
                                  initial_states=models.rollout(state.start_state, initial_actions),
                                  action_message=cfg.nbp.action_message, message_tempering=cfg.nbp.tempering,
-                                 state_draws=cfg.nbp.state_draws, **_expected_balance(cfg, models, 0, state.n_slices))
+                                 state_draws=cfg.nbp.state_draws)
 
 
-def _expected_balance(cfg: ImitationConfig, models: ForwardModels, start: int, h: int) -> dict:
-    """``build_imitation_graph``'s expected-balance arguments of MAP inference (none for NBP,
-    whose messages need factors that sample): the weight and the unscaled forward models."""
-    if cfg.inference != "map" or cfg.map.expected_balance == 0:
-        return {}
-    return {"expected_balance": cfg.map.expected_balance, "balance_forward": _slice_predictors(models, start, h)[0]}
+def _dbn_predictors(cfg: ImitationConfig, models: ForwardModels, start: int, h: int) -> dict:
+    """``build_imitation_graph``'s model arguments for slices ``start..start+h-1``: the
+    forward model (MAP: its predictive variance times ``MAPSettings.variance_scale``), the
+    backward predictors, the forward inputs fixed per slice and, for MAP with
+    ``MAPSettings.expected_balance``, the weight and the unscaled forward model (not for
+    NBP, whose messages need factors that sample).
 
-
-def _slice_predictors(models: ForwardModels, start: int, h: int, variance_scale: float = 1.0):
-    """The forward (predictive variance times ``variance_scale``), backward-state and
-    backward-action predictors of slices ``start..start+h-1`` and the forward inputs fixed
-    per slice, ``(forward, backward_state, backward_action, controls)``. The forward model is
-    one object for every slice, so that the DBN's dynamics factors stack into one batched GP
-    call: the models' own, with the phase input its GP of ``[s_t; a_t; phase]`` and
-    ``controls`` the slices' phases ``(h, 1)`` (else None); the backward predictors are
-    lists of h with the phase input. With the local linear mean every predictor is a list
-    of h (``ForwardModels.at``) and ``controls`` None."""
-    def scaled(f):
-        return f if variance_scale == 1.0 else ScaledVariancePredictor(f, variance_scale)
-
+    The forward model is one object for every slice, so that the DBN's dynamics factors
+    stack into one batched GP call: the models' own, with the phase input its GP of
+    ``[s_t; a_t; phase]`` and ``forward_controls`` the slices' phases ``(h, 1)``; the
+    backward predictors are lists of h with the phase input. With the local linear mean
+    every predictor is a list of h (``ForwardModels.at``). With the expected balance the
+    dynamics and expected-balance factors share one ``LastEvaluationPredictor`` (one
+    forward-GP call for both)."""
+    controls = None
     if models.phase_slices is None and models.local_linear is None:
-        return scaled(models.forward), models.backward_state, models.backward_action, None
-    per = [models.at(start + i) for i in range(h)]
-    if models.local_linear is None:
-        controls = np.stack([models.phase(start + i) for i in range(h)])
-        return scaled(models.forward), [p[1] for p in per], [p[2] for p in per], controls
-    return [scaled(p[0]) for p in per], [p[1] for p in per], [p[2] for p in per], None
+        forward, backward_state, backward_action = models.forward, models.backward_state, models.backward_action
+    else:
+        per = [models.at(start + i) for i in range(h)]
+        backward_state, backward_action = [p[1] for p in per], [p[2] for p in per]
+        if models.local_linear is None:
+            forward = models.forward
+            controls = np.stack([models.phase(start + i) for i in range(h)])
+        else:
+            forward = [p[0] for p in per]
+    out = {"backward_state": backward_state, "backward_action": backward_action, "forward_controls": controls}
+    if cfg.inference != "map":
+        return {**out, "forward": forward}
+    if cfg.map.expected_balance > 0:
+        forward = (LastEvaluationPredictor(forward) if hasattr(forward, "mean_var")
+                   else [LastEvaluationPredictor(f) for f in forward])
+        out.update(expected_balance=cfg.map.expected_balance, balance_forward=forward)
+    scale = cfg.map.variance_scale
+    if hasattr(forward, "mean_var"):
+        out["forward"] = ScaledVariancePredictor(forward, scale)
+    else:
+        out["forward"] = [ScaledVariancePredictor(f, scale) for f in forward]
+    return out
 
 
 def infer_actions(state: PlanningState, rng: np.random.Generator):
@@ -179,16 +187,13 @@ def replan_actions(state: PlanningState, t: int, measured_state: np.ndarray, mea
     t0 = time.perf_counter()
     init = plan[t:t + h]
     is_map = cfg.inference == "map"
-    forward, backward_state, backward_action, controls = _slice_predictors(
-        models, t, h, cfg.map.variance_scale if is_map else 1.0)
-    dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise, forward=forward,
-                                backward_state=backward_state, backward_action=backward_action,
-                                forward_controls=controls,
+    dbn = build_imitation_graph(state.space, state.slice_motion[t:t + h], cfg.noise,
+                                **_dbn_predictors(cfg, models, t, h),
                                 start_joints=measured_joints, start_dynamics=s_t[d:], balance=True,
                                 initial_actions=init, initial_states=models.rollout(s_t, init, start=t),
                                 action_message="backward" if is_map else cfg.nbp.action_message,
                                 message_tempering=cfg.nbp.tempering, state_draws=cfg.nbp.state_draws,
-                                previous_action=previous_action, **_expected_balance(cfg, models, t, h))
+                                previous_action=previous_action)
     if is_map:
         if cfg.loop.plan_sigma is not None:
             var = np.full(d, cfg.loop.plan_sigma ** 2)

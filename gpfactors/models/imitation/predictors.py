@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["ConcatPredictor", "FixedInputPredictor", "ScaledVariancePredictor"]
+__all__ = ["ConcatPredictor", "FixedInputPredictor", "LastEvaluationPredictor", "ScaledVariancePredictor"]
 
 
 class ConcatPredictor:
@@ -82,6 +82,45 @@ class ScaledVariancePredictor:
     def mean_var_jacobian(self, Z):
         mean, var, dmean, dvar = self.predictor.mean_var_jacobian(Z)
         return mean, var * self.scale, dmean, dvar * self.scale
+
+
+class LastEvaluationPredictor:
+    """A predictor that keeps its last evaluation: called again at an equal ``Z`` it returns
+    the same arrays without calling ``predictor`` (``mean_var`` is served from a kept
+    ``mean_var_jacobian`` too).
+
+    For two factors of one DBN on the same GP inputs, the dynamics factors and the
+    expected-balance factors of MAP (``MAPSettings.expected_balance``): one forward-GP call
+    per linearisation instead of two. The returned arrays are shared between the callers,
+    which only read them.
+    """
+
+    def __init__(self, predictor):
+        self.predictor = predictor
+        self.input_dim = predictor.input_dim
+        self.output_dim = predictor.output_dim
+        self._Z = None
+        self._out = None  # (mean, var, dmean or None, dvar or None)
+
+    def _kept(self, Z, jacobian: bool):
+        if self._out is None or (jacobian and self._out[2] is None):
+            return None
+        return self._out if np.array_equal(Z, self._Z) else None
+
+    def mean_var(self, Z):
+        kept = self._kept(Z, False)
+        if kept is None:
+            mean, var = self.predictor.mean_var(Z)
+            self._Z, self._out = np.array(Z, dtype=np.float64), (mean, var, None, None)
+            return mean, var
+        return kept[0], kept[1]
+
+    def mean_var_jacobian(self, Z):
+        kept = self._kept(Z, True)
+        if kept is None:
+            kept = self.predictor.mean_var_jacobian(Z)
+            self._Z, self._out = np.array(Z, dtype=np.float64), tuple(kept)
+        return tuple(kept)
 
 
 class FixedInputPredictor:

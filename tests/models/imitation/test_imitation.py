@@ -260,3 +260,38 @@ def test_expected_balance_adds_the_forward_models_variance_cost_per_slice():
     expected = 0.5 * 2.0 * (var[:, d + used] / sig[used] ** 2).sum()
     assert risk.graph.error(values) - plain.graph.error(values) == pytest.approx(expected, rel=1e-9)
     assert "expected_balance" not in plain.factor_counts or plain.factor_counts["expected_balance"] == 0
+
+
+def test_last_evaluation_predictor_calls_the_gp_once_per_input():
+    """An equal Z again returns the kept arrays without a GP call (``mean_var`` also from a
+    kept ``mean_var_jacobian``); another Z calls the GP; the values are the GP's."""
+    from gpfactors.models.imitation.predictors import LastEvaluationPredictor
+
+    gp = _gp(5, 3, 0)
+    calls = []
+
+    class Counting:
+        input_dim, output_dim = gp.input_dim, gp.output_dim
+
+        def mean_var(self, Z):
+            calls.append("mean_var")
+            return gp.mean_var(Z)
+
+        def mean_var_jacobian(self, Z):
+            calls.append("jacobian")
+            return gp.mean_var_jacobian(Z)
+
+    kept = LastEvaluationPredictor(Counting())
+    rng = np.random.default_rng(0)
+    Z, Z2 = rng.normal(size=(4, 5)), rng.normal(size=(4, 5))
+    first = kept.mean_var_jacobian(Z)
+    again = kept.mean_var_jacobian(Z.copy())
+    mean, var = kept.mean_var(Z)
+    assert calls == ["jacobian"]
+    for a, b in zip(first, gp.mean_var_jacobian(Z)):
+        np.testing.assert_array_equal(a, b)
+    assert all(a is b for a, b in zip(first, again)) and mean is first[0] and var is first[1]
+    kept.mean_var(Z2)
+    kept.mean_var_jacobian(Z2)  # a kept mean_var has no Jacobians
+    np.testing.assert_array_equal(kept.mean_var(Z2)[0], gp.mean_var(Z2)[0])
+    assert calls == ["jacobian", "mean_var", "jacobian"]
