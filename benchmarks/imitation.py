@@ -21,6 +21,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
+        [--no-keep-balanced]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -28,6 +29,9 @@ the plain, phase-input and local-linear forward models refitted to the loop's da
 ``--expected-balance W``: MAP plans and re-inferences add the balance cost of the forward
 model's predictive variance with weight W (``MAPSettings.expected_balance``, 1 = the
 expected cost). ``--stride K``: control steps per DBN slice (default 3).
+``--no-keep-balanced``: the closed loop infers every constrained trial, also after one has
+balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
+that trial's actions again).
 """
 
 from __future__ import annotations
@@ -67,6 +71,9 @@ def extra(parser):
     parser.add_argument("--expected-balance", type=float, default=None,
                         help="MAP: weight of the balance cost of the forward model's predictive variance "
                              "(MAPSettings.expected_balance; default: ImitationConfig's)")
+    parser.add_argument("--no-keep-balanced", action="store_true",
+                        help="closed loop: infer every constrained trial, also after one has balanced "
+                             "(LoopSettings.keep_balanced=False)")
     parser.add_argument("--stride", type=int, default=None,
                         help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
@@ -94,7 +101,7 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
                            forward_model=ForwardModelSettings(**fm),
                            nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq),
-                           loop=LoopSettings(mode=loop))
+                           loop=LoopSettings(mode=loop, keep_balanced=not getattr(args, "no_keep_balanced", False)))
 
 
 def run_one(motion, demos, seed, args, n_boot, n_con, loop):

@@ -15,11 +15,15 @@ def test_imitate_writes_log_plots_and_a_replayable_motion(tmp_path):
     motion = save_joint_trajectory(tmp_path / "short_squat.json",
                                    make_demonstration("squat", seed=0, length=21).repetitions[0])
     out = tmp_path / "run"
+    # --no-keep-balanced: the constrained trial is inferred and re-inferred even where a
+    # bootstrap trial balanced for the whole motion
     rc = main(["imitate", "--motion", str(motion), "--bootstrap", "2", "--trials", "1", "--workers", "0",
-               "--push-test", "1", "--no-progress", "--json", str(tmp_path / "log.json"), "--out", str(out)])
+               "--push-test", "1", "--no-keep-balanced", "--no-progress", "--json", str(tmp_path / "log.json"),
+               "--out", str(out)])
     assert rc == 0
     log = json.loads((tmp_path / "log.json").read_text())
     assert log["loop"] == "closed" and log["trials"][-1]["replans"] >= 1
+    assert log["settings"]["keep_balanced"] is False and log["trials"][-1]["kept_from"] is None
     assert log["constrained_full_balances"] == int(log["trials"][-1]["balance_duration"] == 21)
     assert set(log["forward_model_error"]) == {"1", "5", "10"}
     assert {"pushes", "open_loop_balanced", "closed_loop_balanced"} <= set(log["push_test"])

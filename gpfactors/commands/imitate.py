@@ -39,6 +39,7 @@ step (``gpfactors.sim.animation.animate_motions``).
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from gpfactors.commands.replay import MEAN, add_animate_argument, describe_replay
@@ -73,6 +74,9 @@ def add_arguments(parser) -> None:
                              "trial runs (closed, the default) or execute the plan as it is (open, the paper's)")
     parser.add_argument("--replan-every", type=int, default=1, metavar="K",
                         help="closed loop: slices executed between two re-inferences (default: %(default)s)")
+    parser.add_argument("--keep-balanced", action=argparse.BooleanOptionalAction, default=True,
+                        help="closed loop: once a trial has balanced for the whole motion, execute its actions again "
+                             "in the later constrained trials instead of inferring new ones (default: on)")
     parser.add_argument("--push-test", type=int, default=10, metavar="N",
                         help="after learning, execute the final motion under N fixed torso pushes, open and closed "
                              "loop (default: %(default)s; 0 skips)")
@@ -156,7 +160,8 @@ def run(args) -> int:
                                                   workers=args.workers),
                              nbp=NBPSettings(particles=args.particles),
                              map=MAPSettings(expected_balance=args.expected_balance),
-                             loop=LoopSettings(mode=args.loop, replan_every=args.replan_every))
+                             loop=LoopSettings(mode=args.loop, replan_every=args.replan_every,
+                                               keep_balanced=args.keep_balanced))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -189,7 +194,7 @@ def run(args) -> int:
                "settings": {"bootstrap": args.bootstrap, "trials": args.trials, "particles": args.particles,
                             "inference": args.inference, "stride": args.stride, "loop": args.loop,
                             "replan_every": args.replan_every, "push_test": args.push_test,
-                            "expected_balance": args.expected_balance}}
+                            "expected_balance": args.expected_balance, "keep_balanced": args.keep_balanced}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "

@@ -77,6 +77,7 @@ __all__ = [
     "TrialSettings",
     "action_candidates",
     "choose_final",
+    "kept_trial",
     "execute",
     "held_out_error",
     "infer_actions",
@@ -164,7 +165,7 @@ def _rms(a, b) -> float:
 
 
 def _record(state: ImitationState, index: int, phase: str, result, actions, targets, seconds,
-            replan_seconds: Sequence[float] = ()) -> TrialRecord:
+            replan_seconds: Sequence[float] = (), kept_from: int | None = None) -> TrialRecord:
     """Add one executed trial to the state: its transitions, its record, targets, actions."""
     cfg = state.config
     T = state.motion_length
@@ -180,7 +181,7 @@ def _record(state: ImitationState, index: int, phase: str, result, actions, targ
         rms_joint_error=_rms(result.q[1:n_ok + 1], state.motion[:n_ok]),
         rms_command_error=_rms(targets, state.motion), fell=bool(result.fell), fall_cause=result.fall_cause,
         inference_seconds=float(seconds), data_points=len(state.data), replans=len(replan_seconds),
-        replan_seconds=float(np.median(replan_seconds)) if len(replan_seconds) else None)
+        replan_seconds=float(np.median(replan_seconds)) if len(replan_seconds) else None, kept_from=kept_from)
     state.trials.append(rec)
     state.targets.append(np.asarray(targets))
     state.actions.append(np.asarray(actions))
@@ -230,12 +231,18 @@ def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None
         return state, recs
     index = done + 1
     rng = np.random.default_rng(np.random.SeedSequence([state.seed, 5, index]))
-    actions, seconds, _ = infer_actions(state, rng)
     if cfg.loop.mode == "closed":
-        run = run_closed_loop(state, actions, index, closed=True, rng=rng)
-        rec = _record(state, index, "constrained", run.result, run.actions, run.targets, seconds, run.replan_seconds)
+        keep = kept_trial(state)
+        if keep is None:
+            actions, seconds, _ = infer_actions(state, rng)
+        else:
+            actions, seconds = state.actions[keep], 0.0
+        run = run_closed_loop(state, actions, index, closed=keep is None, rng=rng)
+        rec = _record(state, index, "constrained", run.result, run.actions, run.targets, seconds, run.replan_seconds,
+                      kept_from=None if keep is None else state.trials[keep].index)
         state.replan_times.extend(run.replan_seconds)
     else:
+        actions, seconds, _ = infer_actions(state, rng)
         targets, results = execute(state, [actions], [index])
         rec = _record(state, index, "constrained", results[0], actions, targets[0], seconds)
     _refit(state)
@@ -314,6 +321,17 @@ def choose_final(state: ImitationState) -> int:
     if full:
         return min(full, key=lambda i: state.trials[i].rms_joint_error)
     return best_trial(state.trials)
+
+
+def kept_trial(state: ImitationState) -> int | None:
+    """Index (into ``state.trials``) of the trial a closed-loop constrained trial executes
+    again (``LoopSettings.keep_balanced``): ``choose_final``'s full-balance trial, None where
+    no trial has balanced for the whole motion yet or the setting is off."""
+    loop = state.config.loop
+    if loop.mode != "closed" or not loop.keep_balanced or not state.trials:
+        return None
+    k = choose_final(state)
+    return k if state.trials[k].balance_duration >= state.motion_length else None
 
 
 def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> dict:

@@ -9,7 +9,8 @@ from imitation_setup import TINY, squat_demos
 from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
                                            run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
-from gpfactors.control.imitation_loop import held_out_error, imitation_init, imitation_step, run_imitation
+from gpfactors.control.imitation_loop import (choose_final, held_out_error, imitation_init, imitation_step,
+                                              kept_trial, run_imitation)
 from gpfactors.models.imitation.config import ImitationConfig, LoopSettings
 from gpfactors.models.imitation.planning import infer_actions, replan_actions
 from gpfactors.models.imitation.records import trial_states
@@ -65,6 +66,7 @@ def test_push_schedule_is_fixed_and_checked():
 
 def test_loop_settings_are_checked_and_closed_by_default():
     assert ImitationConfig().loop.mode == "closed" and ImitationConfig().loop.replan_every == 1
+    assert ImitationConfig().loop.keep_balanced
     with pytest.raises(ValueError, match="mode"):
         LoopSettings(mode="half")
     with pytest.raises(ValueError, match="replan_every"):
@@ -151,6 +153,7 @@ def test_run_imitation_logs_the_replans_and_the_new_keys(demos):
     assert summary["loop"] == "closed"
     con = [t for t in summary["trials"] if t["phase"] == "constrained"]
     assert all(t["replans"] >= 1 for t in con) and all(t["replans"] == 0 for t in summary["trials"][:3])
+    assert all(t["kept_from"] is None for t in summary["trials"])
     assert summary["constrained_full_balances"] == sum(t["balance_duration"] == 24 for t in con)
     assert summary["median_replan_seconds"] > 0
     assert set(summary["forward_model_error"]) == {"1", "5", "10"}
@@ -166,11 +169,40 @@ def test_open_loop_is_the_papers_loop(demos):
     cfg = replace(TINY, loop=LoopSettings(mode="open"))
     res = run_imitation(demos, cfg, seed=5)
     con = [t for t in res.trials if t.phase == "constrained"]
-    assert res.to_dict()["loop"] == "open" and all(t.replans == 0 for t in con)
+    assert res.to_dict()["loop"] == "open" and all(t.replans == 0 and t.kept_from is None for t in con)
     assert res.to_dict()["median_replan_seconds"] is None
     st = res.state
     ref = run_trial(st.targets[-1], seed=trial_seed(5, con[-1].index), stop_on_fall=True)
     assert ref.balance_duration == con[-1].balance_duration
+
+
+@pytest.mark.slow
+def test_a_trial_balanced_for_the_whole_motion_is_executed_again(demos):
+    """keep_balanced (the default): after a full-balance trial, a closed-loop constrained
+    trial executes the actions of choose_final's trial again, with no inference and no
+    re-inference, under its own trial seed."""
+    cfg = replace(TINY, trials=replace(TINY.trials, constrained=2), loop=LoopSettings())
+    assert cfg.loop.keep_balanced
+    state = imitation_init(demos, cfg, seed=5)
+    state, _ = imitation_step(state)
+    T = state.motion_length
+    assert max(t.balance_duration for t in state.trials) == T  # the tiny squat's bootstrap balances
+    for _ in range(2):
+        k = choose_final(state)
+        assert kept_trial(state) == k
+        state, (rec,) = imitation_step(state)
+        assert rec.kept_from == state.trials[k].index and rec.replans == 0 and rec.inference_seconds == 0.0
+        np.testing.assert_array_equal(state.actions[-1], state.actions[k])
+        np.testing.assert_array_equal(state.targets[-1], state.targets[k])
+        ref = run_trial(state.targets[k], seed=trial_seed(5, rec.index), stop_on_fall=True)
+        assert ref.balance_duration == rec.balance_duration
+    # nothing to keep before a trial has balanced for the whole motion, nor with the setting off
+    short = replace(state, trials=[replace(t, balance_duration=T - 1) for t in state.trials])
+    assert kept_trial(short) is None
+    assert kept_trial(replace(state, config=replace(cfg, loop=LoopSettings(keep_balanced=False)))) is None
+    assert kept_trial(replace(state, config=replace(cfg, loop=LoopSettings(mode="open")))) is None
+    with pytest.raises(ValueError, match="keep_balanced"):
+        LoopSettings(keep_balanced="yes")
 
 
 def test_the_remaining_slices_dbn_ties_a0_to_the_action_executed_last(demos):

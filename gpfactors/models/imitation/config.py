@@ -17,7 +17,7 @@ inference method (``inference``) and one small frozen dataclass per concern::
         sequence=SequenceSelection(candidates=100, anchor=True, rounds=3, variance_weight=4.0,
                                    beam=None),
         loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None,
-                          plan_sigma=None),
+                          plan_sigma=None, keep_balanced=True),
     )
 
 Every group checks its fields on construction (``ValueError`` naming the field), so a
@@ -253,6 +253,14 @@ class LoopSettings:
     plan_sigma : MAP re-inference: sd (latent units) of a Gaussian factor pulling each
         remaining action towards the current plan (None: none), so that a re-inference
         corrects the plan where the measured state asks for it instead of re-deciding it.
+    keep_balanced : closed loop: once a trial has balanced for the whole motion, every
+        later constrained trial executes again the actions of the full-balance trial with
+        the smallest RMS joint error (no inference, no re-inference; the data still join
+        the training set); inference plans the trials until one balances. A balanced
+        action sequence balances again under other trial seeds, while a re-inference
+        moves it (by about 1e-3 in the latent units already) out of the narrow set of
+        sequences that balance; see BENCHMARKS.md, section imitation. False: every
+        constrained trial is inferred. The open loop (the paper's) always infers.
     """
 
     mode: str = "closed"
@@ -260,6 +268,7 @@ class LoopSettings:
     max_iterations: int = 8
     horizon: int | None = None
     plan_sigma: float | None = None
+    keep_balanced: bool = True
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -269,6 +278,8 @@ class LoopSettings:
             _int("horizon", self.horizon, 1)
         if self.plan_sigma is not None:
             _positive("plan_sigma", self.plan_sigma)
+        if not isinstance(self.keep_balanced, (bool, np.bool_)):
+            raise ValueError(f"keep_balanced: expected True or False, got {self.keep_balanced!r}")
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``

@@ -42,7 +42,9 @@ class TrialRecord:
 
     inference_seconds : the plan inferred before the trial; replans : re-inferences while
     it ran (closed loop, ``gpfactors.control.closed_loop``; 0 open loop);
-    replan_seconds : their median wall time (None without replans).
+    replan_seconds : their median wall time (None without replans); kept_from : the index
+    of the full-balance trial whose actions this trial executed again
+    (``LoopSettings.keep_balanced``; None: its actions were inferred or drawn).
     """
 
     index: int
@@ -57,6 +59,7 @@ class TrialRecord:
     data_points: int
     replans: int = 0
     replan_seconds: float | None = None
+    kept_from: int | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
