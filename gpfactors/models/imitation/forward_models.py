@@ -16,7 +16,10 @@ fixed, local mean added), of the same inputs as without either.
 
 Each GP has an RBF (ARD, lengthscales started at twice the inputs' spread) plus linear
 kernel. A refit keeps the previous hyperparameters unless it re-optimises them; a fit
-whose optimisation fails outright keeps the ones it started from and is reported.
+whose optimisation fails outright keeps the ones it started from and is reported. Where a
+fitted GP's kernel matrix is not positive definite (near-duplicate inputs with a noise
+variance fitted close to 0, as trials that execute the same actions again give), its noise
+variance is raised tenfold until it is, at most to 1 (``_predictor``), and that is reported too.
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from gpfactors.errors import NumericalError
-from gpfactors.models.gp.kernels import LinearKernel, RBFKernel, SumKernel
+from gpfactors.models.gp.kernels import LinearKernel, RBFKernel, SumKernel, softplus_inverse
 from gpfactors.models.gp.regression import GPRegression
 from gpfactors.models.imitation.dbn import DYNAMICS_DIM
 from gpfactors.models.imitation.local_linear import TimeVaryingLinear
@@ -40,6 +44,35 @@ def _kernel(q: int, X: np.ndarray) -> SumKernel:
     ell = np.maximum(2.0 * X.std(0), 0.05)
     return SumKernel(RBFKernel(q, lengthscale=ell, variance=1.0, train_variance=True),
                      LinearKernel(q, variances=0.01, bias_variance=0.01))
+
+
+#: the largest noise variance ``_predictor`` raises a GP's to (the outputs are scaled to unit variance)
+MAX_RAISED_NOISE = 1.0
+
+
+def _predictor(gp: GPRegression, failures: list | None = None):
+    """``gp.predictor()``; where its kernel matrix is not positive definite, the GP's noise
+    variance raised tenfold (at most to ``MAX_RAISED_NOISE``) until it is, reported in
+    ``failures`` as ``"name: noise variance raised from a to b (message)"``. NumericalError
+    where even that does not help."""
+    try:
+        return gp.predictor()
+    except NumericalError as err:
+        first, message = float(gp.noise_var.detach()), str(err)
+    noise = first
+    while True:
+        noise = min(10.0 * max(noise, 1e-12), MAX_RAISED_NOISE)
+        with torch.no_grad():
+            gp.raw_noise.copy_(torch.as_tensor(softplus_inverse(np.float64(noise)), dtype=gp.raw_noise.dtype))
+        try:
+            pred = gp.predictor()
+        except NumericalError:
+            if noise >= MAX_RAISED_NOISE:
+                raise
+            continue
+        if failures is not None:
+            failures.append(f"{gp.name}: noise variance raised from {first:.3g} to {noise:.3g} ({message})")
+        return pred
 
 
 def fit_gp(X, Y, previous: GPRegression | None, optimise: bool, iterations: int, name: str,
@@ -138,7 +171,7 @@ class ForwardModels:
         prev = previous.gps if previous is not None else {}
         gps = {name: fit_gp(X, Y, prev.get(name), optimise or name not in prev, iterations, name, failures)
                for name, (X, Y) in targets.items()}
-        P = {name: gp.predictor() for name, gp in gps.items()}
+        P = {name: _predictor(gp, failures) for name, gp in gps.items()}
         skip_k = list(range(d)) + [-1] * DYNAMICS_DIM
         forward = ConcatPredictor([P["forward_k"], *[P[name] for name in d_names]],
                                   skip=skip_k if tv is None else None)

@@ -132,3 +132,46 @@ def test_k_slice_errors_roll_out_held_out_trials():
     assert k_slice_errors(m, data, [7], ks=(13,)) == {"13": None}
     with pytest.raises(ValueError, match="ks"):
         k_slice_errors(m, data, [7], ks=(0,))
+
+
+def test_a_gp_whose_kernel_matrix_is_not_positive_definite_gets_its_noise_raised_and_reported(monkeypatch):
+    """Near-duplicate inputs (trials that execute the same actions again) with a noise
+    variance fitted close to 0: the predictor's Cholesky fails, so ``_predictor`` raises the
+    noise variance tenfold until it succeeds and reports it; NumericalError past 1."""
+    from gpfactors.errors import NumericalError
+    from gpfactors.models.gp.kernels import RBFKernel
+    from gpfactors.models.gp.regression import GPRegression
+    from gpfactors.models.imitation.forward_models import MAX_RAISED_NOISE, _predictor
+
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((30, 2))
+    Y = np.sin(X[:, :1])
+    real = GPRegression.predictor
+    threshold = {"noise": 1e-3}
+
+    def cholesky_fails_below_threshold(self):
+        # stands in for the round-off that makes a near-singular kernel matrix indefinite
+        if float(self.noise_var.detach()) < threshold["noise"]:
+            raise NumericalError(f"{self.name}: kernel matrix (30x30) is not positive definite")
+        return real(self)
+
+    monkeypatch.setattr(GPRegression, "predictor", cholesky_fails_below_threshold)
+    gp = GPRegression(X, Y, RBFKernel(2, lengthscale=np.ones(2)), noise_var=1e-6, name="backward_k")
+    failures = []
+    pred = _predictor(gp, failures)
+    noise = float(gp.noise_var.detach())
+    assert 1e-3 <= noise < 1.1e-2
+    assert len(failures) == 1 and failures[0].startswith("backward_k: noise variance raised from 1e-06 to 0.01")
+    assert "not positive definite" in failures[0]
+    ref = real(gp)  # the real predictor at the raised noise
+    Z = rng.standard_normal((5, 2))
+    np.testing.assert_allclose(pred.mean_var(Z)[0], ref.mean_var(Z)[0], rtol=1e-12)
+    # a GP that is fine keeps its noise and reports nothing
+    ok = GPRegression(X, Y, RBFKernel(2, lengthscale=np.ones(2)), noise_var=0.05, name="forward_d")
+    _predictor(ok, failures)
+    assert len(failures) == 1 and abs(float(ok.noise_var.detach()) - 0.05) < 1e-12
+    # where even the largest noise variance does not help: the error, not a silent fit
+    threshold["noise"] = 10 * MAX_RAISED_NOISE
+    bad = GPRegression(X, Y, RBFKernel(2, lengthscale=np.ones(2)), noise_var=1e-6, name="action")
+    with pytest.raises(NumericalError, match="action"):
+        _predictor(bad, [])
