@@ -21,7 +21,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced]
+        [--no-keep-balanced] [--repeat-check N]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -31,7 +31,8 @@ model's predictive variance with weight W (``MAPSettings.expected_balance``, 1 =
 expected cost). ``--stride K``: control steps per DBN slice (default 3).
 ``--no-keep-balanced``: the closed loop infers every constrained trial, also after one has
 balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
-that trial's actions again).
+that trial's actions again). ``--repeat-check N``: the final motion's joint targets executed
+N more times under sensor noise the loop never drew (column ``repeat_balanced``).
 """
 
 from __future__ import annotations
@@ -71,6 +72,9 @@ def extra(parser):
     parser.add_argument("--expected-balance", type=float, default=None,
                         help="MAP: weight of the balance cost of the forward model's predictive variance "
                              "(MAPSettings.expected_balance; default: ImitationConfig's)")
+    parser.add_argument("--repeat-check", type=int, default=0, metavar="N",
+                        help="after each loop, execute the final motion's joint targets N more times under new "
+                             "sensor-noise seeds and count the full balances (column repeat_balanced; 0 skips)")
     parser.add_argument("--no-keep-balanced", action="store_true",
                         help="closed loop: infer every constrained trial, also after one has balanced "
                              "(LoopSettings.keep_balanced=False)")
@@ -137,6 +141,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         "durations": [t.balance_duration for t in res.trials],
         "push_test": pt,
     }
+    if args.repeat_check and res.state is not None:
+        row["repeat_balanced"] = repeat_check(res.state, args.repeat_check)
     if args.forward_variants and res.state is not None:
         row["forward_variants"] = forward_variants(res.state)
     if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
@@ -151,6 +157,20 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         _, secs = replan_actions(st, t, st.start_state, st.start_joints, plan[t - 1], plan, np.random.default_rng(0))
         row["nbp_replan_s"] = round(secs, 2)
     return row, res
+
+
+def repeat_check(state, n: int) -> int | None:
+    """How many of ``n`` executions of the final motion's joint targets (``choose_final``,
+    open loop, trial indices 1001..1000+n: sensor noise the loop never drew) balance for the
+    whole motion; None where no trial balanced for the whole motion."""
+    from gpfactors.control.imitation_loop import choose_final
+    from gpfactors.control.imitation_trials import execute
+
+    k = choose_final(state)
+    if state.trials[k].balance_duration < state.motion_length:
+        return None
+    _, results = execute(state, [state.actions[k]] * n, list(range(1001, 1001 + n)))
+    return sum(r.balance_duration >= state.motion_length for r in results)
 
 
 #: the forward models of ``--forward-variants``: ForwardModels.fit keywords

@@ -78,7 +78,11 @@ plt.show()
 # `imitation_init` / `imitation_step` are the loop's init/step; the first step runs all
 # bootstrap trials (in parallel), each later step one constrained trial, executed closed
 # loop (the default, section 6): its actions are re-inferred from the measured state after
-# every slice.
+# every slice. Once a trial has balanced for the whole motion, the later constrained trials
+# execute its actions again instead (`LoopSettings.keep_balanced`, on by default: a balanced
+# action sequence balances again under other sensor-noise seeds, where a re-inference
+# moves it out of the narrow set of sequences that balance; BENCHMARKS.md, section
+# imitation).
 
 # %%
 config = ImitationConfig(trials=TrialSettings(bootstrap=BOOTSTRAP, constrained=CONSTRAINED, workers=0 if CI else None),
@@ -94,7 +98,8 @@ while len(state.trials) < BOOTSTRAP + CONSTRAINED:
     for r in records:
         print(f"trial {r.index:2d} {r.phase:11s} balanced {r.balance_duration:2d}/{state.motion_length}  "
               f"sum log P(b|d) {r.balance_loglik:8.1f}  RMS joint error {r.rms_joint_error:.3f} rad  "
-              f"inference {r.inference_seconds:.1f} s, {r.replans} re-inferences")
+              + (f"executes trial {r.kept_from}'s actions again" if r.kept_from is not None else
+                 f"inference {r.inference_seconds:.1f} s, {r.replans} re-inferences"))
 print(f"{len(state.data)} transitions in the data set, {time.perf_counter() - t0:.0f} s")
 
 # %% [markdown]
