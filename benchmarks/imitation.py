@@ -117,6 +117,7 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
     full = [t for t in res.trials if t.balance_duration >= T]
     full_con = [t for t in full if t.phase == "constrained"]
     con = [t for t in res.trials if t.phase == "constrained"]
+    inferred = [t.inference_seconds for t in con if t.kept_from is None]
     pt = summary["push_test"] or {}
     fm = summary["forward_model_error"] or {}
     row = {
@@ -136,7 +137,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         "fm_5": None if fm.get("5") is None else round(fm["5"], 3),
         "fm_10": None if fm.get("10") is None else round(fm["10"], 3),
         "wall_s": round(res.wall_seconds, 1),
-        "inference_s": round(float(np.median([t.inference_seconds for t in con])), 3) if con else None,
+        "inference_s": round(float(np.median(inferred)), 3) if inferred else None,
+        "kept": sum(t.kept_from is not None for t in con),
         "replan_s": None if summary["median_replan_seconds"] is None else round(summary["median_replan_seconds"], 4),
         "durations": [t.balance_duration for t in res.trials],
         "push_test": pt,

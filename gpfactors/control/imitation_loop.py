@@ -80,6 +80,7 @@ __all__ = [
     "kept_trial",
     "execute",
     "held_out_error",
+    "held_out_trials",
     "infer_actions",
     "kinematic_replay",
     "select_action_sequence",
@@ -334,16 +335,27 @@ def kept_trial(state: ImitationState) -> int | None:
     return k if state.trials[k].balance_duration >= state.motion_length else None
 
 
+def held_out_trials(state: ImitationState, held_out: int = 5) -> tuple[list[int], list[int]]:
+    """``held_out_error``'s split, as trial indices: the held-out trials (the last
+    ``held_out`` of those whose actions were inferred or drawn, at most a quarter of them,
+    at least one) and the trials that executed their actions again (left out of the fit too)."""
+    own = [t for t in state.trials if t.kept_from is None]  # kept trials repeat one of these
+    h = max(1, min(int(held_out), len(own) // 4))
+    last = [t.index for t in own[-h:]]
+    return last, [t.index for t in state.trials if t.kept_from in last]
+
+
 def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> dict:
     """The forward model's k-slice prediction error (``k_slice_errors``) on the last
-    ``held_out`` trials (at most a quarter of them, at least one), with the GPs refitted to
-    the other trials' data (the final hyperparameters, a training subset of at most
-    ``forward_model.max_points``). Returns ``{str(k): rms}``."""
+    ``held_out`` trials whose actions were inferred or drawn (at most a quarter of those
+    trials, at least one), with the GPs refitted to the data of the trials that are neither
+    those nor executions of their actions again (``TrialRecord.kept_from``; the final
+    hyperparameters, a training subset of at most ``forward_model.max_points``). Returns
+    ``{str(k): rms}``."""
     if state.models is None or len(state.trials) < 2:
         raise ValueError("state: the held-out error needs a fitted model and at least 2 trials")
-    h = max(1, min(int(held_out), len(state.trials) // 4))
-    last = [t.index for t in state.trials[-h:]]
-    keep = np.nonzero(~np.isin(state.data.trial, last))[0]
+    last, copies = held_out_trials(state, held_out)
+    keep = np.nonzero(~np.isin(state.data.trial, last + copies))[0]
     fm = state.config.forward_model
     rng = np.random.default_rng(np.random.SeedSequence([state.seed, 17]))
     train = training_subset(state.data.subset(keep), fm.max_points, rng)

@@ -9,8 +9,8 @@ from imitation_setup import TINY, squat_demos
 from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
                                            run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
-from gpfactors.control.imitation_loop import (choose_final, held_out_error, imitation_init, imitation_step,
-                                              kept_trial, run_imitation)
+from gpfactors.control.imitation_loop import (choose_final, held_out_error, held_out_trials, imitation_init,
+                                              imitation_step, kept_trial, run_imitation)
 from gpfactors.models.imitation.config import ImitationConfig, LoopSettings
 from gpfactors.models.imitation.planning import infer_actions, replan_actions
 from gpfactors.models.imitation.records import trial_states
@@ -196,6 +196,13 @@ def test_a_trial_balanced_for_the_whole_motion_is_executed_again(demos):
         np.testing.assert_array_equal(state.targets[-1], state.targets[k])
         ref = run_trial(state.targets[k], seed=trial_seed(5, rec.index), stop_on_fall=True)
         assert ref.balance_duration == rec.balance_duration
+    # the held-out forward-model error holds out trials of their own actions, and leaves
+    # their executions again out of the fit
+    last, copies = held_out_trials(state)
+    assert last == [3] and all(state.trials[i - 1].kept_from is None for i in last)
+    assert copies == [t.index for t in state.trials if t.kept_from == 3]
+    err = held_out_error(state)
+    assert set(err) == {"1", "5", "10"} and err["1"] > 0
     # nothing to keep before a trial has balanced for the whole motion, nor with the setting off
     short = replace(state, trials=[replace(t, balance_duration=T - 1) for t in state.trials])
     assert kept_trial(short) is None

@@ -257,10 +257,10 @@ class LoopSettings:
         later constrained trial executes again the actions of the full-balance trial with
         the smallest RMS joint error (no inference, no re-inference; the data still join
         the training set); inference plans the trials until one balances. A balanced
-        action sequence balances again under other trial seeds, while a re-inference
-        moves it (by about 1e-3 in the latent units already) out of the narrow set of
-        sequences that balance; see BENCHMARKS.md, section imitation. False: every
-        constrained trial is inferred. The open loop (the paper's) always infers.
+        action sequence balances again under other sensor-noise seeds, while inferring
+        the next trial afresh moves it out of the narrow set of sequences that balance
+        (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
+        The open loop (the paper's) always infers.
     """
 
     mode: str = "closed"
