@@ -152,8 +152,10 @@ class MAPSettings:
         model's predictive variance (``ExpectedBalanceFactor`` on every slice; 0 leaves it
         out, 1 is the expectation itself): keeps the plan where the forward model knows
         the outcome. MAP only (in the plan and in every closed-loop re-inference); off by
-        default (BENCHMARKS.md, section imitation: with 1 the squat balances 128 of 160
-        constrained trials on 8 seeds against 114, the one-legged balance 13 of 120 against 27).
+        default (BENCHMARKS.md, section imitation: with every constrained trial inferred,
+        ``LoopSettings(keep_balanced=False)``, weight 1 balances the squat in 128 of 160
+        constrained trials on 8 seeds against 114, the one-legged balance in 13 of 120
+        against 27).
     """
 
     variance_scale: float = 0.01
