@@ -4,8 +4,10 @@ Bootstrap trials drawn from the beliefs given the human motion only (executed op
 then constrained trials inferred in the DBN with the balance evidence
 (``gpfactors.control.imitation_loop``). ``--loop closed`` (the default) re-infers the
 remaining slices' actions from the measured state every ``--replan-every`` slices while a
-constrained trial runs (``gpfactors.control.closed_loop``); ``--loop open`` executes each
-plan as it is (the paper's). After learning, ``--push-test N`` (default 10, 0 skips)
+constrained trial runs (``gpfactors.control.closed_loop``) and, once a trial has balanced
+for the whole motion, executes that trial's actions again in the later constrained trials
+(``--no-keep-balanced``: infer every one); ``--loop open`` executes each plan as it is (the
+paper's). After learning, ``--push-test N`` (default 10, 0 skips)
 executes the final motion under N fixed torso pushes in both loop modes.
 
 ``--motion`` is a built-in demonstration (``squat``, ``one-leg``, ``shallow-squat``,
@@ -20,11 +22,12 @@ a whole number of DBN slices (``--stride`` steps each), which ``gpfactors replay
 first), whose balance duration differs. Text and JSON say which (``kinematic_replay_of``).
 
 Outputs: ``--json FILE`` with ``trials`` (``index``, ``phase`` "bootstrap" |
-"constrained", ``balance_duration``, ``balance_loglik``, ``rms_joint_error``, ...),
-``replans``), ``motion_length``, ``loop``, ``constrained_full_balances`` (constrained
-trials balanced for the whole motion), ``median_replan_seconds``, ``forward_model_error``
-(``{"1": e1, "5": e5, "10": e10}``: RMS k-slice prediction error on the last trials, the
-model refitted without them), ``push_test`` (``{"pushes": n, "open_loop_balanced": k1,
+"constrained", ``balance_duration``, ``balance_loglik``, ``rms_joint_error``, ``replans``,
+``kept_from``: the trial whose actions it executed again, ...), ``motion_length``,
+``loop``, ``constrained_full_balances`` (constrained trials balanced for the whole
+motion), ``median_replan_seconds``, ``forward_model_error`` (``{"1": e1, "5": e5, "10":
+e10}``: RMS k-slice prediction error on the last trials of their own actions, the model
+refitted without them), ``push_test`` (``{"pushes": n, "open_loop_balanced": k1,
 "closed_loop_balanced": k2, ...}``, null with ``--push-test 0``),
 ``kinematic_replay_duration``, ``kinematic_replay_of`` (in words: "the
 mean of the 5 time-normalised repetitions of the squat demonstration (seed 0)", with

@@ -15,10 +15,13 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    (``gpfactors.models.imitation.planning.infer_actions``: MAP by default, NBP with
    ``inference="nbp"``), execute the actions, add the data, refit, repeat. Closed loop
    (``LoopSettings(mode="closed")``, the default) re-infers the remaining slices from the
-   measured state while the trial runs (``gpfactors.control.closed_loop``); open loop
-   executes the plan as it is (the paper's).
+   measured state while the trial runs (``gpfactors.control.closed_loop``) and, once a
+   trial has balanced for the whole motion, executes that trial's actions again instead
+   (``LoopSettings.keep_balanced``, ``kept_trial``); open loop executes the plan as it is
+   (the paper's).
 5. After the trials (``run_imitation``): the forward model's k-slice prediction error on
-   the last trials, refitted without them (``forward_model_error``), and the final motion
+   the last trials of their own actions, refitted without them and without the executions
+   of their actions again (``forward_model_error``, ``held_out_trials``), and the final motion
    under a fixed set of torso pushes in both loop modes (``push_test``).
 
 The parts: settings in ``gpfactors.models.imitation.config`` (``ImitationConfig``), trial
@@ -77,11 +80,11 @@ __all__ = [
     "TrialSettings",
     "action_candidates",
     "choose_final",
-    "kept_trial",
     "execute",
     "held_out_error",
     "held_out_trials",
     "infer_actions",
+    "kept_trial",
     "kinematic_replay",
     "select_action_sequence",
     "slice_targets",

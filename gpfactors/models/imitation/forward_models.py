@@ -59,6 +59,8 @@ def _predictor(gp: GPRegression, failures: list | None = None):
         return gp.predictor()
     except NumericalError as err:
         first, message = float(gp.noise_var.detach()), str(err)
+        if first >= MAX_RAISED_NOISE:
+            raise
     noise = first
     while True:
         noise = min(10.0 * max(noise, 1e-12), MAX_RAISED_NOISE)
