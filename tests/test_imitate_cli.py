@@ -119,3 +119,21 @@ def test_a_truncated_human_motion_is_labelled():
         "the mean of the 5 time-normalised repetitions of the squat demonstration (seed 0)")
     assert kinematic_replay_of("x.json", "joint_trajectory", None, 0, 22, 21) == (
         "the first 21 of 22 steps of the joint-trajectory file x.json")
+
+
+@pytest.mark.slow
+def test_imitate_keeps_a_balanced_trial_by_default(tmp_path, capsys):
+    """Without --no-keep-balanced, a constrained trial after a full balance executes that
+    trial's actions again: kept_from in the JSON, no re-inference, and the summary line says so."""
+    motion = save_joint_trajectory(tmp_path / "short_squat.json",
+                                   make_demonstration("squat", seed=0, length=21).repetitions[0])
+    rc = main(["imitate", "--motion", str(motion), "--bootstrap", "2", "--trials", "1", "--workers", "0",
+               "--push-test", "0", "--no-progress", "--json", str(tmp_path / "log.json")])
+    assert rc == 0
+    log = json.loads((tmp_path / "log.json").read_text())
+    assert log["settings"]["keep_balanced"] is True
+    boot = [t for t in log["trials"] if t["phase"] == "bootstrap"]
+    assert any(t["balance_duration"] == 21 for t in boot)  # the short squat's bootstrap balances
+    con = log["trials"][-1]
+    assert con["kept_from"] in [t["index"] for t in boot if t["balance_duration"] == 21] and con["replans"] == 0
+    assert f"1 executed the actions of trial {con['kept_from']} again" in capsys.readouterr().out

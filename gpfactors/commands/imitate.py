@@ -202,9 +202,12 @@ def run(args) -> int:
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "
           f"final trial {result.final_trial} (RMS joint error {summary['final_rms_joint_error']:.3f} rad)")
+    kept = [t["kept_from"] for t in summary["trials"] if t["kept_from"] is not None]
     print(f"{args.loop} loop: {summary['constrained_full_balances']} of {args.trials} constrained trials balanced for "
-          f"the whole motion" + (f"; median re-inference {summary['median_replan_seconds']:.3f} s"
-                                 if summary["median_replan_seconds"] is not None else ""))
+          f"the whole motion" + (f"; {len(kept)} executed the actions of trial "
+                                 f"{', '.join(map(str, sorted(set(kept))))} again" if kept else "")
+          + (f"; median re-inference {summary['median_replan_seconds']:.3f} s"
+             if summary["median_replan_seconds"] is not None else ""))
     if summary["push_test"] is not None:
         pt = summary["push_test"]
         print(f"push test ({pt['pushes']} pushes of {pt['impulse']:g} N s): balanced open loop {pt['open_loop_balanced']}, "
