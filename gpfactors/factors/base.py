@@ -258,6 +258,16 @@ def repeat_block(block: np.ndarray, count: int) -> np.ndarray:
     return block[None] if count == 1 else np.broadcast_to(block, (count, *block.shape))
 
 
+def with_control(parts: Sequence[np.ndarray], control: np.ndarray) -> np.ndarray:
+    """``[parts..., control]`` as one ``(S, q)`` array of GP inputs: ``parts`` of ``(S, k_i)``,
+    ``control: (S or 1, u)`` (one row is repeated for every S; u = 0 appends nothing)."""
+    parts = list(parts)
+    if control.shape[1]:
+        S = parts[0].shape[0]
+        parts.append(control if control.shape[0] == S else repeat_block(control[0], S))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+
+
 def stack_signature(factor) -> tuple | None:
     """The stacking signature of ``factor`` (any gtsam factor), or None if it cannot stack.
 

@@ -20,7 +20,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor
+from gpfactors.errors import NumericalError
+from gpfactors.factors.base import BatchedFactor, with_control
 from gpfactors.factors.validation import as_key, as_positive, as_vector, check_predictor
 
 __all__ = ["ExpectedBalanceFactor"]
@@ -78,19 +79,13 @@ class ExpectedBalanceFactor(BatchedFactor):
         return self.residual_rows(batch, self._rows, jacobians)
 
     def residual_rows(self, batch: Mapping[int, np.ndarray], rows, jacobians: bool = False):
-        parts = [batch[self.state], batch[self.action]]
-        if self.control.size:
-            c, S = rows["control"], parts[0].shape[0]
-            parts.append(c if c.shape[0] == S else np.broadcast_to(c[0], (S, c.shape[1])))
-        Z = np.hstack(parts)
+        Z = with_control([batch[self.state], batch[self.action]], rows["control"])
         if jacobians:
             _, var, _, dvar = self.predictor.mean_var_jacobian(Z)
         else:
             _, var = self.predictor.mean_var(Z)
         cost = var[:, self.indices] @ self._w  # (S,)
         if not np.all(np.isfinite(cost)) or np.any(cost < 0):
-            from gpfactors.errors import NumericalError
-
             raise NumericalError("ExpectedBalanceFactor: the forward model's predictive variance is not finite "
                                  "and non-negative")
         r = np.sqrt(cost)[:, None]

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from gpfactors.factors.base import BatchedFactor, as_generator, key_name, repeat_block
+from gpfactors.factors.base import BatchedFactor, as_generator, key_name, with_control
 from gpfactors.factors.validation import as_key, as_vector, check_prediction, check_predictor, distinct_keys
 
 
@@ -118,12 +118,7 @@ class GPDynamicsFactor(BatchedFactor):
     def gp_inputs(self, batch: Mapping[int, np.ndarray], control: np.ndarray | None = None) -> np.ndarray:
         """The GP inputs ``Z: (S, q)`` of a (validated) batch (``control: (S or 1, u)``,
         default this factor's)."""
-        parts = [batch[k] for k in self.inputs]
-        if self.control.shape[0]:
-            S = parts[0].shape[0]
-            control = self.control[None] if control is None else control
-            parts.append(control if control.shape[0] == S else repeat_block(control[0], S))
-        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+        return with_control([batch[k] for k in self.inputs], self.control[None] if control is None else control)
 
     def stack_key(self):
         return (id(self.predictor), self.input_dims, self.control.shape[0], self._base_index)
