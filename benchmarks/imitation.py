@@ -21,7 +21,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--repeat-check N]
+        [--no-keep-balanced] [--repeat-check N] [--rank-check N]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -33,6 +33,12 @@ expected cost). ``--stride K``: control steps per DBN slice (default 3).
 balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
 that trial's actions again). ``--repeat-check N``: the final motion's joint targets executed
 N more times under sensor noise the loop never drew (column ``repeat_balanced``).
+``--rank-check N``: does the final forward model rank action sequences by the balance they
+reach? N draws around the longest-balanced trial (its actions plus 0.3 times a deviation of
+the beliefs), each scored by the balance log-likelihood of the forward GP's mean rollout and
+executed (column ``rank_check``: Spearman correlation of score and balance duration, full
+balances among all N and among the best-scored quarter; the same correlation over the loop's
+own trials, ``in_sample``).
 """
 
 from __future__ import annotations
@@ -75,6 +81,9 @@ def extra(parser):
     parser.add_argument("--repeat-check", type=int, default=0, metavar="N",
                         help="after each loop, execute the final motion's joint targets N more times under new "
                              "sensor-noise seeds and count the full balances (column repeat_balanced; 0 skips)")
+    parser.add_argument("--rank-check", type=int, default=0, metavar="N",
+                        help="after each loop, score N draws around the best trial by the forward GP's predicted "
+                             "balance, execute them and correlate (column rank_check; 0 skips)")
     parser.add_argument("--no-keep-balanced", action="store_true",
                         help="closed loop: infer every constrained trial, also after one has balanced "
                              "(LoopSettings.keep_balanced=False)")
@@ -145,6 +154,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
     }
     if args.repeat_check and res.state is not None:
         row["repeat_balanced"] = repeat_check(res.state, args.repeat_check)
+    if args.rank_check and res.state is not None:
+        row["rank_check"] = rank_check(res.state, args.rank_check)
     if args.forward_variants and res.state is not None:
         row["forward_variants"] = forward_variants(res.state)
     if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
@@ -173,6 +184,46 @@ def repeat_check(state, n: int) -> int | None:
         return None
     _, results = execute(state, [state.actions[k]] * n, list(range(1001, 1001 + n)))
     return sum(r.balance_duration >= state.motion_length for r in results)
+
+
+def predicted_balance(state, actions) -> float:
+    """Balance log-likelihood (Eq. 3, per slice) of the forward GP's mean rollout of the slice
+    ``actions: (T, d)`` from the measured start state: the model's own view of their balance."""
+    from gpfactors.models.imitation.records import balance_loglik
+
+    S = state.models.rollout(state.start_state, actions)
+    return balance_loglik(S[:, state.config.n_components:], state.config.noise.balance, S.shape[0] - 1)
+
+
+def rank_check(state, n: int, scale: float = 0.3) -> dict:
+    """``--rank-check``: n draws around the longest-balanced trial (``best_trial``; its actions
+    plus ``scale`` times a deviation of the kinematic posterior), scored by
+    ``predicted_balance`` and executed open loop (trial indices 2001..2000+n). Returns the
+    Spearman correlation of score and balance duration (``spearman``), the full balances
+    among all draws (``full``) and among the best-scored quarter (``full_top_quarter``, of
+    ``top``), and the Spearman correlation over the loop's own trials whose actions were
+    inferred or drawn (``in_sample``)."""
+    from scipy.stats import spearmanr
+
+    from gpfactors.control.imitation_trials import execute
+    from gpfactors.models.imitation.dbn import sample_kinematic_posterior
+    from gpfactors.models.imitation.planning import best_trial
+
+    b = best_trial(state.trials)
+    rng = np.random.default_rng(np.random.SeedSequence([state.seed, 98]))
+    dev = sample_kinematic_posterior(np.zeros_like(state.prior_mean), state.prior_chol, n, rng, scale=scale)
+    draws = [state.actions[b] + d for d in dev]
+    score = np.array([predicted_balance(state, a) for a in draws])
+    _, results = execute(state, draws, list(range(2001, 2001 + n)))
+    dur = np.array([r.balance_duration for r in results])
+    top = max(1, n // 4)
+    own = [i for i, t in enumerate(state.trials) if t.kept_from is None]
+    own_score = [predicted_balance(state, state.actions[i]) for i in own]
+    own_dur = [state.trials[i].balance_duration for i in own]
+    return {"n": n, "around": state.trials[b].index, "spearman": round(float(spearmanr(score, dur).statistic), 3),
+            "full": int(np.sum(dur >= state.motion_length)), "top": top,
+            "full_top_quarter": int(np.sum(dur[np.argsort(-score)[:top]] >= state.motion_length)),
+            "in_sample": round(float(spearmanr(own_score, own_dur).statistic), 3)}
 
 
 #: the forward models of ``--forward-variants``: ForwardModels.fit keywords

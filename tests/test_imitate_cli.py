@@ -137,3 +137,12 @@ def test_imitate_keeps_a_balanced_trial_by_default(tmp_path, capsys):
     con = log["trials"][-1]
     assert con["kept_from"] in [t["index"] for t in boot if t["balance_duration"] == 21] and con["replans"] == 0
     assert f"1 executed the actions of trial {con['kept_from']} again" in capsys.readouterr().out
+
+
+def test_the_loop_choices_are_the_librarys():
+    """The verb's module keeps ``--loop``'s choices as a literal (it imports no library code
+    until it runs): they must be ``LoopSettings``' modes."""
+    from gpfactors.commands import imitate
+    from gpfactors.models.imitation.config import LOOP_MODES
+
+    assert imitate.LOOP_MODES == LOOP_MODES
