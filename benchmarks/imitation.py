@@ -43,6 +43,7 @@ own trials, ``in_sample``).
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import asdict, replace
 
@@ -288,6 +289,11 @@ def targets(rows, n_boot):
 
 def main():
     args = parse_args("imitation", __doc__.splitlines()[0], extra)
+    for flag, v in (("--repeat-check", args.repeat_check), ("--rank-check", args.rank_check)):
+        if v < 0 or (flag == "--rank-check" and v == 1):
+            print(f"benchmarks/imitation.py: {flag}: expected 0 or a count of at least "
+                  f"{2 if flag == '--rank-check' else 1}, got {v}", file=sys.stderr)
+            return 2
     from gpfactors.models.gp.threads import limited_threads
     from gpfactors.sim.motions import load_demonstrations
 
@@ -331,7 +337,8 @@ def main():
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
                            "inference": config.inference, "loops": loops, "config": cfg, "targets": met,
                            "total_seconds": total})
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
