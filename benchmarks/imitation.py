@@ -21,7 +21,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--repeat-check N] [--rank-check N]
+        [--no-keep-balanced] [--repeat-check N] [--rank-check N] [--push-oracle K]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -39,6 +39,12 @@ the beliefs), each scored by the balance log-likelihood of the forward GP's mean
 executed (column ``rank_check``: Spearman correlation of score and balance duration, full
 balances among all N and among the best-scored quarter; the same correlation over the loop's
 own trials, ``in_sample``).
+``--push-oracle K``: for every push of the push test (``closed_loop.push_schedule(10, T)``)
+under which the final motion falls open loop, K random plans per scale (1 and 4 times the
+beliefs' std) that change the final actions from the push's slice on, executed open loop
+under the same push and sensor noise (column ``push_oracle``: of the pushes the open loop
+falls under, how many any of these plans survives; the longest balance of each): a bound,
+by search, on what re-planning in the DBN's action space can recover.
 """
 
 from __future__ import annotations
@@ -85,6 +91,9 @@ def extra(parser):
     parser.add_argument("--rank-check", type=int, default=0, metavar="N",
                         help="after each loop, score N draws around the best trial by the forward GP's predicted "
                              "balance, execute them and correlate (column rank_check; 0 skips)")
+    parser.add_argument("--push-oracle", type=int, default=0, metavar="K",
+                        help="after each loop, K random plans per scale after each push the final motion falls "
+                             "under, executed open loop (column push_oracle; 0 skips)")
     parser.add_argument("--no-keep-balanced", action="store_true",
                         help="closed loop: infer every constrained trial, also after one has balanced "
                              "(LoopSettings.keep_balanced=False)")
@@ -157,6 +166,8 @@ def run_one(motion, demos, seed, args, n_boot, n_con, loop):
         row["repeat_balanced"] = repeat_check(res.state, args.repeat_check)
     if args.rank_check and res.state is not None:
         row["rank_check"] = rank_check(res.state, args.rank_check)
+    if args.push_oracle and res.state is not None:
+        row["push_oracle"] = push_oracle(res.state, args.push_oracle)
     if args.forward_variants and res.state is not None:
         row["forward_variants"] = forward_variants(res.state)
     if args.nbp_timing and res.state is not None and res.state.config.inference != "nbp":
@@ -227,6 +238,49 @@ def rank_check(state, n: int, scale: float = 0.3) -> dict:
             "in_sample": round(float(spearmanr(own_score, own_dur).statistic), 3)}
 
 
+def push_oracle(state, k: int, scales=(1.0, 4.0), n_pushes: int = 10) -> dict:
+    """``--push-oracle``: the final motion (``choose_final``) under each push of
+    ``push_schedule(n_pushes, T)`` open loop (sensor-noise seed ``trial_seed(seed, 1000 + i)``,
+    as ``push_test``); under every push it falls under, ``k`` plans per scale: the final
+    actions plus ``scale`` times a deviation of the kinematic posterior on the slices from
+    the push's on (the slices before it unchanged), executed open loop under the same push
+    and seed. Returns ``{"pushes", "open_loop_balanced", "falling", "recovered"}`` (pushes
+    under which at least one plan balanced for the whole motion), ``"per_push"``: for each
+    falling push its step, the open loop's balance duration and the longest of the plans'."""
+    from gpfactors.control.closed_loop import push_schedule
+    from gpfactors.control.imitation_loop import choose_final
+    from gpfactors.control.imitation_trials import trial_seed
+    from gpfactors.models.imitation.dbn import sample_kinematic_posterior
+    from gpfactors.models.imitation.records import slice_targets
+    from gpfactors.sim.trials import run_trial
+
+    cfg, T = state.config, state.motion_length
+    final = state.actions[choose_final(state)]
+
+    def run(actions, push, seed):
+        return run_trial(slice_targets(state.space, actions, state.start_pose, cfg.stride), seed=seed,
+                         noise=cfg.trials.sensor_noise, stop_on_fall=True,
+                         push=(push.step, np.asarray(push.force))).balance_duration
+
+    per_push, held = [], 0
+    for i, p in enumerate(push_schedule(n_pushes, T)):
+        seed = trial_seed(state.seed, 1000 + i)
+        base = run(final, p, seed)
+        if base >= T:
+            held += 1
+            continue
+        best = 0
+        for j, scale in enumerate(scales):
+            rng = np.random.default_rng(np.random.SeedSequence([state.seed, 77, i, j]))
+            dev = sample_kinematic_posterior(np.zeros_like(state.prior_mean), state.prior_chol, k, rng, scale=scale)
+            dev[:, :p.step // cfg.stride + 1] = 0.0   # targets up to the push's slice are already executed
+            best = max([best] + [run(final + d, p, seed) for d in dev])
+        per_push.append({"step": p.step, "open_loop": int(base), "best_plan": int(best)})
+    return {"pushes": n_pushes, "open_loop_balanced": held, "falling": len(per_push),
+            "recovered": sum(r["best_plan"] >= T for r in per_push), "plans_per_push": k * len(scales),
+            "per_push": per_push}
+
+
 #: the forward models of ``--forward-variants``: ForwardModels.fit keywords
 FORWARD_VARIANTS = {"plain": {}, "phase": {"phase": True}, "local_linear": {"local_linear": (2.0, 10.0)}}
 
@@ -289,7 +343,8 @@ def targets(rows, n_boot):
 
 def main():
     args = parse_args("imitation", __doc__.splitlines()[0], extra)
-    for flag, v in (("--repeat-check", args.repeat_check), ("--rank-check", args.rank_check)):
+    for flag, v in (("--repeat-check", args.repeat_check), ("--rank-check", args.rank_check),
+                    ("--push-oracle", args.push_oracle)):
         if v < 0 or (flag == "--rank-check" and v == 1):
             print(f"benchmarks/imitation.py: {flag}: expected 0 or a count of at least "
                   f"{2 if flag == '--rank-check' else 1}, got {v}", file=sys.stderr)
