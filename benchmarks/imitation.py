@@ -207,6 +207,15 @@ def predicted_balance(state, actions) -> float:
     return balance_loglik(S[:, state.config.n_components:], state.config.noise.balance, S.shape[0] - 1)
 
 
+def deviations(state, n: int, scale: float, seed) -> np.ndarray:
+    """``n`` zero-mean draws ``(n, T, d)`` of the kinematic posterior's deviation, its std
+    times ``scale``, from ``SeedSequence(seed)``: the perturbations of an action sequence."""
+    from gpfactors.models.imitation.dbn import sample_kinematic_posterior
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    return sample_kinematic_posterior(np.zeros_like(state.prior_mean), state.prior_chol, n, rng, scale=scale)
+
+
 def rank_check(state, n: int, scale: float = 0.3) -> dict:
     """``--rank-check``: n draws around the longest-balanced trial (``best_trial``; its actions
     plus ``scale`` times a deviation of the kinematic posterior), scored by
@@ -218,13 +227,10 @@ def rank_check(state, n: int, scale: float = 0.3) -> dict:
     from scipy.stats import spearmanr
 
     from gpfactors.control.imitation_trials import execute
-    from gpfactors.models.imitation.dbn import sample_kinematic_posterior
     from gpfactors.models.imitation.planning import best_trial
 
     b = best_trial(state.trials)
-    rng = np.random.default_rng(np.random.SeedSequence([state.seed, 98]))
-    dev = sample_kinematic_posterior(np.zeros_like(state.prior_mean), state.prior_chol, n, rng, scale=scale)
-    draws = [state.actions[b] + d for d in dev]
+    draws = [state.actions[b] + d for d in deviations(state, n, scale, [state.seed, 98])]
     score = np.array([predicted_balance(state, a) for a in draws])
     _, results = execute(state, draws, list(range(2001, 2001 + n)))
     dur = np.array([r.balance_duration for r in results])
@@ -250,7 +256,6 @@ def push_oracle(state, k: int, scales=(1.0, 4.0), n_pushes: int = 10) -> dict:
     from gpfactors.control.closed_loop import push_schedule
     from gpfactors.control.imitation_loop import choose_final
     from gpfactors.control.imitation_trials import trial_seed
-    from gpfactors.models.imitation.dbn import sample_kinematic_posterior
     from gpfactors.models.imitation.records import slice_targets
     from gpfactors.sim.trials import run_trial
 
@@ -271,8 +276,7 @@ def push_oracle(state, k: int, scales=(1.0, 4.0), n_pushes: int = 10) -> dict:
             continue
         best = 0
         for j, scale in enumerate(scales):
-            rng = np.random.default_rng(np.random.SeedSequence([state.seed, 77, i, j]))
-            dev = sample_kinematic_posterior(np.zeros_like(state.prior_mean), state.prior_chol, k, rng, scale=scale)
+            dev = deviations(state, k, scale, [state.seed, 77, i, j])
             dev[:, :p.step // cfg.stride + 1] = 0.0   # targets up to the push's slice are already executed
             best = max([best] + [run(final + d, p, seed) for d in dev])
         per_push.append({"step": p.step, "open_loop": int(base), "best_plan": int(best)})
@@ -343,11 +347,12 @@ def targets(rows, n_boot):
 
 def main():
     args = parse_args("imitation", __doc__.splitlines()[0], extra)
-    for flag, v in (("--repeat-check", args.repeat_check), ("--rank-check", args.rank_check),
-                    ("--push-oracle", args.push_oracle)):
-        if v < 0 or (flag == "--rank-check" and v == 1):
-            print(f"benchmarks/imitation.py: {flag}: expected 0 or a count of at least "
-                  f"{2 if flag == '--rank-check' else 1}, got {v}", file=sys.stderr)
+    # the least count of each (a rank correlation needs 2 draws); 0 skips
+    for flag, v, least in (("--repeat-check", args.repeat_check, 1), ("--rank-check", args.rank_check, 2),
+                           ("--push-oracle", args.push_oracle, 1)):
+        if v != 0 and v < least:
+            print(f"benchmarks/imitation.py: {flag}: expected 0 or a count of at least {least}, got {v}",
+                  file=sys.stderr)
             return 2
     from gpfactors.models.gp.threads import limited_threads
     from gpfactors.sim.motions import load_demonstrations
