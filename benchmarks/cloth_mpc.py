@@ -25,6 +25,13 @@ jobs slow the wall time, much less the CPU time); ``plan_cost`` the median cost 
 plans under the model (the same formula for both solvers).
 ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
 MPPI with fewer samples.
+
+``--limits``: instead, what limits *track* (CGPDM and MoCGPDM, sampling solver): the
+closed loop in the mismatched world and in the nominal one (the model's own cloth), the
+controller's plan in the model's own world (``open_loop_plan_model_corner_rms_m``: the
+model as the world, where the model is exact), and each model's k-step prediction of the
+reference's lower corners under the reference's own controls (``prediction_corner_rms``,
+k = 1, 5, 10).
 """
 
 from __future__ import annotations
@@ -46,7 +53,7 @@ import numpy as np  # noqa: E402
 from gpfactors.control.cloth_mpc import MPCOptions  # noqa: E402
 from gpfactors.control.cloth_mpc_data import simulate_paths  # noqa: E402
 from gpfactors.control.cloth_mpc_plant import ClothPlant  # noqa: E402
-from gpfactors.control.cloth_mpc_tasks import run_task  # noqa: E402
+from gpfactors.control.cloth_mpc_tasks import prediction_corner_rms, run_task  # noqa: E402
 from gpfactors.models.gp.threads import limited_threads  # noqa: E402
 
 MISMATCH = {"mass": 1.3, "stiffness": 0.7, "damping": 1.0}
@@ -60,6 +67,9 @@ def _extra(parser):
                         help="seed of the reference swings (default: %(default)s; training uses seeds 1 and 2)")
     parser.add_argument("--amplitude", choices=["large", "small"], default="large",
                         help="swing preset of the training swings and the references (default: %(default)s)")
+    parser.add_argument("--limits", action="store_true",
+                        help="measure what limits track instead (module docstring): both worlds, the plan in the "
+                             "model's own world, the models' k-step predictions")
 
 
 def settings(quick: bool, amplitude: str = "large") -> dict:
@@ -123,6 +133,12 @@ def main() -> int:
     plants, train_info = train_models(s, args.cache, data)
     refs = simulate_paths("swing", n_refs, seed=args.reference_seed, n_steps=s["ref_steps"], amplitude=s["swings"][2])
     base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
+    if args.limits:
+        rows = limit_rows(plants, refs, base)
+        write_json(args.json, {"quick": args.quick, "settings": s, "mismatch": MISMATCH, "references": n_refs,
+                               "reference_seed": args.reference_seed, "training": train_info, "limits": rows,
+                               "loadavg": os.getloadavg()[0], "wall_s": time.perf_counter() - t_start})
+        return 0
     cases = []
     for task in ("track", "reach"):
         for model, solver, observe, noise in (("cgpdm", "sampling", None, 0.0), ("cgpdm", "graph", None, 0.0),
@@ -163,6 +179,38 @@ def main() -> int:
                            "training": train_info, "rows": rows, "targets": targets,
                            "loadavg": os.getloadavg()[0], "wall_s": time.perf_counter() - t_start})
     return 0
+
+
+PREDICTION_STEPS = (1, 5, 10)
+
+
+def limit_rows(plants: dict, refs, base: MPCOptions) -> list[dict]:
+    """``--limits``: per GP model and reference, *track* closed loop in the mismatched and
+    in the nominal world, the plan in the model's own world and the k-step predictions
+    (metres), printed as a table."""
+    rows = []
+    for model in ("cgpdm", "mocgpdm"):
+        for ref in refs:
+            row = {"model": model, "reference": ref.index}
+            for world, mismatch in (("mismatched", MISMATCH), ("nominal", None)):
+                with limited_threads(1):
+                    r = run_task(plants[model], ref.states, ref.controls, "track", base, mismatch=mismatch,
+                                 seed=ref.index)
+                for key in ("corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m"):
+                    row[f"{world}_{key}"] = r[key]
+                if mismatch is None:  # the model's world, started from the nominal cloth at rest
+                    row["plan_in_model_corner_rms_m"] = r["open_loop_plan_model_corner_rms_m"]
+            pred = prediction_corner_rms(plants[model], ref.states, ref.controls, PREDICTION_STEPS)
+            row.update({f"prediction_{k}_corner_rms_m": v for k, v in pred.items()})
+            rows.append(row)
+            print(f"{model:8s} reference {ref.index}: closed loop {1000 * row['mismatched_corner_rms_m']:.2f} mm "
+                  f"mismatched, {1000 * row['nominal_corner_rms_m']:.2f} mm nominal; plan in the model "
+                  f"{1000 * row['plan_in_model_corner_rms_m']:.2f} mm; predictions k = "
+                  + " / ".join(f"{1000 * v:.2f}" for v in pred.values()) + " mm", flush=True)
+    print_table(rows, ["model", "reference", "mismatched_corner_rms_m", "nominal_corner_rms_m",
+                       "nominal_replay_corner_rms_m", "plan_in_model_corner_rms_m"]
+                + [f"prediction_{k}_corner_rms_m" for k in PREDICTION_STEPS])
+    return rows
 
 
 def check_targets(rows) -> dict:

@@ -15,7 +15,9 @@ observation on, no feedback after it, then executed in the world). Its figures
 - ``corner_rms_m``: RMS distance (metres) of the executed lower corners to the
   reference's over steps 1 .. T-1 (*track*), or to the target over the last second
   (*reach*); ``replay_corner_rms_m`` and ``open_loop_plan_corner_rms_m`` the same for
-  the replay and the open-loop plan;
+  the replay and the open-loop plan; ``open_loop_plan_model_corner_rms_m`` the same for
+  the open-loop plan in the model's own world, before it is executed (what the
+  controller achieves where the model is exact);
 - ``tracking_error`` / ``replay_error``: Eq. 21's per-step relative error (%) of the
   whole executed state against the reference's (*track*: step by step over 1 .. T-1;
   *reach*: against the reference's final state over the last second);
@@ -23,6 +25,9 @@ observation on, no feedback after it, then executed in the world). Its figures
   CPU time, less sensitive to other jobs on the machine; ``plan_cost``: the median cost
   of the solver's plans, in the units of the cost in :mod:`gpfactors.control.cloth_mpc`);
   ``solver``, ``horizon``, ``mismatch``.
+
+:func:`prediction_corner_rms` measures what a model predicts of a trajectory: the RMS
+error of its k-step prediction of the lower corners, given the trajectory's own controls.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ __all__ = [
     "lower_corners",
     "observed_mask",
     "parse_mismatch",
+    "prediction_corner_rms",
     "run_task",
     "world_params",
 ]
@@ -124,6 +130,38 @@ def corner_rms(executed, wanted) -> float:
     return float(np.sqrt((diff ** 2).sum(2).mean()))
 
 
+def prediction_corner_rms(plant, states, controls, steps=(1, 5, 10)) -> dict[int, float]:
+    """How well ``plant`` predicts a trajectory ``states: (T, D)`` (all nodes observed)
+    driven by ``controls: (T, 6)``: for each k in ``steps``, the RMS distance (metres) of
+    the lower corners predicted k steps ahead to those of ``states``. Every prediction
+    starts from the encoded states t-1 and t (:meth:`ClothPlant.encode`, as the controller
+    sees them) and rolls the mean forward under the controls of steps t .. t+k-1, for
+    every t with t + k < T -> ``{k: rms}``. ValueError naming ``steps`` or ``states``."""
+    states = np.asarray(states, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64)
+    if states.ndim != 2 or states.shape[1] != plant.D:
+        raise ValueError(f"states: expected (T, {plant.D}), got {states.shape}")
+    if controls.shape != (states.shape[0], 6):
+        raise ValueError(f"controls: expected ({states.shape[0]}, 6), got {controls.shape}")
+    T = states.shape[0]
+    ks = [int(k) for k in steps]
+    if not ks or any(k < 1 or k > T - 2 for k in ks):
+        raise ValueError(f"steps: expected integers in 1..{T - 2} (the trajectory has {T} steps), got {list(steps)}")
+    n = int(round(math.sqrt(plant.D / 3)))
+    corners = states[:, 3 * plant.grasp_node:3 * plant.grasp_node + 3] if plant.grasp_node is not None else None
+    X = plant.encode(plant.normalise(states, corners))
+    V = plant.reduce(controls)
+    lower = lower_corners(states, n)
+    out = {}
+    for k in ks:
+        t = np.arange(1, T - k)  # predictions from (t-1, t) of steps t+1 .. t+k
+        pred = plant.rollout(X[t - 1], X[t], np.stack([V[i:i + k] for i in t]))[:, -1]
+        at = t + k
+        offsets = plant.corner_offsets(corners[at]) if corners is not None else 0.0
+        out[k] = corner_rms(plant.readout(pred) + offsets, lower[at])
+    return out
+
+
 def _figures(task: str, states, ref_states, n_side: int, hz: float):
     lower, ref_lower = lower_corners(states, n_side), lower_corners(ref_states, n_side)
     if task == "track":
@@ -192,8 +230,9 @@ def run_task(plant, reference_states, reference_controls, task: str = "track", o
             executed = run_episode(world, T, controls=plan.controls)
         episodes["open_loop_plan"] = executed
         out["open_loop_plan_corner_rms_m"] = _figures(task, executed.states, ref, n, params.control_hz)[0]
+        out["open_loop_plan_model_corner_rms_m"] = _figures(task, plan.states, ref, n, params.control_hz)[0]
     else:
-        out["open_loop_plan_corner_rms_m"] = None
+        out["open_loop_plan_corner_rms_m"] = out["open_loop_plan_model_corner_rms_m"] = None
     out["step_ms"] = float(np.median(mpc.step_ms))
     out["step_cpu_ms"] = float(np.median(mpc.step_cpu_ms))
     out["plan_cost"] = float(np.median(mpc.plan_cost))

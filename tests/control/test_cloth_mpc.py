@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 from mpc_model import reference, tiny_model
 
-from gpfactors.control.cloth_mpc import MPCController, MPCOptions, SimWorld
+from gpfactors.control.cloth_mpc import ModelWorld, MPCController, MPCOptions, SimWorld, run_episode
 from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
 from gpfactors.control.cloth_mpc_plant import ClothPlant
-from gpfactors.control.cloth_mpc_tasks import lower_corners, observed_mask, parse_mismatch, run_task
+from gpfactors.control.cloth_mpc_tasks import (lower_corners, observed_mask, parse_mismatch, prediction_corner_rms,
+                                                run_task)
 from gpfactors.models.gp.threads import limited_threads
-from gpfactors.sim.cloth import ClothBlowUpError
+from gpfactors.sim.cloth import ClothBlowUpError, ClothParams
 
 MISMATCH = "mass=1.3,stiffness=0.7"
 KEYS = {"corner_rms_m", "replay_corner_rms_m", "open_loop_plan_corner_rms_m", "tracking_error", "replay_error",
@@ -128,6 +129,7 @@ def test_both_solvers_report_finite_figures_with_the_pinned_keys(plant):
         for key in KEYS - {"solver", "horizon", "mismatch"}:
             assert math.isfinite(r[key]) and r[key] >= 0, (solver, key, r[key])
         assert r["solver"] == solver and r["horizon"] == 5
+        assert math.isfinite(r["open_loop_plan_model_corner_rms_m"]) and r["open_loop_plan_model_corner_rms_m"] >= 0
         assert set(episodes) == {"mpc", "replay", "open_loop_plan"}
         assert episodes["mpc"].states.shape == (15, 192)
 
@@ -216,3 +218,34 @@ def test_linear_latent_plant_runs_the_same_controller():
         r = run_task(lin, ref.states[:10], ref.controls[:10], "track", MPCOptions(samples=16, iterations=1),
                      mismatch=MISMATCH, open_loop=False)
     assert math.isfinite(r["corner_rms_m"])
+
+
+def test_prediction_error_is_zero_on_the_models_own_trajectory_and_not_on_the_cloths():
+    """The linear plant encodes its own observations exactly, so predicting a trajectory
+    its own model made is exact at every k; the PyBullet cloth's trajectory under the
+    same controls is not."""
+    _, _, data = tiny_model()
+    lin = ClothPlant.linear_latent(data, latent_dim=4)
+    ref = reference()
+    T = 14
+    corners = np.stack([ref.states[0, 3 * k:3 * k + 3] for k in ClothParams().corner_nodes])
+    own = run_episode(ModelWorld(lin, ref.states[0], corners), T, controls=ref.controls[:T])
+    exact = prediction_corner_rms(lin, own.states, ref.controls[:T], steps=(1, 4, 10))
+    assert set(exact) == {1, 4, 10}
+    assert max(exact.values()) < 1e-9, exact
+    cloth = prediction_corner_rms(lin, ref.states[:T], ref.controls[:T], steps=(1, 4, 10))
+    assert min(cloth.values()) > 1e-4, cloth
+
+
+def test_prediction_error_names_bad_steps_and_states(plant):
+    ref = reference()
+    with pytest.raises(ValueError, match="^steps:"):
+        prediction_corner_rms(plant, ref.states[:10], ref.controls[:10], steps=(0,))
+    with pytest.raises(ValueError, match="^steps:"):
+        prediction_corner_rms(plant, ref.states[:10], ref.controls[:10], steps=(9,))
+    with pytest.raises(ValueError, match="^states:"):
+        prediction_corner_rms(plant, ref.states[:10, :-3], ref.controls[:10])
+    with pytest.raises(ValueError, match="^controls:"):
+        prediction_corner_rms(plant, ref.states[:10], ref.controls[:9])
+    r = prediction_corner_rms(plant, ref.states[:12], ref.controls[:12], steps=(1, 5))
+    assert all(math.isfinite(v) and v > 0 for v in r.values()), r
