@@ -12,8 +12,9 @@ lower-corner positions and stay. Decisions run with one BLAS thread (many small 
 products, which extra threads only slow down). JSON keys (see
 :mod:`gpfactors.control.cloth_mpc_tasks`): ``corner_rms_m``, ``replay_corner_rms_m``,
 ``open_loop_plan_corner_rms_m``, ``tracking_error``, ``replay_error``, ``step_ms``,
-``solver``, ``horizon``, ``mismatch`` (and ``task``, ``model_type``, ``trajectory``,
-``observe``, ``obs_noise``). ``--out DIR`` holds ``mpc.gif`` (the executed cloth against the
+``solver``, ``horizon``, ``mismatch`` (and ``open_loop_plan_model_corner_rms_m``,
+``step_cpu_ms``, ``plan_cost``, ``task``, ``model_type``, ``trajectory``, ``observe``,
+``obs_noise``). ``--out DIR`` holds ``mpc.gif`` (the executed cloth against the
 reference), ``executed.npz`` (the three runs' states and controls) and ``mpc.json``.
 A cloth that blows up under control is reported as an error (status 1), never as
 numbers.
