@@ -21,7 +21,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--repeat-check N] [--rank-check N] [--push-oracle K]
+        [--no-keep-balanced] [--repeat-check N] [--rank-check N] [--push-oracle K] [--scale-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -45,6 +45,12 @@ beliefs' std) that change the final actions from the push's slice on, executed o
 under the same push and sensor noise (column ``push_oracle``: of the pushes the open loop
 falls under, how many any of these plans survives; the longest balance of each): a bound,
 by search, on what re-planning in the DBN's action space can recover.
+``--scale-check A1,A2,...``: instead of the loops, each clip of ``--clip`` replayed open
+loop with its joint targets scaled towards the standing pose by each factor A (1: the
+clip, 0: standing still), every joint and the legs alone (hips, knees, ankles; the upper
+body keeps the clip's motion): the balance duration, the fall's cause and the RMS joint
+error to the clip over the balanced steps (the loops' ``final_rms``). Whether attenuating
+a clip's motion can keep the balance within the targets' RMS bound.
 """
 
 from __future__ import annotations
@@ -94,6 +100,8 @@ def extra(parser):
     parser.add_argument("--push-oracle", type=int, default=0, metavar="K",
                         help="after each loop, K random plans per scale after each push the final motion falls "
                              "under, executed open loop (column push_oracle; 0 skips)")
+    parser.add_argument("--scale-check", default="", metavar="A1,A2,...",
+                        help="replay each --clip scaled towards standing by each factor (no loops; module docstring)")
     parser.add_argument("--no-keep-balanced", action="store_true",
                         help="closed loop: infer every constrained trial, also after one has balanced "
                              "(LoopSettings.keep_balanced=False)")
@@ -317,6 +325,34 @@ def forward_variants(state) -> dict:
     return out
 
 
+LEG_JOINTS = ("hip", "knee", "ankle")
+
+
+def scale_check(clip: str, factors) -> list[dict]:
+    """``--scale-check``: the clip's kinematic replay scaled towards the standing pose by
+    each factor, all joints and the legs alone -> rows of ``clip, joints, scale,
+    balance, T, fall_cause, rms``."""
+    from gpfactors.sim.humanoid import JOINT_NAMES
+    from gpfactors.sim.motions import load_motion
+    from gpfactors.sim.trials import run_trial, standing_targets
+
+    motion, _ = load_motion(clip)
+    T = motion.shape[0]
+    stand = standing_targets(T)
+    legs = np.array([any(part in name for part in LEG_JOINTS) for name in JOINT_NAMES])
+    rows = []
+    for joints, mask in (("all", np.ones(len(JOINT_NAMES), bool)), ("legs", legs)):
+        for a in factors:
+            targets_ = np.where(mask, stand + a * (motion - stand), motion)
+            r = run_trial(targets_, seed=0)
+            n = r.balance_duration
+            rms = float(np.sqrt(np.mean((r.q[1:n + 1] - motion[:n]) ** 2))) if n else float("nan")
+            rows.append({"clip": clip, "joints": joints, "scale": float(a), "balance": n, "T": T,
+                         "fall_cause": r.fall_cause, "rms": rms})
+            print(rows[-1], flush=True)
+    return rows
+
+
 def targets(rows, n_boot):
     """The issue's targets from the rows (None where no row measures it)."""
     closed = [r for r in rows if r["loop"] == "closed"]
@@ -356,6 +392,20 @@ def main():
             return 2
     from gpfactors.models.gp.threads import limited_threads
     from gpfactors.sim.motions import load_demonstrations
+
+    if args.scale_check:
+        try:
+            factors = [float(a) for a in args.scale_check.split(",")]
+        except ValueError:
+            factors = []
+        if not factors or not all(np.isfinite(a) and 0.0 <= a <= 1.0 for a in factors):
+            print(f"benchmarks/imitation.py: --scale-check: expected comma-separated factors in [0, 1], "
+                  f"got {args.scale_check!r}", file=sys.stderr)
+            return 2
+        rows = [row for clip in args.clip.split(",") if clip for row in scale_check(clip, factors)]
+        print_table(rows, ["clip", "joints", "scale", "balance", "T", "fall_cause", "rms"])
+        write_json(args.json, {"scale_check": rows})
+        return 0
 
     seeds = [0] if args.quick else list(range(6))
     if args.seeds:
