@@ -9,9 +9,13 @@ degrees that end in a hold (``simulate_paths("swing", amplitude="large")``: 2 s 
 then 1.5 s still; 6 x 105 steps, seed 2): the swing presets alone never
 move the corners along x nor let the cloth come to rest, which *reach* needs. Models:
 CGPDM (100 Adam steps + 50 L-BFGS iterations), MoCGPDM (3 loops of 50 Adam steps) and,
-as the same controller's model for comparison, the linear latent baseline, all fitted on
-those trajectories. The trained models are cached under ``--cache`` (default: a folder in
-the system's temp directory) and reused by later runs with the same settings.
+as the same controller's model for comparison, the linear latent baseline, each fitted
+twice: on those trajectories, then on those plus 12 *track* runs of its own controller
+(the first fit's) on large swings of seed 11 in the nominal world
+(:func:`~gpfactors.control.cloth_mpc_tasks.controller_episodes`; the corner motions a
+controller makes, which the paths above never show). The trained models are cached under
+``--cache`` (default: a folder in the system's temp directory) and reused by later runs
+with the same settings.
 
 References: large swings that end in a hold, seed 3 (``--reference-seed``; training uses
 seeds 1 and 2, so a reference is never seen in training), 105 steps
@@ -53,7 +57,7 @@ import numpy as np  # noqa: E402
 from gpfactors.control.cloth_mpc import MPCOptions  # noqa: E402
 from gpfactors.control.cloth_mpc_data import simulate_paths  # noqa: E402
 from gpfactors.control.cloth_mpc_plant import ClothPlant  # noqa: E402
-from gpfactors.control.cloth_mpc_tasks import prediction_corner_rms, run_task  # noqa: E402
+from gpfactors.control.cloth_mpc_tasks import controller_episodes, prediction_corner_rms, run_task  # noqa: E402
 from gpfactors.models.gp.threads import limited_threads  # noqa: E402
 
 MISMATCH = {"mass": 1.3, "stiffness": 0.7, "damping": 1.0}
@@ -72,12 +76,20 @@ def _extra(parser):
                              "model's own world, the models' k-step predictions")
 
 
+#: seed of the swings the controllers track for their training episodes (training data
+#: uses seeds 1 and 2; the references of the figures seed 3 by default)
+EPISODE_SEED = 11
+
+
 def settings(quick: bool, amplitude: str = "large") -> dict:
+    """The benchmark's settings; ``episodes``: (count, seed, steps) of the swings each
+    model's own controller tracks for its refit (:func:`train_models`)."""
     if quick:
         return {"waypoints": (4, 90), "swings": (3, 105, amplitude), "ref_steps": 60, "cgpdm": (60, 30),
-                "mocgpdm": (2, 30), "samples": 64, "iterations": 2}
+                "mocgpdm": (2, 30), "samples": 64, "iterations": 2, "episodes": (1, EPISODE_SEED, 60)}
     return {"waypoints": (8, 90), "swings": (6, 105, amplitude), "ref_steps": 105, "cgpdm": (100, 50),
-            "mocgpdm": (3, 50), "samples": 64, "iterations": 2}
+            "mocgpdm": (3, 50), "samples": 64, "iterations": 2, "episodes": (12, EPISODE_SEED, 105)}
+
 
 
 def training_data(s: dict):
@@ -101,26 +113,44 @@ def _cached(cache: Path, name: str, s: dict, fit):
 
 
 def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
+    """Each model in two fits: on ``data``, then on ``data`` plus its own controller's
+    episodes (:func:`gpfactors.control.cloth_mpc_tasks.controller_episodes`: the first
+    fit's controller tracks ``s["episodes"]`` swings in the nominal world). Returns the
+    refitted plants and, per model, the fits' times, files and the episodes' corner RMS."""
     from gpfactors.models.cloth.cgpdm import CGPDM
     from gpfactors.models.cloth.mocgpdm import MoCGPDM
 
-    def fit_cgpdm():
+    def fit_cgpdm(trajectories):
         m = CGPDM(latent_dim=5)
-        m.fit(data, adam_steps=s["cgpdm"][0], lbfgs_steps=s["cgpdm"][1])
+        m.fit(trajectories, adam_steps=s["cgpdm"][0], lbfgs_steps=s["cgpdm"][1])
         return m
 
-    def fit_mocgpdm():
+    def fit_mocgpdm(trajectories):
         m = MoCGPDM(latent_dim=5, seed=0)
-        m.fit(data, loops=s["mocgpdm"][0], adam_steps=s["mocgpdm"][1])
+        m.fit(trajectories, loops=s["mocgpdm"][0], adam_steps=s["mocgpdm"][1])
         return m
 
+    n_ep, ep_seed, ep_steps = s["episodes"]
+    episode_refs = simulate_paths("swing", n_ep, seed=ep_seed, n_steps=ep_steps, amplitude=s["swings"][2])
+    options = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
     plants, info = {}, {}
-    for name, fit in (("cgpdm", fit_cgpdm), ("mocgpdm", fit_mocgpdm)):
+    for name, fit in (("cgpdm", fit_cgpdm), ("mocgpdm", fit_mocgpdm), ("linear_latent", None)):
         with limited_threads(1):
-            model, seconds, path = _cached(cache, name, {k: s[k] for k in ("waypoints", "swings", name)}, fit)
-        plants[name] = ClothPlant.from_model(model)
-        info[name] = {"train_seconds": seconds, "file": path}
-    plants["linear_latent"] = ClothPlant.linear_latent(data)
+            key = {k: s[k] for k in ("waypoints", "swings", name) if k in s}
+            if fit is None:
+                first, seconds, path = ClothPlant.linear_latent(data), 0.0, None
+            else:
+                model, seconds, path = _cached(cache, name, key, lambda: fit(data))
+                first = ClothPlant.from_model(model)
+            episodes = controller_episodes(first, episode_refs, options)
+            if fit is None:
+                plants[name], seconds2, path2 = ClothPlant.linear_latent(data + episodes), 0.0, None
+            else:
+                key2 = {**key, "episodes": s["episodes"], "samples": s["samples"], "iterations": s["iterations"]}
+                model2, seconds2, path2 = _cached(cache, f"{name}_refit", key2, lambda: fit(data + episodes))
+                plants[name] = ClothPlant.from_model(model2)
+        info[name] = {"train_seconds": seconds + seconds2, "file": path2, "first_fit_file": path,
+                      "episode_corner_rms_m": [ep.meta["corner_rms_m"] for ep in episodes]}
     return plants, info
 
 
@@ -221,12 +251,13 @@ def check_targets(rows) -> dict:
         return None
 
     out = {}
-    best_track = min((get("track", "cgpdm", s) for s in ("sampling", "graph")), key=lambda r: r["corner_rms_m"])
-    out["track: corner_rms_m <= 0.5x replay (CGPDM, best solver)"] = (
-        best_track["corner_rms_m"] <= 0.5 * best_track["replay_corner_rms_m"])
-    out["track: corner_rms_m <= 0.5x open-loop plan (CGPDM, best solver)"] = (
-        best_track["corner_rms_m"] <= 0.5 * best_track["open_loop_plan_corner_rms_m"])
-    out["track: corner_rms_m <= 0.01 m (CGPDM, best solver)"] = best_track["corner_rms_m"] <= 0.01
+    for label, candidates in (("CGPDM, best solver", [get("track", "cgpdm", s) for s in ("sampling", "graph")]),
+                              ("MoCGPDM", [get("track", "mocgpdm", "sampling")])):
+        best = min(candidates, key=lambda r: r["corner_rms_m"])
+        out[f"track: corner_rms_m <= 0.5x replay ({label})"] = best["corner_rms_m"] <= 0.5 * best["replay_corner_rms_m"]
+        out[f"track: corner_rms_m <= 0.5x open-loop plan ({label})"] = (
+            best["corner_rms_m"] <= 0.5 * best["open_loop_plan_corner_rms_m"])
+        out[f"track: corner_rms_m <= 0.01 m ({label})"] = best["corner_rms_m"] <= 0.01
     lin = get("track", "linear_latent", "sampling")["corner_rms_m"]
     out["track: CGPDM and MoCGPDM beat linear_latent (sampling)"] = (
         get("track", "cgpdm", "sampling")["corner_rms_m"] < lin and get("track", "mocgpdm", "sampling")["corner_rms_m"] < lin)

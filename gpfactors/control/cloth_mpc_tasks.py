@@ -28,6 +28,10 @@ observation on, no feedback after it, then executed in the world). Its figures
 
 :func:`prediction_corner_rms` measures what a model predicts of a trajectory: the RMS
 error of its k-step prediction of the lower corners, given the trajectory's own controls.
+:func:`controller_episodes` turns the controller's own *track* runs in the model's world
+into training trajectories: the corner motions a controller makes, which neither swings
+nor waypoint paths show (refitting on them is the benchmark's protocol, BENCHMARKS.md
+section cloth_mpc).
 """
 
 from __future__ import annotations
@@ -42,10 +46,12 @@ from gpfactors.control.cloth_mpc_plant import lower_corner_nodes
 from gpfactors.errors import NumericalError
 from gpfactors.models.cloth.metrics import relative_error
 from gpfactors.sim.cloth import ClothParams
+from gpfactors.sim.dataset import ClothTrajectory
 
 __all__ = [
     "MISMATCH_KEYS",
     "TASKS",
+    "controller_episodes",
     "corner_rms",
     "lower_corners",
     "observed_mask",
@@ -243,4 +249,28 @@ def run_task(plant, reference_states, reference_controls, task: str = "track", o
         if isinstance(value, float) and not math.isfinite(value):
             raise NumericalError(f"{key}: not finite ({value}); the controlled cloth left the model's range")
     out["episodes"] = episodes
+    return out
+
+
+def controller_episodes(plant, references, options: MPCOptions | None = None,
+                        params: ClothParams | None = None) -> list[ClothTrajectory]:
+    """The controller's own motions as training data: each of ``references``
+    (``ClothTrajectory``) tracked by the controller (``options``, default ``MPCOptions()``)
+    with ``plant`` in the cloth world of ``params`` (default ``ClothParams()``, the world
+    the training swings come from: no mismatch), returned as trajectories of the executed
+    node positions and the controls the controller chose (the last row zero), one per
+    reference and with its index. Refitting a model on its training data plus these puts
+    the states and corner motions the controller visits into the data (the loop of
+    data aggregation for learned controllers); nothing of a reference but its lower
+    corners' path reaches the controller. Raises ClothBlowUpError where a run blows up.
+    """
+    out = []
+    for ref in references:
+        r = run_task(plant, ref.states, ref.controls, "track", options, seed=ref.index, open_loop=False,
+                     base_params=params)
+        ep = r["episodes"]["mpc"]
+        out.append(ClothTrajectory(index=int(ref.index), states=ep.states, controls=ep.controls,
+                                   source=f"gpfactors.control mpc track episode ({plant.name}) of reference {ref.index}",
+                                   meta={"kind": "mpc_episode", "reference_source": ref.source,
+                                         "corner_rms_m": r["corner_rms_m"]}))
     return out

@@ -9,8 +9,8 @@ from mpc_model import reference, tiny_model
 from gpfactors.control.cloth_mpc import ModelWorld, MPCController, MPCOptions, SimWorld, run_episode
 from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
 from gpfactors.control.cloth_mpc_plant import ClothPlant
-from gpfactors.control.cloth_mpc_tasks import (lower_corners, observed_mask, parse_mismatch, prediction_corner_rms,
-                                                run_task)
+from gpfactors.control.cloth_mpc_tasks import (controller_episodes, lower_corners, observed_mask, parse_mismatch,
+                                                prediction_corner_rms, run_task)
 from gpfactors.models.gp.threads import limited_threads
 from gpfactors.sim.cloth import ClothBlowUpError, ClothParams
 
@@ -249,3 +249,22 @@ def test_prediction_error_names_bad_steps_and_states(plant):
         prediction_corner_rms(plant, ref.states[:10], ref.controls[:9])
     r = prediction_corner_rms(plant, ref.states[:12], ref.controls[:12], steps=(1, 5))
     assert all(math.isfinite(v) and v > 0 for v in r.values()), r
+
+
+def test_controller_episodes_are_trajectories_their_controls_reproduce(plant):
+    """Each episode keeps its reference's index, and replaying its controls in the nominal
+    world gives back its states: states and controls belong together, as training data
+    must; its lower corners are the tracking run's."""
+    ref = reference()
+    short = type(ref)(index=7, states=ref.states[:12], controls=ref.controls[:12], source="test")
+    with limited_threads(1):
+        (ep,) = controller_episodes(plant, [short], MPCOptions(samples=16, iterations=1))
+    assert ep.index == 7 and ep.states.shape == (12, 192) and ep.controls.shape == (12, 6)
+    assert np.abs(ep.controls[:-1]).max() > 1e-4 and not ep.controls[-1].any()
+    corner_a = ref.states[0, 3 * ClothParams().corner_nodes[0]:3 * ClothParams().corner_nodes[0] + 3]
+    with SimWorld(ClothParams(), corner_a) as world:
+        again = run_episode(world, 12, controls=ep.controls)
+    np.testing.assert_allclose(again.states, ep.states, rtol=0, atol=1e-9)
+    tracked = np.sqrt(((lower_corners(ep.states, 8) - lower_corners(short.states, 8))[1:].reshape(-1, 2, 3) ** 2)
+                      .sum(2).mean())
+    assert ep.meta["corner_rms_m"] == pytest.approx(tracked, rel=1e-12)
