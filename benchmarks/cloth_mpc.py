@@ -1,6 +1,7 @@
 """Model predictive control of the PyBullet cloth with learned models, under model mismatch.
 
-    python benchmarks/cloth_mpc.py [--quick] [--json PATH] [--cache DIR] [--references N]
+    python benchmarks/cloth_mpc.py [--quick] [--json PATH] [--cache DIR] [--references N] [--reference-seed S]
+        [--episodes N] [--only-track] [--limits]
 
 Training data (simulated in the nominal world, ``ClothParams()``: 8x8 nodes, 0.3 m,
 0.1 kg): random three-dimensional waypoint paths of both upper corners with holds
@@ -13,7 +14,8 @@ as the same controller's model for comparison, the linear latent baseline, each 
 twice: on those trajectories, then on those plus 12 *track* runs of its own controller
 (the first fit's) on large swings of seed 11 in the nominal world
 (:func:`~gpfactors.control.cloth_mpc_tasks.controller_episodes`; the corner motions a
-controller makes, which the paths above never show). The trained models are cached under
+controller makes, which the paths above never show; ``--episodes N`` runs, 0: the first fit
+alone). The trained models are cached under
 ``--cache`` (default: a folder in the system's temp directory) and reused by later runs
 with the same settings.
 
@@ -30,6 +32,7 @@ plans under the model (the same formula for both solvers).
 ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
 MPPI with fewer samples.
 
+``--only-track``: only *track* with the sampling solver and every model, fully observed.
 ``--limits``: instead, what limits *track* (CGPDM and MoCGPDM, sampling solver): the
 closed loop in the mismatched world and in the nominal one (the model's own cloth), the
 controller's plan in the model's own world (``open_loop_plan_model_corner_rms_m``: the
@@ -71,6 +74,11 @@ def _extra(parser):
                         help="seed of the reference swings (default: %(default)s; training uses seeds 1 and 2)")
     parser.add_argument("--amplitude", choices=["large", "small"], default="large",
                         help="swing preset of the training swings and the references (default: %(default)s)")
+    parser.add_argument("--episodes", type=int, default=None, metavar="N",
+                        help="own-controller track runs each model is refitted on (default 12, quick 1; 0: the "
+                             "first fit alone)")
+    parser.add_argument("--only-track", action="store_true",
+                        help="only the track rows of the sampling solver with every model, fully observed")
     parser.add_argument("--limits", action="store_true",
                         help="measure what limits track instead (module docstring): both worlds, the plan in the "
                              "model's own world, the models' k-step predictions")
@@ -131,32 +139,45 @@ def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
         return m
 
     n_ep, ep_seed, ep_steps = s["episodes"]
-    episode_refs = simulate_paths("swing", n_ep, seed=ep_seed, n_steps=ep_steps, amplitude=s["swings"][2])
+    episode_refs = (simulate_paths("swing", n_ep, seed=ep_seed, n_steps=ep_steps, amplitude=s["swings"][2])
+                    if n_ep else [])
     options = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
     plants, info = {}, {}
-    for name, fit in (("cgpdm", fit_cgpdm), ("mocgpdm", fit_mocgpdm), ("linear_latent", None)):
+    for name, fit, cached in (("cgpdm", fit_cgpdm, True), ("mocgpdm", fit_mocgpdm, True),
+                              ("linear_latent", ClothPlant.linear_latent, False)):
         with limited_threads(1):
             key = {k: s[k] for k in ("waypoints", "swings", name) if k in s}
-            if fit is None:
-                first, seconds, path = ClothPlant.linear_latent(data), 0.0, None
-            else:
+            if cached:
                 model, seconds, path = _cached(cache, name, key, lambda: fit(data))
                 first = ClothPlant.from_model(model)
-            episodes = controller_episodes(first, episode_refs, options)
-            if fit is None:
-                plants[name], seconds2, path2 = ClothPlant.linear_latent(data + episodes), 0.0, None
+            else:
+                first, seconds, path = fit(data), 0.0, None
+            episodes = []  # collected only where the refit is not cached
+
+            def refit():
+                episodes.extend(controller_episodes(first, episode_refs, options))
+                return fit(data + episodes)
+            if not episode_refs:  # --episodes 0: the first fit alone
+                plants[name], seconds2, path2 = first, 0.0, path
+            elif not cached:
+                plants[name], seconds2, path2 = refit(), 0.0, None
             else:
                 key2 = {**key, "episodes": s["episodes"], "samples": s["samples"], "iterations": s["iterations"]}
-                model2, seconds2, path2 = _cached(cache, f"{name}_refit", key2, lambda: fit(data + episodes))
+                model2, seconds2, path2 = _cached(cache, f"{name}_refit", key2, refit)
                 plants[name] = ClothPlant.from_model(model2)
         info[name] = {"train_seconds": seconds + seconds2, "file": path2, "first_fit_file": path,
-                      "episode_corner_rms_m": [ep.meta["corner_rms_m"] for ep in episodes]}
+                      "episode_corner_rms_m": [ep.meta["corner_rms_m"] for ep in episodes] or None}
     return plants, info
 
 
 def main() -> int:
     args = parse_args("cloth_mpc", __doc__.splitlines()[0], _extra)
     s = settings(args.quick, args.amplitude)
+    if args.episodes is not None:
+        if args.episodes < 0:
+            print(f"benchmarks/cloth_mpc.py: --episodes: expected a count >= 0, got {args.episodes}", file=sys.stderr)
+            return 2
+        s["episodes"] = (args.episodes,) + tuple(s["episodes"][1:])
     n_refs = args.references or (1 if args.quick else 2)
     t_start = time.perf_counter()
     data = training_data(s)
@@ -176,7 +197,8 @@ def main() -> int:
                                               ("linear_latent", "sampling", None, 0.0),
                                               ("cgpdm", "sampling", "lower_edge", 0.002),
                                               ("cgpdm", "graph", "lower_edge", 0.002)):
-            cases.append((task, model, solver, observe, noise))
+            if not args.only_track or (task, solver, observe) == ("track", "sampling", None):
+                cases.append((task, model, solver, observe, noise))
     rows = []
     for task, model, solver, observe, noise in cases:
         per_ref = []
@@ -201,7 +223,7 @@ def main() -> int:
                 ["task", "model", "solver", "observe", "corner_rms_m", "replay_corner_rms_m",
                  "open_loop_plan_corner_rms_m", "tracking_error", "replay_error", "step_ms", "step_cpu_ms",
                  "plan_cost"])
-    targets = check_targets(rows)
+    targets = {} if args.only_track else check_targets(rows)
     for name, ok in targets.items():
         print(f"{'met' if ok else 'NOT met'}: {name}")
     write_json(args.json, {"quick": args.quick, "settings": s, "mismatch": MISMATCH, "references": n_refs,
