@@ -20,7 +20,7 @@ alone). The trained models are cached under
 with the same settings.
 
 References: large swings that end in a hold, seed 3 (``--reference-seed``; training uses
-seeds 1 and 2, so a reference is never seen in training), 105 steps
+seeds 1, 2 and 11, so a reference is never seen in training), 105 steps
 (3.5 s). World: mass x1.3, stiffness x0.7 (damping x1). For each reference: *track* and
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
@@ -71,7 +71,8 @@ def _extra(parser):
                         help="folder of cached trained models (default: %(default)s)")
     parser.add_argument("--references", type=int, default=None, help="reference trajectories (default 2, quick 1)")
     parser.add_argument("--reference-seed", type=int, default=3,
-                        help="seed of the reference swings (default: %(default)s; training uses seeds 1 and 2)")
+                        help="seed of the reference swings (default: %(default)s; training uses seeds 1 and 2, the "
+                             f"controllers' training episodes {EPISODE_SEED})")
     parser.add_argument("--amplitude", choices=["large", "small"], default="large",
                         help="swing preset of the training swings and the references (default: %(default)s)")
     parser.add_argument("--episodes", type=int, default=None, metavar="N",
@@ -97,7 +98,6 @@ def settings(quick: bool, amplitude: str = "large") -> dict:
                 "mocgpdm": (2, 30), "samples": 64, "iterations": 2, "episodes": (1, EPISODE_SEED, 60)}
     return {"waypoints": (8, 90), "swings": (6, 105, amplitude), "ref_steps": 105, "cgpdm": (100, 50),
             "mocgpdm": (3, 50), "samples": 64, "iterations": 2, "episodes": (12, EPISODE_SEED, 105)}
-
 
 
 def training_data(s: dict):

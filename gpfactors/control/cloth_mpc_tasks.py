@@ -142,7 +142,8 @@ def prediction_corner_rms(plant, states, controls, steps=(1, 5, 10)) -> dict[int
     the lower corners predicted k steps ahead to those of ``states``. Every prediction
     starts from the encoded states t-1 and t (:meth:`ClothPlant.encode`, as the controller
     sees them) and rolls the mean forward under the controls of steps t .. t+k-1, for
-    every t with t + k < T -> ``{k: rms}``. ValueError naming ``steps`` or ``states``."""
+    every t with t + k < T -> ``{k: rms}``. ValueError naming ``states``, ``controls`` or
+    ``steps``."""
     states = np.asarray(states, dtype=np.float64)
     controls = np.asarray(controls, dtype=np.float64)
     if states.ndim != 2 or states.shape[1] != plant.D:
