@@ -146,8 +146,8 @@ def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
     for name, fit, cached in (("cgpdm", fit_cgpdm, True), ("mocgpdm", fit_mocgpdm, True),
                               ("linear_latent", ClothPlant.linear_latent, False)):
         with limited_threads(1):
-            key = {k: s[k] for k in ("waypoints", "swings", name) if k in s}
             if cached:
+                key = {k: s[k] for k in ("waypoints", "swings", name)}
                 model, seconds, path = _cached(cache, name, key, lambda: fit(data))
                 first = ClothPlant.from_model(model)
             else:

@@ -155,8 +155,8 @@ def prediction_corner_rms(plant, states, controls, steps=(1, 5, 10)) -> dict[int
     if not ks or any(k < 1 or k > T - 2 for k in ks):
         raise ValueError(f"steps: expected integers in 1..{T - 2} (the trajectory has {T} steps), got {list(steps)}")
     n = int(round(math.sqrt(plant.D / 3)))
+    X = plant.encode(plant.normalise(states))  # the grasp frame's corner is read from the states
     corners = states[:, 3 * plant.grasp_node:3 * plant.grasp_node + 3] if plant.grasp_node is not None else None
-    X = plant.encode(plant.normalise(states, corners))
     V = plant.reduce(controls)
     lower = lower_corners(states, n)
     out = {}
