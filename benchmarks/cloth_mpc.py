@@ -1,7 +1,7 @@
 """Model predictive control of the PyBullet cloth with learned models, under model mismatch.
 
     python benchmarks/cloth_mpc.py [--quick] [--json PATH] [--cache DIR] [--references N] [--reference-seed S]
-        [--episodes N] [--only-track] [--limits]
+        [--episodes N] [--samples K] [--refine N] [--only-track] [--limits]
 
 Training data (simulated in the nominal world, ``ClothParams()``: 8x8 nodes, 0.3 m,
 0.1 kg): random three-dimensional waypoint paths of both upper corners with holds
@@ -12,7 +12,8 @@ move the corners along x nor let the cloth come to rest, which *reach* needs. Mo
 CGPDM (100 Adam steps + 50 L-BFGS iterations), MoCGPDM (3 loops of 50 Adam steps) and,
 as the same controller's model for comparison, the linear latent baseline, each fitted
 twice: on those trajectories, then on those plus 12 *track* runs of its own controller
-(the first fit's) on large swings of seed 11 in the nominal world
+(the first fit's, MPPI with 64 rollouts x 2 re-weightings and no Gauss-Newton refinement)
+on large swings of seed 11 in the nominal world
 (:func:`~gpfactors.control.cloth_mpc_tasks.controller_episodes`; the corner motions a
 controller makes, which the paths above never show; ``--episodes N`` runs, 0: the first fit
 alone). The trained models are cached under
@@ -25,12 +26,13 @@ seeds 1, 2 and 11, so a reference is never seen in training), 105 steps
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
 of the lower edge, 2 mm noise) with CGPDM and both solvers. Decisions run with one BLAS
-thread. ``--amplitude small``: the same with the small swing preset. ``step_ms`` is the
+thread. The controller measured: MPPI with 48 rollouts x 2 re-weightings (``--samples``)
+and one Gauss-Newton iteration on each plan (``--refine``, ``MPCOptions.refine``). ``--amplitude small``: the same with the small swing preset. ``step_ms`` is the
 median wall time of a decision, ``step_cpu_ms`` its process CPU time (the machine's other
 jobs slow the wall time, much less the CPU time); ``plan_cost`` the median cost of the
 plans under the model (the same formula for both solvers).
 ``--quick``: 4 + 3 shorter training trajectories, one reference of 60 steps,
-MPPI with fewer samples.
+one episode per refit.
 
 ``--only-track``: only *track* with the sampling solver and every model, fully observed.
 ``--limits``: instead, what limits *track* (CGPDM and MoCGPDM, sampling solver): the
@@ -80,6 +82,11 @@ def _extra(parser):
                              "first fit alone)")
     parser.add_argument("--only-track", action="store_true",
                         help="only the track rows of the sampling solver with every model, fully observed")
+    parser.add_argument("--refine", type=int, default=None, metavar="N",
+                        help="Gauss-Newton iterations on each MPPI plan of the controllers measured "
+                             "(MPCOptions.refine; default 1; the refit's episodes use none)")
+    parser.add_argument("--samples", type=int, default=None, metavar="K",
+                        help="MPPI rollouts per iteration of the controllers measured (default 48)")
     parser.add_argument("--limits", action="store_true",
                         help="measure what limits track instead (module docstring): both worlds, the plan in the "
                              "model's own world, the models' k-step predictions")
@@ -92,12 +99,17 @@ EPISODE_SEED = 11
 
 def settings(quick: bool, amplitude: str = "large") -> dict:
     """The benchmark's settings; ``episodes``: (count, seed, steps) of the swings each
-    model's own controller tracks for its refit (:func:`train_models`)."""
+    model's own controller tracks for its refit (:func:`train_models`), with MPPI of
+    ``episode_mppi``: (samples, iterations) and no refinement; ``controller``: the
+    sampling solver's settings of the rows measured."""
+    controller = {"samples": 48, "iterations": 2, "refine": 1}
     if quick:
         return {"waypoints": (4, 90), "swings": (3, 105, amplitude), "ref_steps": 60, "cgpdm": (60, 30),
-                "mocgpdm": (2, 30), "samples": 64, "iterations": 2, "episodes": (1, EPISODE_SEED, 60)}
+                "mocgpdm": (2, 30), "episode_mppi": (64, 2), "episodes": (1, EPISODE_SEED, 60),
+                "controller": controller}
     return {"waypoints": (8, 90), "swings": (6, 105, amplitude), "ref_steps": 105, "cgpdm": (100, 50),
-            "mocgpdm": (3, 50), "samples": 64, "iterations": 2, "episodes": (12, EPISODE_SEED, 105)}
+            "mocgpdm": (3, 50), "episode_mppi": (64, 2), "episodes": (12, EPISODE_SEED, 105),
+            "controller": controller}
 
 
 def training_data(s: dict):
@@ -141,7 +153,8 @@ def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
     n_ep, ep_seed, ep_steps = s["episodes"]
     episode_refs = (simulate_paths("swing", n_ep, seed=ep_seed, n_steps=ep_steps, amplitude=s["swings"][2])
                     if n_ep else [])
-    options = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
+    ep_samples, ep_iterations = s["episode_mppi"]
+    options = MPCOptions(horizon=10, samples=ep_samples, iterations=ep_iterations, refine=0)
     plants, info = {}, {}
     for name, fit, cached in (("cgpdm", fit_cgpdm, True), ("mocgpdm", fit_mocgpdm, True),
                               ("linear_latent", ClothPlant.linear_latent, False)):
@@ -162,7 +175,7 @@ def train_models(s: dict, cache: Path, data) -> tuple[dict, dict]:
             elif not cached:
                 plants[name], seconds2, path2 = refit(), 0.0, None
             else:
-                key2 = {**key, "episodes": s["episodes"], "samples": s["samples"], "iterations": s["iterations"]}
+                key2 = {**key, "episodes": s["episodes"], "samples": ep_samples, "iterations": ep_iterations}
                 model2, seconds2, path2 = _cached(cache, f"{name}_refit", key2, refit)
                 plants[name] = ClothPlant.from_model(model2)
         info[name] = {"train_seconds": seconds + seconds2, "file": path2, "first_fit_file": path,
@@ -183,7 +196,10 @@ def main() -> int:
     data = training_data(s)
     plants, train_info = train_models(s, args.cache, data)
     refs = simulate_paths("swing", n_refs, seed=args.reference_seed, n_steps=s["ref_steps"], amplitude=s["swings"][2])
-    base = MPCOptions(horizon=10, samples=s["samples"], iterations=s["iterations"])
+    for flag, key in (("samples", "samples"), ("refine", "refine")):
+        if getattr(args, flag) is not None:
+            s["controller"][key] = getattr(args, flag)
+    base = MPCOptions(horizon=10, **s["controller"])
     if args.limits:
         rows = limit_rows(plants, refs, base)
         write_json(args.json, {"quick": args.quick, "settings": s, "mismatch": MISMATCH, "references": n_refs,
@@ -203,7 +219,7 @@ def main() -> int:
     for task, model, solver, observe, noise in cases:
         per_ref = []
         for ref in refs:
-            options = base.replace(solver=solver, iterations=3 if solver == "graph" else s["iterations"])
+            options = base.replace(solver=solver, iterations=3 if solver == "graph" else base.iterations)
             with limited_threads(1):
                 r = run_task(plants[model], ref.states, ref.controls, task, options, mismatch=MISMATCH,
                              obs_noise=noise, observe=observe, seed=ref.index)

@@ -61,6 +61,7 @@ def test_mpc_graph_solver_on_the_lower_edge(files):
     (("--obs-noise", "-1"), "--obs-noise"),
     (("--trajectory", "9"), "--trajectory"),
     (("--horizon", "0"), "--horizon"),
+    (("--refine", "-1"), "--refine"),
 ])
 def test_bad_input_is_one_line_naming_the_flag(files, capsys, change, flag):
     model, ref, folder = files

@@ -2,7 +2,8 @@
 
     gpfactors mpc --model MODEL --task track|reach --reference DIR --trajectory K
                   [--mismatch mass=1.3,stiffness=0.7,damping=1.0] [--obs-noise SIGMA]
-                  [--horizon H] [--solver graph|sampling] --json F [--out DIR]
+                  [--horizon H] [--solver graph|sampling] [--samples K] [--iterations N]
+                  [--refine N] --json F [--out DIR]
 
 MODEL is a CGPDM or MoCGPDM saved by ``gpfactors train``; DIR a dataset folder in the
 real layout, K the reference trajectory in it. The world's cloth is the default
@@ -29,7 +30,8 @@ HELP = "control the simulated cloth with a trained model (model predictive contr
 
 #: library argument names -> the flags that feed them (for error messages)
 FLAGS = {"reference": "--reference", "mismatch": "--mismatch", "obs_noise": "--obs-noise",
-         "horizon": "--horizon", "samples": "--samples", "iterations": "--iterations", "observed": "--observe",
+         "horizon": "--horizon", "samples": "--samples", "iterations": "--iterations", "refine": "--refine",
+         "observed": "--observe",
          "observe": "--observe", "trajectory": "--trajectory", "trajectories": "--trajectory",
          "model": "--model"}
 
@@ -54,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=None, help="MPPI rollouts per iteration (default: the options')")
     parser.add_argument("--iterations", type=int, default=None,
                         help="LM iterations / MPPI re-weightings per decision (default: the options')")
+    parser.add_argument("--refine", type=int, default=None, metavar="N",
+                        help="Gauss-Newton iterations on each MPPI plan, 0 for none (default: the options')")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise and of MPPI (default: 0)")
     parser.add_argument("--json", type=Path, required=True, metavar="F", help="write the figures as JSON")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -102,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         changes["samples"] = args.samples
     if args.iterations is not None:
         changes["iterations"] = args.iterations
+    if args.refine is not None:
+        changes["refine"] = args.refine
     options = MPCOptions(**changes)
     _, plant, ref = _load(args)
     observe = None if args.observe == "all" else args.observe

@@ -24,7 +24,11 @@ noisy)), executes the first and repeats. Two solvers (``MPCOptions.solver``):
   :func:`gpfactors.inference.optimize`, warm-started from the shifted previous plan;
 - ``"sampling"``: MPPI (model predictive path integral control) over batched mean
   rollouts of the model (:meth:`ClothPlant.rollout`), a few re-weighting iterations
-  per decision with shrinking exploration noise.
+  per decision with shrinking exploration noise, then ``refine`` Gauss-Newton iterations
+  on the MPPI plan by single shooting (:meth:`SamplingPlanner.refine`: the rollout's
+  sensitivities to every control, a line search over a batch of step lengths; a step
+  is taken only where it lowers the cost). MPPI explores and needs no gradient;
+  Gauss-Newton then moves its plan to the nearby minimum of the smooth track cost.
 
 :func:`run_episode` runs the loop in a :class:`SimWorld` (the PyBullet cloth, possibly
 with other physical parameters than the model learned) or in a :class:`ModelWorld`
@@ -90,6 +94,9 @@ class MPCOptions:
         Largest corner displacement per control step, metres (commands are clipped).
     seed : int
         MPPI's random stream.
+    refine : int
+        Gauss-Newton iterations on the sampling solver's plan after MPPI (through the
+        model's mean rollout, :meth:`SamplingPlanner.refine`; default 1); 0 disables them.
     """
 
     horizon: int = 10
@@ -110,12 +117,15 @@ class MPCOptions:
     corner_sigma: float = 1e-4
     max_step: float = 0.04
     seed: int = 0
+    refine: int = 1
 
     def __post_init__(self):
         for name in ("horizon", "iterations", "samples", "history"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if isinstance(self.refine, bool) or not isinstance(self.refine, (int, np.integer)) or self.refine < 0:
+            raise ValueError(f"refine: expected an integer >= 0, got {self.refine!r}")
         if self.history < 2:
             raise ValueError(f"history: expected >= 2, got {self.history}")
         if self.solver not in SOLVERS:
@@ -190,9 +200,59 @@ class SamplingPlanner:
             w = np.exp(-(cost - best) / lam)
             nominal = np.tensordot(w / w.sum(), V, axes=1)
             sigma *= 0.5
-        self.last_cost = float(self.costs(x_prev, x_curr, corner, targets, v_prev, nominal[None])[0])
+        cost = float(self.costs(x_prev, x_curr, corner, targets, v_prev, nominal[None])[0])
+        for _ in range(o.refine):
+            nominal, cost = self.refine(x_prev, x_curr, corner, targets, v_prev, nominal, cost)
+        self.last_cost = cost
         self._last = nominal
         return nominal
+
+    #: the line search's step lengths of :meth:`refine`
+    REFINE_STEPS = (1.0, 0.5, 0.25)
+
+    def refine(self, x_prev, x_curr, corner, targets, v_prev, V, cost) -> tuple[np.ndarray, float]:
+        """One Gauss-Newton step on the plan ``V: (H, r)`` of cost ``cost`` (the arguments of
+        :meth:`costs`) -> the plan and its cost, the better of ``V`` and the step's candidates.
+
+        Single shooting: the lower corners of the model's mean rollout of ``V`` and their
+        Jacobian with respect to every control (the forward sensitivities of the dynamics
+        recursion, ``x_{t+1} = x_t + f(x_{t-1}, x_t, v_t)``, times the readout's Jacobian)
+        linearise the track cost; the control and smoothness costs are quadratic already.
+        The step lengths ``REFINE_STEPS`` are evaluated as one batch of rollouts."""
+        p, o = self.plant, self.options
+        H, r = V.shape
+        d, n = p.d, V.size
+        X = p.rollout(x_prev[None], x_curr[None], V[None])[0]  # (H, d): x_{t+1} .. x_{t+H}
+        S = np.vstack([x_prev[None], x_curr[None], X])
+        _, F = p.dynamics_jacobian(np.hstack([S[:-2], S[1:-1], V]))  # (H, d, 2d + r)
+        R, G = p.readout_jacobian(X)  # (H, 6), (H, 6, d)
+        dS = np.zeros((H + 2, d, n))  # d x_{t-1+k} / dV, k = 0 .. H + 1
+        for h in range(H):
+            dS[h + 2] = dS[h + 1] + F[h, :, :d] @ dS[h] + F[h, :, d:2 * d] @ dS[h + 1]
+            dS[h + 2][:, h * r:(h + 1) * r] += F[h, :, 2 * d:]
+        J = np.einsum("hkd,hdn->hkn", G, dS[2:])  # (H, 6, n)
+        res = R - targets
+        if p.grasp_node is not None:  # corner A's path, linear in V
+            A = corner + np.cumsum(V @ self.M[:, :3] + self.m[:3], axis=0)
+            res += np.hstack([A, A])
+            MA = np.hstack([self.M[:, :3], self.M[:, :3]]).T  # (6, r)
+            for h in range(H):
+                J[h, :, :(h + 1) * r] += np.tile(MA, (1, h + 1))
+        Jf = J.reshape(H * 6, n)
+        Dm = np.kron(np.eye(H) - np.eye(H, k=-1), np.eye(r))  # (V_h - V_{h-1}), V_{-1} = v_prev
+        diff = Dm @ V.ravel()
+        diff[:r] -= v_prev
+        wt, wc, ws = o.track_sigma ** -2, o.control_sigma ** -2, o.smooth_sigma ** -2
+        grad = wt * (Jf.T @ res.ravel()) + wc * (V - self.v_still).ravel() + ws * (Dm.T @ diff)
+        hess = wt * (Jf.T @ Jf) + ws * (Dm.T @ Dm)
+        hess[np.diag_indices(n)] += wc
+        step = -np.linalg.solve(hess, grad).reshape(H, r)
+        cands = V[None] + np.asarray(self.REFINE_STEPS)[:, None, None] * step[None]
+        c = self.costs(x_prev, x_curr, corner, targets, v_prev, cands)
+        best = int(np.argmin(c))
+        if np.isfinite(c[best]) and c[best] < cost:
+            return cands[best], float(c[best])
+        return V, cost
 
 
 class MPCController:

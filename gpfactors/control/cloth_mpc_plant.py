@@ -6,7 +6,8 @@ linear latent baseline: :meth:`ClothPlant.linear_latent`) behind one interface:
 - ``mapping``: a GP predictor ``x: (d,) -> y': (D')`` into the *observation space*
   (the model's normalised, modelled columns; ``normalise`` takes node positions there);
 - ``dynamics``: a GP predictor ``[x_{t-1}, x_t, v_t]: (2d + r,) -> x_{t+1} - x_t: (d,)``
-  on *reduced* controls ``v`` (:class:`~gpfactors.models.cloth.controls.ControlReduction`);
+  on *reduced* controls ``v`` (:class:`~gpfactors.models.cloth.controls.ControlReduction`),
+  with :meth:`~ClothPlant.dynamics_jacobian`;
 - ``lift(V) -> U``: reduced controls ``(..., r)`` to the raw ``(..., 6)`` corner
   displacements (kept columns un-standardised, the dropped collinear / constant columns
   by their least-squares fit on the kept ones over the training controls: exact for the
@@ -60,6 +61,10 @@ class LinearPredictor:
     def mean_var(self, Z):
         m = self.mean(Z)
         return m, np.broadcast_to(self.var, m.shape).copy()
+
+    def mean_jacobian(self, Z):
+        m = self.mean(Z)
+        return m, np.broadcast_to(self.A.T, (m.shape[0], *self.A.T.shape)).copy()
 
     def mean_var_jacobian(self, Z):
         m, v = self.mean_var(Z)
@@ -225,8 +230,13 @@ class ClothPlant:
 
     def readout_jacobian(self, X) -> tuple[np.ndarray, np.ndarray]:
         """``X: (n, d)`` -> readout ``(n, 6)`` and its Jacobian ``(n, 6, d)``."""
-        m, _, dm, _ = self._readout.mean_var_jacobian(np.asarray(X, dtype=np.float64))
+        m, dm = _mean_jacobian(self._readout, np.asarray(X, dtype=np.float64))
         return m * self.y_scale + self.y_mean[self.lower_cols], dm * self.y_scale
+
+    def dynamics_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """``Z: (n, 2d + r)`` rows ``[x_{t-1}, x_t, v_t]`` -> the dynamics mean ``(n, d)``
+        (``x_{t+1} - x_t``) and its Jacobian ``(n, d, 2d + r)``."""
+        return _mean_jacobian(self.dynamics, np.asarray(Z, dtype=np.float64))
 
     def encode(self, Q, mask=None) -> np.ndarray:
         """Latent states of observation-space rows ``Q: (n, D')`` observed where ``mask:
@@ -283,6 +293,9 @@ class _Sliced:
     def mean(self, X):
         return self.predictor.mean(X)
 
+    def mean_jacobian(self, X):
+        return self.predictor.mean_jacobian(X)
+
     def mean_var_jacobian(self, X):
         return self.predictor.mean_var_jacobian(X)
 
@@ -298,9 +311,23 @@ class _Columns:
         out = mean(X) if mean is not None else self.predictor.mean_var(X)[0]
         return out[:, self.cols]
 
+    def mean_jacobian(self, X):
+        m, dm = _mean_jacobian(self.predictor, X)
+        return m[:, self.cols], dm[:, self.cols]
+
     def mean_var_jacobian(self, X):
         m, v, dm, dv = self.predictor.mean_var_jacobian(X)
         return m[:, self.cols], v[:, self.cols], dm[:, self.cols], dv[:, self.cols]
+
+
+def _mean_jacobian(predictor, Z) -> tuple[np.ndarray, np.ndarray]:
+    """A predictor's mean ``(n, D)`` and its input Jacobian ``(n, D, q)``: ``mean_jacobian``
+    where it has one (no variance work), else from ``mean_var_jacobian``."""
+    own = getattr(predictor, "mean_jacobian", None)
+    if own is not None:
+        return own(Z)
+    m, _, dm, _ = predictor.mean_var_jacobian(Z)
+    return m, dm
 
 
 def _sliced_readout(predictor, cols):

@@ -26,7 +26,8 @@
 #   (the model's GP dynamics and GP observation factors, smoothness factors on the
 #   controls, the task cost as factors), solved by `optimize`, warm-started from the
 #   previous plan;
-# - **sampling**: MPPI over batched rollouts of the model.
+# - **sampling**: MPPI over batched rollouts of the model, then one Gauss-Newton step on
+#   its plan through the model's rollout (`MPCOptions.refine`).
 #
 # The world's cloth is *not* the one the model learned: 1.3x heavier and 0.7x as stiff,
 # so it sags lower and swings differently. Two tasks: **track** (the lower corners follow

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from mpc_model import reference, tiny_model
 
-from gpfactors.control.cloth_mpc import ModelWorld, MPCController, MPCOptions, SimWorld, run_episode
+from gpfactors.control.cloth_mpc import (ModelWorld, MPCController, MPCOptions, SamplingPlanner, SimWorld,
+                                        run_episode)
 from gpfactors.control.cloth_mpc_graph import CornerStepFactor, CornerTargetFactor
 from gpfactors.control.cloth_mpc_plant import ClothPlant
 from gpfactors.control.cloth_mpc_tasks import (controller_episodes, lower_corners, observed_mask, parse_mismatch,
@@ -34,6 +35,8 @@ def test_options_name_the_bad_setting():
         MPCOptions(history=1)
     with pytest.raises(ValueError, match="^track_sigma:"):
         MPCOptions(track_sigma=-1.0)
+    with pytest.raises(ValueError, match="^refine:"):
+        MPCOptions(refine=-1)
 
 
 def test_parse_mismatch():
@@ -79,6 +82,80 @@ def test_readout_is_the_mapping_of_the_lower_corners(plant):
         e[i] = eps
         fd = (plant.readout(X[:1] + e) - plant.readout(X[:1] - e)) / (2 * eps)
         np.testing.assert_allclose(J[0, :, i], fd[0], rtol=1e-5, atol=1e-8)
+
+
+def test_dynamics_jacobian_matches_central_differences(plant):
+    model, _, data = tiny_model()
+    V = plant.reduce(data[0].controls[1:4])
+    Z = np.hstack([model.X[:3], model.X[1:4], V])
+    m, J = plant.dynamics_jacobian(Z)
+    np.testing.assert_allclose(m, plant.dynamics.mean(Z), atol=1e-12)
+    eps = 1e-6
+    for i in range(Z.shape[1]):
+        e = np.zeros(Z.shape[1])
+        e[i] = eps
+        fd = (plant.dynamics.mean(Z + e) - plant.dynamics.mean(Z - e)) / (2 * eps)
+        np.testing.assert_allclose(J[:, :, i], fd, rtol=1e-5, atol=1e-8)
+
+
+def _plan_problem(plant, rng, H=6):
+    """A start, targets 1 cm off the model's own rollout of random controls, the controls."""
+    i = 5
+    x_prev, x_curr = plant.X_train[i - 1], plant.X_train[i]
+    V = 0.3 * rng.standard_normal((H, plant.r))
+    X = plant.rollout(x_prev[None], x_curr[None], V[None])[0]
+    corner = np.array([0.0, 0.1, 0.5])
+    targets = plant.readout(X) + plant.corner_offsets(corner)[0] + 0.01
+    return x_prev, x_curr, corner, targets, V
+
+
+def test_refine_solves_the_quadratic_cost_of_a_linear_plant_in_one_step():
+    """The linear plant's rollout and readout are linear in the controls, so its cost is
+    quadratic and one Gauss-Newton step (length 1) lands on the minimum: the cost's
+    central-difference gradient vanishes there, and a second step changes nothing."""
+    _, _, data = tiny_model()
+    lin = ClothPlant.linear_latent(data, latent_dim=4)
+    planner = SamplingPlanner(lin, MPCOptions(horizon=6))
+    x_prev, x_curr, corner, targets, V = _plan_problem(lin, np.random.default_rng(3))
+    v_prev = V[0] + 0.1
+
+    def cost(W):
+        return planner.costs(x_prev, x_curr, corner, targets, v_prev, W[None])[0]
+
+    c0 = cost(V)
+    V1, c1 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V, c0)
+    assert c1 < c0 and c1 == pytest.approx(cost(V1), rel=1e-12)
+    eps = 1e-5
+    grad = np.array([(cost(V1 + eps * e.reshape(V.shape)) - cost(V1 - eps * e.reshape(V.shape))) / (2 * eps)
+                     for e in np.eye(V.size)])
+    assert np.abs(grad).max() < 1e-5 * max(1.0, c0)
+    V2, c2 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V1, c1)
+    assert c2 >= c1 - 1e-9 * c1
+
+
+def test_refine_converges_to_a_stationary_plan_of_a_gp_plant(plant):
+    """Repeated Gauss-Newton steps on the GP plant (grasp frame: corner A's path enters the
+    cost too) reach a plan where the cost's central-difference gradient is a hundredth of
+    where they started; a wrong Jacobian would stall the line search short of that."""
+    planner = SamplingPlanner(plant, MPCOptions(horizon=6))
+    x_prev, x_curr, corner, targets, V = _plan_problem(plant, np.random.default_rng(4))
+    assert plant.grasp_node is not None
+
+    def cost(W):
+        return planner.costs(x_prev, x_curr, corner, targets, V[0], W[None])[0]
+
+    def grad(W, eps=1e-6):
+        return np.array([(cost(W + eps * e.reshape(W.shape)) - cost(W - eps * e.reshape(W.shape))) / (2 * eps)
+                         for e in np.eye(W.size)])
+
+    W, c = V, cost(V)
+    costs = [c]
+    for _ in range(10):
+        W, c = planner.refine(x_prev, x_curr, corner, targets, V[0], W, c)
+        costs.append(c)
+    assert all(b <= a for a, b in zip(costs, costs[1:]))  # never worse
+    assert c == pytest.approx(cost(W), rel=1e-12)
+    assert np.linalg.norm(grad(W)) < 1e-2 * np.linalg.norm(grad(V))
 
 
 def _numerical(factor, batch, key, eps=1e-6):

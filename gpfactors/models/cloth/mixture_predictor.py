@@ -131,6 +131,10 @@ class MixtureGPPredictor:
         self._half_sq = 0.5 * (self._XsT ** 2).sum(0)  # (n,)
         self._onehot = np.zeros((self.gate_inputs.shape[0], K))
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
+        # the gate inputs sorted by expert (segmented sums of the gates' gradients)
+        self._label_order = np.argsort(self.gate_labels, kind="stable")
+        counts = np.bincount(self.gate_labels, minlength=K)
+        self._label_starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if counts.min() > 0 else None
         self._stack = None
         if stacked and stackable(self.experts) and np.bincount(self.gate_labels, minlength=K).min() > 0:
             # the gate exponents are quadratic in z, so linear in the stack's features
@@ -265,11 +269,14 @@ class MixtureGPPredictor:
         Xi = self.gate_inputs * inv2  # (n, q)
         zi = Z * inv2  # (S, q)
         mean_g = w @ Xi - zi  # sum_i w_i g_i with g_i = d log k_i / dz = (x_i - z) / phi^2, (S, q)
-        dP = np.empty((Z.shape[0], self.n_experts, self.input_dim))
-        for j in range(self.n_experts):
-            sel = self.gate_labels == j
-            # sum_{i in j} w_i g_i - P_j sum_i w_i g_i
-            dP[:, j, :] = w[:, sel] @ Xi[sel] - P[:, j:j + 1] * zi - P[:, j:j + 1] * mean_g
+        # dP_j = sum_{i in j} w_i g_i - P_j sum_i w_i g_i
+        if self._label_starts is not None:  # every expert has a gate input: one segmented sum
+            o = self._label_order
+            dP = np.add.reduceat(w[:, o, None] * Xi[o][None], self._label_starts, axis=1)
+        else:
+            dP = np.stack([w[:, self.gate_labels == j] @ Xi[self.gate_labels == j]
+                           for j in range(self.n_experts)], axis=1)
+        dP -= P[:, :, None] * (zi + mean_g)[:, None, :]
         drop = self._dropped(P)
         P[drop] = 0.0
         dP[drop] = 0.0
@@ -339,6 +346,26 @@ class MixtureGPPredictor:
         for wj, j in zip(w[1:], keep[1:]):
             out += wj * self.experts[j].mean_one(z)
         return out
+
+    def mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean: (S, D)`` and its input Jacobian ``dmean: (S, D, q)`` of
+        Eq. 20 (gate derivatives included), without the variances."""
+        Z = self._check_Z(Z)
+        P, dP = self._gates_and_grad(Z)
+        S, D, q = Z.shape[0], self.output_dim, self.input_dim
+        mean = np.zeros((S, D))
+        dmean = np.zeros((S, D, q))
+        for j in np.flatnonzero(P.max(0) > 0):
+            rows = np.flatnonzero(P[:, j] > 0)
+            expert = self.experts[j]
+            if hasattr(expert, "mean_jacobian"):
+                m, dm = expert.mean_jacobian(Z[rows])
+            else:
+                m, _, dm, _ = expert.mean_var_jacobian(Z[rows])
+            p = P[rows, j]
+            mean[rows] += p[:, None] * m
+            dmean[rows] += dP[rows, j, :][:, None, :] * m[:, :, None] + p[:, None, None] * dm
+        return mean, dmean
 
     def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean, var: (S, D)`` and input Jacobians ``dmean, dvar: (S, D, q)``

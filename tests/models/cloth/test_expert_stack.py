@@ -289,6 +289,7 @@ def test_mixture_of_experts_with_an_unknown_kernel_matches_the_dense_eq20():
     h, Zn = 1e-6, Z[:4]
     fd = np.stack([(mix.mean(Zn + h * e) - mix.mean(Zn - h * e)) / (2 * h) for e in np.eye(Q)], -1)
     np.testing.assert_allclose(mix.mean_var_jacobian(Zn)[2], fd, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(mix.mean_jacobian(Zn)[1], fd, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("linear", [False, True])

@@ -132,6 +132,9 @@ def test_mixture_predictor_matches_equation_20_and_its_jacobian_matches_finite_d
     np.testing.assert_allclose(np.stack([mix.mean_one(z) for z in Z]), m_ref, atol=1e-10)
     m2, v2, dm, dv = mix.mean_var_jacobian(Z)
     np.testing.assert_allclose(m2, m, atol=1e-12)
+    m3, dm3 = mix.mean_jacobian(Z)  # the mean's part alone
+    np.testing.assert_allclose(m3, m, atol=1e-12)
+    np.testing.assert_allclose(dm3, dm, atol=1e-12)
     h = 1e-6
     for k in range(2):
         e = np.zeros(2)
