@@ -1,7 +1,7 @@
 """Model predictive control of the PyBullet cloth with learned models, under model mismatch.
 
     python benchmarks/cloth_mpc.py [--quick] [--json PATH] [--cache DIR] [--references N] [--reference-seed S]
-        [--episodes N] [--samples K] [--refine N] [--only-track] [--limits]
+        [--episodes N] [--samples K] [--iterations N] [--refine N] [--only-track] [--limits]
 
 Training data (simulated in the nominal world, ``ClothParams()``: 8x8 nodes, 0.3 m,
 0.1 kg): random three-dimensional waypoint paths of both upper corners with holds
@@ -26,8 +26,9 @@ seeds 1, 2 and 11, so a reference is never seen in training), 105 steps
 *reach* (:mod:`gpfactors.control.cloth_mpc_tasks`) with CGPDM and both solvers (H = 10),
 with MoCGPDM and linear_latent (sampling solver), and partial observation (the 8 nodes
 of the lower edge, 2 mm noise) with CGPDM and both solvers. Decisions run with one BLAS
-thread. The controller measured: MPPI with 48 rollouts x 2 re-weightings (``--samples``)
-and one Gauss-Newton iteration on each plan (``--refine``, ``MPCOptions.refine``). ``--amplitude small``: the same with the small swing preset. ``step_ms`` is the
+thread. The controller measured: MPPI with 64 rollouts (``--samples``) x 1 weighting
+(``--iterations``) and one Gauss-Newton iteration on each plan (``--refine``,
+``MPCOptions.refine``). ``--amplitude small``: the same with the small swing preset. ``step_ms`` is the
 median wall time of a decision, ``step_cpu_ms`` its process CPU time (the machine's other
 jobs slow the wall time, much less the CPU time); ``plan_cost`` the median cost of the
 plans under the model (the same formula for both solvers).
@@ -86,7 +87,9 @@ def _extra(parser):
                         help="Gauss-Newton iterations on each MPPI plan of the controllers measured "
                              "(MPCOptions.refine; default 1; the refit's episodes use none)")
     parser.add_argument("--samples", type=int, default=None, metavar="K",
-                        help="MPPI rollouts per iteration of the controllers measured (default 48)")
+                        help="MPPI rollouts per iteration of the controllers measured (default 64)")
+    parser.add_argument("--iterations", type=int, default=None, metavar="N",
+                        help="MPPI re-weightings per decision of the controllers measured (default 1)")
     parser.add_argument("--limits", action="store_true",
                         help="measure what limits track instead (module docstring): both worlds, the plan in the "
                              "model's own world, the models' k-step predictions")
@@ -102,7 +105,7 @@ def settings(quick: bool, amplitude: str = "large") -> dict:
     model's own controller tracks for its refit (:func:`train_models`), with MPPI of
     ``episode_mppi``: (samples, iterations) and no refinement; ``controller``: the
     sampling solver's settings of the rows measured."""
-    controller = {"samples": 48, "iterations": 2, "refine": 1}
+    controller = {"samples": 64, "iterations": 1, "refine": 1}
     if quick:
         return {"waypoints": (4, 90), "swings": (3, 105, amplitude), "ref_steps": 60, "cgpdm": (60, 30),
                 "mocgpdm": (2, 30), "episode_mppi": (64, 2), "episodes": (1, EPISODE_SEED, 60),
@@ -196,9 +199,9 @@ def main() -> int:
     data = training_data(s)
     plants, train_info = train_models(s, args.cache, data)
     refs = simulate_paths("swing", n_refs, seed=args.reference_seed, n_steps=s["ref_steps"], amplitude=s["swings"][2])
-    for flag, key in (("samples", "samples"), ("refine", "refine")):
-        if getattr(args, flag) is not None:
-            s["controller"][key] = getattr(args, flag)
+    for key in ("samples", "iterations", "refine"):
+        if getattr(args, key) is not None:
+            s["controller"][key] = getattr(args, key)
     base = MPCOptions(horizon=10, **s["controller"])
     if args.limits:
         rows = limit_rows(plants, refs, base)
