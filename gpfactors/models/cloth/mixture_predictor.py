@@ -131,10 +131,9 @@ class MixtureGPPredictor:
         self._half_sq = 0.5 * (self._XsT ** 2).sum(0)  # (n,)
         self._onehot = np.zeros((self.gate_inputs.shape[0], K))
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
-        # the gate inputs sorted by expert (segmented sums of the gates' gradients)
+        # the gate inputs sorted by expert: expert j's are rows bounds[j]:bounds[j + 1]
         self._label_order = np.argsort(self.gate_labels, kind="stable")
-        counts = np.bincount(self.gate_labels, minlength=K)
-        self._label_starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if counts.min() > 0 else None
+        self._label_bounds = np.concatenate([[0], np.cumsum(np.bincount(self.gate_labels, minlength=K))])
         self._stack = None
         if stacked and stackable(self.experts) and np.bincount(self.gate_labels, minlength=K).min() > 0:
             # the gate exponents are quadratic in z, so linear in the stack's features
@@ -269,13 +268,9 @@ class MixtureGPPredictor:
         Xi = self.gate_inputs * inv2  # (n, q)
         zi = Z * inv2  # (S, q)
         mean_g = w @ Xi - zi  # sum_i w_i g_i with g_i = d log k_i / dz = (x_i - z) / phi^2, (S, q)
-        # dP_j = sum_{i in j} w_i g_i - P_j sum_i w_i g_i
-        if self._label_starts is not None:  # every expert has a gate input: one segmented sum
-            o = self._label_order
-            dP = np.add.reduceat(w[:, o, None] * Xi[o][None], self._label_starts, axis=1)
-        else:
-            dP = np.stack([w[:, self.gate_labels == j] @ Xi[self.gate_labels == j]
-                           for j in range(self.n_experts)], axis=1)
+        # dP_j = sum_{i in j} w_i g_i - P_j sum_i w_i g_i (one product per expert's rows)
+        w_o, Xi_o, bounds = w[:, self._label_order], Xi[self._label_order], self._label_bounds
+        dP = np.stack([w_o[:, a:b] @ Xi_o[a:b] for a, b in zip(bounds[:-1], bounds[1:])], axis=1)
         dP -= P[:, :, None] * (zi + mean_g)[:, None, :]
         drop = self._dropped(P)
         P[drop] = 0.0
