@@ -165,18 +165,26 @@ class SamplingPlanner:
     def costs(self, x_prev, x_curr, corner, targets, v_prev, V) -> np.ndarray:
         """The cost of control sequences ``V: (K, H, r)`` from latents ``x_prev, x_curr: (d,)``,
         corner A ``(3,)``, targets ``(H, 6)``, last control ``v_prev: (r,)`` -> ``(K,)``."""
-        p, o = self.plant, self.options
+        p = self.plant
         K, H, _ = V.shape
         X = p.rollout(np.repeat(x_prev[None], K, 0), np.repeat(x_curr[None], K, 0), V)
         R = p.readout(X.reshape(K * H, p.d)).reshape(K, H, 6)
+        return self._cost(R, V, corner, targets, v_prev)[0]
+
+    def _cost(self, R, V, corner, targets, v_prev) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`costs` from the rollouts' readouts ``R: (K, H, 6)`` (model frame) -> the
+        costs ``(K,)`` and the track residuals ``(K, H, 6)`` (world frame, minus the targets)."""
+        p, o = self.plant, self.options
+        K = V.shape[0]
         if p.grasp_node is not None:
             A = corner + np.cumsum(V @ self.M[:, :3] + self.m[:3], axis=1)
             R = R + np.concatenate([A, A], axis=2)
-        track = ((R - targets[None]) ** 2).sum((1, 2)) / o.track_sigma ** 2
+        res = R - targets[None]
+        track = (res ** 2).sum((1, 2)) / o.track_sigma ** 2
         still = ((V - self.v_still) ** 2).sum((1, 2)) / o.control_sigma ** 2
         dV = np.diff(np.concatenate([np.broadcast_to(v_prev, (K, 1, p.r)), V], axis=1), axis=1)
         smooth = (dV ** 2).sum((1, 2)) / o.smooth_sigma ** 2
-        return 0.5 * (track + still + smooth)
+        return 0.5 * (track + still + smooth), res
 
     def plan(self, x_prev, x_curr, corner, targets, v_prev) -> np.ndarray:
         """One decision: ``(H, r)`` reduced controls."""
@@ -200,9 +208,10 @@ class SamplingPlanner:
             w = np.exp(-(cost - best) / lam)
             nominal = np.tensordot(w / w.sum(), V, axes=1)
             sigma *= 0.5
-        cost = float(self.costs(x_prev, x_curr, corner, targets, v_prev, nominal[None])[0])
+        if o.refine == 0:
+            cost = float(self.costs(x_prev, x_curr, corner, targets, v_prev, nominal[None])[0])
         for _ in range(o.refine):
-            nominal, cost = self.refine(x_prev, x_curr, corner, targets, v_prev, nominal, cost)
+            nominal, cost = self.refine(x_prev, x_curr, corner, targets, v_prev, nominal)
         self.last_cost = cost
         self._last = nominal
         return nominal
@@ -210,8 +219,8 @@ class SamplingPlanner:
     #: the line search's step lengths of :meth:`refine`
     REFINE_STEPS = (1.0, 0.5, 0.25)
 
-    def refine(self, x_prev, x_curr, corner, targets, v_prev, V, cost) -> tuple[np.ndarray, float]:
-        """One Gauss-Newton step on the plan ``V: (H, r)`` of cost ``cost`` (the arguments of
+    def refine(self, x_prev, x_curr, corner, targets, v_prev, V) -> tuple[np.ndarray, float]:
+        """One Gauss-Newton step on the plan ``V: (H, r)`` (the other arguments those of
         :meth:`costs`) -> the plan and its cost, the better of ``V`` and the step's candidates.
 
         Single shooting: the lower corners of the model's mean rollout of ``V`` and their
@@ -230,29 +239,25 @@ class SamplingPlanner:
         for h in range(H):
             dS[h + 2] = dS[h + 1] + F[h, :, :d] @ dS[h] + F[h, :, d:2 * d] @ dS[h + 1]
             dS[h + 2][:, h * r:(h + 1) * r] += F[h, :, 2 * d:]
-        J = np.einsum("hkd,hdn->hkn", G, dS[2:])  # (H, 6, n)
-        res = R - targets
-        if p.grasp_node is not None:  # corner A's path, linear in V
-            A = corner + np.cumsum(V @ self.M[:, :3] + self.m[:3], axis=0)
-            res += np.hstack([A, A])
+        Jf = np.einsum("hkd,hdn->hkn", G, dS[2:]).reshape(H * 6, n)
+        now, res = self._cost(R[None], V[None], corner, targets, v_prev)
+        if p.grasp_node is not None:  # corner A's path: step h moves with every control up to h
             MA = np.hstack([self.M[:, :3], self.M[:, :3]]).T  # (6, r)
-            for h in range(H):
-                J[h, :, :(h + 1) * r] += np.tile(MA, (1, h + 1))
-        Jf = J.reshape(H * 6, n)
+            Jf += np.kron(np.tril(np.ones((H, H))), MA)
         Dm = np.kron(np.eye(H) - np.eye(H, k=-1), np.eye(r))  # (V_h - V_{h-1}), V_{-1} = v_prev
         diff = Dm @ V.ravel()
         diff[:r] -= v_prev
         wt, wc, ws = o.track_sigma ** -2, o.control_sigma ** -2, o.smooth_sigma ** -2
-        grad = wt * (Jf.T @ res.ravel()) + wc * (V - self.v_still).ravel() + ws * (Dm.T @ diff)
+        grad = wt * (Jf.T @ res[0].ravel()) + wc * (V - self.v_still).ravel() + ws * (Dm.T @ diff)
         hess = wt * (Jf.T @ Jf) + ws * (Dm.T @ Dm)
         hess[np.diag_indices(n)] += wc
         step = -np.linalg.solve(hess, grad).reshape(H, r)
         cands = V[None] + np.asarray(self.REFINE_STEPS)[:, None, None] * step[None]
         c = self.costs(x_prev, x_curr, corner, targets, v_prev, cands)
         best = int(np.argmin(c))
-        if np.isfinite(c[best]) and c[best] < cost:
+        if np.isfinite(c[best]) and c[best] < now[0]:
             return cands[best], float(c[best])
-        return V, cost
+        return V, float(now[0])
 
 
 class MPCController:

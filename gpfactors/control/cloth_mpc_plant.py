@@ -280,26 +280,6 @@ class ClothPlant:
         return X
 
 
-class _Sliced:
-    """An exact GP's predictor restricted to some output columns (cheap readouts)."""
-
-    def __init__(self, predictor, cols):
-        from gpfactors.models.gp.predictor import ExactGPPredictor
-
-        p = predictor
-        self.predictor = ExactGPPredictor(p.kernel, p.X, p.alpha[:, cols], p.L_inv, p.noise_var,
-                                          p.output_scales[cols], p.mean_offset[cols], jitter=p.jitter)
-
-    def mean(self, X):
-        return self.predictor.mean(X)
-
-    def mean_jacobian(self, X):
-        return self.predictor.mean_jacobian(X)
-
-    def mean_var_jacobian(self, X):
-        return self.predictor.mean_var_jacobian(X)
-
-
 class _Columns:
     """Any predictor, its outputs then ``cols`` taken (mixtures, linear maps)."""
 
@@ -315,9 +295,6 @@ class _Columns:
         m, dm = _mean_jacobian(self.predictor, X)
         return m[:, self.cols], dm[:, self.cols]
 
-    def mean_var_jacobian(self, X):
-        m, v, dm, dv = self.predictor.mean_var_jacobian(X)
-        return m[:, self.cols], v[:, self.cols], dm[:, self.cols], dv[:, self.cols]
 
 
 def _mean_jacobian(predictor, Z) -> tuple[np.ndarray, np.ndarray]:
@@ -331,8 +308,14 @@ def _mean_jacobian(predictor, Z) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _sliced_readout(predictor, cols):
+    """The lower corners' readout: an exact GP's predictor of the columns ``cols`` only
+    (cheap), the linear map's columns, or any predictor's outputs then ``cols`` taken."""
     if all(hasattr(predictor, a) for a in ("kernel", "alpha", "L_inv", "mean_offset")):
-        return _Sliced(predictor, cols)
+        from gpfactors.models.gp.predictor import ExactGPPredictor
+
+        p = predictor
+        return ExactGPPredictor(p.kernel, p.X, p.alpha[:, cols], p.L_inv, p.noise_var, p.output_scales[cols],
+                                p.mean_offset[cols], jitter=p.jitter)
     if isinstance(predictor, LinearPredictor):
         return LinearPredictor(predictor.A[:, cols], predictor.b[cols], predictor.var[cols])
     return _Columns(predictor, cols)

@@ -123,13 +123,13 @@ def test_refine_solves_the_quadratic_cost_of_a_linear_plant_in_one_step():
         return planner.costs(x_prev, x_curr, corner, targets, v_prev, W[None])[0]
 
     c0 = cost(V)
-    V1, c1 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V, c0)
+    V1, c1 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V)
     assert c1 < c0 and c1 == pytest.approx(cost(V1), rel=1e-12)
     eps = 1e-5
     grad = np.array([(cost(V1 + eps * e.reshape(V.shape)) - cost(V1 - eps * e.reshape(V.shape))) / (2 * eps)
                      for e in np.eye(V.size)])
     assert np.abs(grad).max() < 1e-5 * max(1.0, c0)
-    V2, c2 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V1, c1)
+    V2, c2 = planner.refine(x_prev, x_curr, corner, targets, v_prev, V1)
     assert c2 >= c1 - 1e-9 * c1
 
 
@@ -151,7 +151,7 @@ def test_refine_converges_to_a_stationary_plan_of_a_gp_plant(plant):
     W, c = V, cost(V)
     costs = [c]
     for _ in range(10):
-        W, c = planner.refine(x_prev, x_curr, corner, targets, V[0], W, c)
+        W, c = planner.refine(x_prev, x_curr, corner, targets, V[0], W)
         costs.append(c)
     assert all(b <= a for a, b in zip(costs, costs[1:]))  # never worse
     assert c == pytest.approx(cost(W), rel=1e-12)

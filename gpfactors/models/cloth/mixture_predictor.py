@@ -342,43 +342,39 @@ class MixtureGPPredictor:
             out += wj * self.experts[j].mean_one(z)
         return out
 
-    def mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
-        """``Z: (S, q)`` -> ``mean: (S, D)`` and its input Jacobian ``dmean: (S, D, q)`` of
-        Eq. 20 (gate derivatives included), without the variances."""
+    def _jacobians(self, Z, with_var: bool):
+        """Eq. 20 at ``Z: (S, q)`` with input Jacobians (gate derivatives included) ->
+        ``mean, var, dmean, dvar`` (``var``, ``dvar`` None without ``with_var``)."""
         Z = self._check_Z(Z)
         P, dP = self._gates_and_grad(Z)
         S, D, q = Z.shape[0], self.output_dim, self.input_dim
         mean = np.zeros((S, D))
         dmean = np.zeros((S, D, q))
+        var = np.zeros((S, D)) if with_var else None
+        dvar = np.zeros((S, D, q)) if with_var else None
         for j in np.flatnonzero(P.max(0) > 0):
             rows = np.flatnonzero(P[:, j] > 0)
             expert = self.experts[j]
-            if hasattr(expert, "mean_jacobian"):
-                m, dm = expert.mean_jacobian(Z[rows])
-            else:
-                m, _, dm, _ = expert.mean_var_jacobian(Z[rows])
             p = P[rows, j]
+            dp = dP[rows, j, :]  # (s, q)
+            if with_var or not hasattr(expert, "mean_jacobian"):
+                m, v, dm, dv = expert.mean_var_jacobian(Z[rows])
+            else:
+                m, dm = expert.mean_jacobian(Z[rows])
             mean[rows] += p[:, None] * m
-            dmean[rows] += dP[rows, j, :][:, None, :] * m[:, :, None] + p[:, None, None] * dm
+            dmean[rows] += dp[:, None, :] * m[:, :, None] + p[:, None, None] * dm
+            if with_var:
+                var[rows] += (p * p)[:, None] * v
+                dvar[rows] += 2.0 * (p[:, None, None] * dp[:, None, :]) * v[:, :, None] + (p * p)[:, None, None] * dv
+        return mean, var, dmean, dvar
+
+    def mean_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
+        """``Z: (S, q)`` -> ``mean: (S, D)`` and its input Jacobian ``dmean: (S, D, q)`` of
+        Eq. 20 (gate derivatives included), without the variances."""
+        mean, _, dmean, _ = self._jacobians(Z, with_var=False)
         return mean, dmean
 
     def mean_var_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``Z: (S, q)`` -> ``mean, var: (S, D)`` and input Jacobians ``dmean, dvar: (S, D, q)``
         of Eq. 20 (gate derivatives included)."""
-        Z = self._check_Z(Z)
-        P, dP = self._gates_and_grad(Z)
-        S, D, q = Z.shape[0], self.output_dim, self.input_dim
-        mean = np.zeros((S, D))
-        var = np.zeros((S, D))
-        dmean = np.zeros((S, D, q))
-        dvar = np.zeros((S, D, q))
-        for j in np.flatnonzero(P.max(0) > 0):
-            rows = np.flatnonzero(P[:, j] > 0)
-            m, v, dm, dv = self.experts[j].mean_var_jacobian(Z[rows])
-            p = P[rows, j]
-            dp = dP[rows, j, :]  # (s, q)
-            mean[rows] += p[:, None] * m
-            var[rows] += (p * p)[:, None] * v
-            dmean[rows] += dp[:, None, :] * m[:, :, None] + p[:, None, None] * dm
-            dvar[rows] += 2.0 * (p[:, None, None] * dp[:, None, :]) * v[:, :, None] + (p * p)[:, None, None] * dv
-        return mean, var, dmean, dvar
+        return self._jacobians(Z, with_var=True)
