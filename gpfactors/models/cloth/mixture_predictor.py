@@ -37,9 +37,12 @@ training input's exponent ``-|z - x_i|^2 / (2 phi^2) <= 0`` (no max-shift needed
 cannot overflow; for a query where every term underflows, below 1e-280 in total, its
 gates are recomputed in the max-shifted log domain, and a query whose features overflow,
 ``|z|`` beyond about 1e154, takes the per-expert path), one ``exp``, one
-``np.add.reduceat`` over label-sorted inputs — and then evaluate only the selected
-experts, with a few batched numpy calls each (a batch: each expert at the rows where it
-is selected only) — the same numbers to round-off (tested at 1e-9 against the
+``np.add.reduceat`` over label-sorted inputs (a batch of queries leaves out each
+query's common term of the exponents, ``-|u / phi|^2 / 2``, which the normalization
+cancels: its product is over ``[u, 1]`` only, and a query whose sum then overflows,
+``|u / phi|`` beyond about 37, takes the log-domain path as well) — and then evaluate
+only the selected experts, with a few batched numpy calls each (a batch: each expert at
+the rows where it is selected only) — the same numbers to round-off (tested at 1e-9 against the
 per-expert path, ``stacked=False``). ``mean_var_jacobian`` (factor linearization) keeps
 the per-expert path. :meth:`MixtureGPPredictor.mean_batch` is ``mean`` without the input
 checks (batched rollouts).
@@ -51,6 +54,7 @@ so a trained mixture exports the same GTSAM factors as one GP.
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 
@@ -59,6 +63,8 @@ from gpfactors.models.gp.prepared import exp_inplace
 from gpfactors.models.gp.regression import check_inputs
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
+
+_FLOAT_MAX = sys.float_info.max
 
 
 def combine_expert_predictions(gates: np.ndarray, means: np.ndarray, variances: np.ndarray
@@ -153,6 +159,9 @@ class MixtureGPPredictor:
             gate_cols[q] = -0.5 * (Xc * Xc) @ inv2
             gate_cols[q + 1:] = -0.5 * inv2[:, None]
             self._gate_cols = np.ascontiguousarray(gate_cols)
+            # a batch's product: the features [u, 1] only (rows :q+1), without the query's
+            # common term -|u/phi|^2/2, which the normalized gates cancel
+            self._gate_cols_batch = self._gate_cols[:q + 1]
             self._stack = stack
 
     def _point_weights(self, Z: np.ndarray) -> np.ndarray:
@@ -190,21 +199,31 @@ class MixtureGPPredictor:
     _UNDERFLOW = 1e-280
 
     def _point_weights_stacked(self, F: np.ndarray) -> np.ndarray:
-        """Unnormalized gates ``(S, K)`` from stack features ``F: (S, 2q+1)`` (unshifted)."""
-        g = F @ self._gate_cols
-        exp_inplace(g)
+        """Unnormalized gates ``(S, K)`` from stack features ``F: (S, 2q+1)``, row s scaled
+        by ``exp(|u_s / phi|^2 / 2)`` (the query's common factor, never computed; these
+        exponents are at most ``|u_s / phi|^2 / 2``, so a row may overflow to inf far from
+        the data)."""
+        g = F[:, :self._gate_cols_batch.shape[0]] @ self._gate_cols_batch
+        with np.errstate(over="ignore"):  # an overflowed row takes the log-domain path
+            exp_inplace(g)
         return np.add.reduceat(g, self._starts, axis=1)  # gate columns are sorted by expert
+
+    def _unusable(self, total: np.ndarray) -> np.ndarray:
+        """Where the unnormalized gate sums ``total: (S,)`` of :meth:`_point_weights_stacked`
+        cannot be normalized: overflowed, NaN (features that overflowed) or possibly
+        underflowed (below ``_UNDERFLOW``)."""
+        return ~((total >= self._UNDERFLOW) & (total <= _FLOAT_MAX))
 
     def _gates_log_domain(self, Z: np.ndarray) -> np.ndarray:
         """Normalized gates ``(S, K)`` by the max-shifted log-domain path (finite for every
-        finite ``Z``): the fallback where the unshifted stacked gates underflow."""
+        finite ``Z``): the fallback where the stacked gate sums underflow or overflow."""
         return self._point_weights(Z) @ self._onehot
 
     def _stacked_gates(self, Z: np.ndarray, F: np.ndarray) -> np.ndarray:
         """Normalized, truncated gates ``(S, K)`` of the stacked path at ``Z`` with features ``F``."""
         P = self._point_weights_stacked(F)
         total = P.sum(1)
-        low = ~(total >= self._UNDERFLOW)  # NaN included (features that overflowed)
+        low = self._unusable(total)
         if low.any():
             total[low] = 1.0
             P[low] = self._gates_log_domain(Z[low])

@@ -110,7 +110,7 @@ def test_gates_fall_back_to_the_log_domain_where_every_term_underflows():
     fast, slow, X = _mixtures(rng, linear=True)
     far = X.mean(0) + np.array([[300.0, -200.0, 50.0]])  # |z - x|^2 / (2 phi^2) >> 745
     F = fast._stack.features(far)
-    assert fast._point_weights_stacked(F).sum() < fast._UNDERFLOW
+    assert fast._unusable(fast._point_weights_stacked(F).sum(1)).all()
     m_f, v_f = fast.mean_var(far)
     m_s, v_s = slow.mean_var(far)
     assert np.isfinite(m_f).all() and np.isfinite(v_f).all()
@@ -122,6 +122,28 @@ def test_gates_fall_back_to_the_log_domain_where_every_term_underflows():
     # a batch mixing near and far queries: only the far row takes the fallback
     both = np.vstack([X[:1] + 0.01, far])
     np.testing.assert_allclose(fast.mean(both), slow.mean(both), rtol=0, atol=1e-9)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_batched_gates_of_queries_far_from_the_centre_fall_back_without_a_warning():
+    """Narrow gates (phi = 0.02, the inputs spread over about 100 phi): a batch leaves out
+    each query's common factor exp(-|u/phi|^2 / 2), so the unnormalized sums of queries
+    near inputs far from the centre overflow; those rows take the log-domain path, with
+    the per-expert path's numbers and no overflow warning."""
+    rng = np.random.default_rng(5)
+    experts, X, labels = _experts(rng, linear=True)
+    phi = np.full(Q, 0.02)
+    fast = MixtureGPPredictor(experts, X, labels, phi)
+    slow = MixtureGPPredictor(experts, X, labels, phi, stacked=False)
+    Z = X[rng.choice(len(X), 40, replace=False)] + 0.005 * rng.normal(size=(40, Q))
+    unusable = fast._unusable(fast._point_weights_stacked(fast._stack.features(Z)).sum(1))
+    assert 0 < unusable.sum() < len(Z)  # both paths are taken in this batch
+    np.testing.assert_allclose(fast.mean(Z), slow.mean(Z), rtol=0, atol=1e-9)
+    m_f, v_f = fast.mean_var(Z)
+    m_s, v_s = slow.mean_var(Z)
+    np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.gates(Z), slow.gates(Z), rtol=0, atol=1e-12)
 
 
 def test_gates_of_queries_whose_features_overflow_fall_back_to_the_nearest_expert():
