@@ -29,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from gpfactors.errors import NumericalError
+from gpfactors.models.gp.predictor import ExactGPPredictor, mean_and_jacobian
 
 __all__ = ["ClothPlant", "LinearPredictor", "NoisyPredictor", "lower_corner_nodes"]
 
@@ -67,9 +68,8 @@ class LinearPredictor:
         return m, np.broadcast_to(self.A.T, (m.shape[0], *self.A.T.shape)).copy()
 
     def mean_var_jacobian(self, Z):
-        m, v = self.mean_var(Z)
-        S = m.shape[0]
-        return m, v, np.broadcast_to(self.A.T, (S, *self.A.T.shape)).copy(), np.zeros((S, *self.A.T.shape))
+        m, dm = self.mean_jacobian(Z)
+        return m, np.broadcast_to(self.var, m.shape).copy(), dm, np.zeros_like(dm)
 
 
 class NoisyPredictor:
@@ -230,13 +230,13 @@ class ClothPlant:
 
     def readout_jacobian(self, X) -> tuple[np.ndarray, np.ndarray]:
         """``X: (n, d)`` -> readout ``(n, 6)`` and its Jacobian ``(n, 6, d)``."""
-        m, dm = _mean_jacobian(self._readout, np.asarray(X, dtype=np.float64))
+        m, dm = mean_and_jacobian(self._readout, np.asarray(X, dtype=np.float64))
         return m * self.y_scale + self.y_mean[self.lower_cols], dm * self.y_scale
 
     def dynamics_jacobian(self, Z) -> tuple[np.ndarray, np.ndarray]:
         """``Z: (n, 2d + r)`` rows ``[x_{t-1}, x_t, v_t]`` -> the dynamics mean ``(n, d)``
         (``x_{t+1} - x_t``) and its Jacobian ``(n, d, 2d + r)``."""
-        return _mean_jacobian(self.dynamics, np.asarray(Z, dtype=np.float64))
+        return mean_and_jacobian(self.dynamics, np.asarray(Z, dtype=np.float64))
 
     def encode(self, Q, mask=None) -> np.ndarray:
         """Latent states of observation-space rows ``Q: (n, D')`` observed where ``mask:
@@ -292,27 +292,14 @@ class _Columns:
         return out[:, self.cols]
 
     def mean_jacobian(self, X):
-        m, dm = _mean_jacobian(self.predictor, X)
+        m, dm = mean_and_jacobian(self.predictor, X)
         return m[:, self.cols], dm[:, self.cols]
-
-
-
-def _mean_jacobian(predictor, Z) -> tuple[np.ndarray, np.ndarray]:
-    """A predictor's mean ``(n, D)`` and its input Jacobian ``(n, D, q)``: ``mean_jacobian``
-    where it has one (no variance work), else from ``mean_var_jacobian``."""
-    own = getattr(predictor, "mean_jacobian", None)
-    if own is not None:
-        return own(Z)
-    m, _, dm, _ = predictor.mean_var_jacobian(Z)
-    return m, dm
 
 
 def _sliced_readout(predictor, cols):
     """The lower corners' readout: an exact GP's predictor of the columns ``cols`` only
     (cheap), the linear map's columns, or any predictor's outputs then ``cols`` taken."""
     if all(hasattr(predictor, a) for a in ("kernel", "alpha", "L_inv", "mean_offset")):
-        from gpfactors.models.gp.predictor import ExactGPPredictor
-
         p = predictor
         return ExactGPPredictor(p.kernel, p.X, p.alpha[:, cols], p.L_inv, p.noise_var, p.output_scales[cols],
                                 p.mean_offset[cols], jitter=p.jitter)

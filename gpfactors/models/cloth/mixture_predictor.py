@@ -60,6 +60,7 @@ import numpy as np
 
 from gpfactors.models.cloth.expert_stack import ExpertStack, stackable
 from gpfactors.models.gp.prepared import exp_inplace
+from gpfactors.models.gp.predictor import mean_and_jacobian
 from gpfactors.models.gp.regression import check_inputs
 
 __all__ = ["MixtureGPPredictor", "combine_expert_predictions"]
@@ -139,9 +140,10 @@ class MixtureGPPredictor:
         self._onehot[np.arange(self.gate_labels.size), self.gate_labels] = 1.0
         # the gate inputs sorted by expert: expert j's are rows bounds[j]:bounds[j + 1]
         self._label_order = np.argsort(self.gate_labels, kind="stable")
-        self._label_bounds = np.concatenate([[0], np.cumsum(np.bincount(self.gate_labels, minlength=K))])
+        counts = np.bincount(self.gate_labels, minlength=K)
+        self._label_bounds = np.concatenate([[0], np.cumsum(counts)])
         self._stack = None
-        if stacked and stackable(self.experts) and np.bincount(self.gate_labels, minlength=K).min() > 0:
+        if stacked and stackable(self.experts) and counts.min() > 0:
             # the gate exponents are quadratic in z, so linear in the stack's features
             # [u, 1, u*u] (u = z - c): one product gives every point's
             # -|z - x_i|^2 / (2 phi^2) = u.(x_i - c)/phi^2 - |u/phi|^2/2 - |(x_i - c)/phi|^2/2,
@@ -150,10 +152,9 @@ class MixtureGPPredictor:
             stack = ExpertStack(self.experts, center=self.gate_inputs.mean(0))
             q = self.input_dim
             # gate columns sorted by expert, so that a gate is the sum of one contiguous run
-            order = np.argsort(self.gate_labels, kind="stable")
-            self._starts = np.searchsorted(self.gate_labels[order], np.arange(K))
+            self._starts = self._label_bounds[:-1]
             inv2 = self._inv ** 2
-            Xc = self.gate_inputs[order] - stack.center
+            Xc = self.gate_inputs[self._label_order] - stack.center
             gate_cols = np.empty((2 * q + 1, self.gate_inputs.shape[0]))
             gate_cols[:q] = (Xc * inv2).T
             gate_cols[q] = -0.5 * (Xc * Xc) @ inv2
@@ -376,10 +377,10 @@ class MixtureGPPredictor:
             expert = self.experts[j]
             p = P[rows, j]
             dp = dP[rows, j, :]  # (s, q)
-            if with_var or not hasattr(expert, "mean_jacobian"):
+            if with_var:
                 m, v, dm, dv = expert.mean_var_jacobian(Z[rows])
             else:
-                m, dm = expert.mean_jacobian(Z[rows])
+                m, dm = mean_and_jacobian(expert, Z[rows])
             mean[rows] += p[:, None] * m
             dmean[rows] += dp[:, None, :] * m[:, :, None] + p[:, None, None] * dm
             if with_var:

@@ -23,7 +23,7 @@ from gpfactors.models.gp.kernel_parts import check_description, split_rbf_linear
 from gpfactors.models.gp.linalg import safe_cholesky
 from gpfactors.models.gp.prepared import GenericPreparedKernel, PreparedSum, prepare_part
 
-__all__ = ["ExactGPPredictor", "check_inputs"]
+__all__ = ["ExactGPPredictor", "check_inputs", "mean_and_jacobian"]
 
 
 def _check_XY_numpy(X: np.ndarray, Y: np.ndarray, input_dim: int) -> None:
@@ -330,3 +330,14 @@ def check_inputs(Z, input_dim: int) -> np.ndarray:
     if not np.isfinite(Z).all():
         raise ValueError("Z: contains NaN or inf")
     return Z
+
+
+def mean_and_jacobian(predictor, Z) -> tuple[np.ndarray, np.ndarray]:
+    """Any predictor's mean ``(S, D)`` and its input Jacobian ``(S, D, q)`` at ``Z: (S, q)``:
+    its ``mean_jacobian`` where it has one (no variance work; optional, like
+    ``mean_var_mean_jacobian``), else the mean parts of ``mean_var_jacobian``."""
+    own = getattr(predictor, "mean_jacobian", None)
+    if own is not None:
+        return own(Z)
+    m, _, dm, _ = predictor.mean_var_jacobian(Z)
+    return m, dm

@@ -136,14 +136,15 @@ def test_batched_gates_of_queries_far_from_the_centre_fall_back_without_a_warnin
     fast = MixtureGPPredictor(experts, X, labels, phi)
     slow = MixtureGPPredictor(experts, X, labels, phi, stacked=False)
     Z = X[rng.choice(len(X), 40, replace=False)] + 0.005 * rng.normal(size=(40, Q))
-    unusable = fast._unusable(fast._point_weights_stacked(fast._stack.features(Z)).sum(1))
+    F = fast._stack.features(Z)
+    unusable = fast._unusable(fast._point_weights_stacked(F).sum(1))
     assert 0 < unusable.sum() < len(Z)  # both paths are taken in this batch
     np.testing.assert_allclose(fast.mean(Z), slow.mean(Z), rtol=0, atol=1e-9)
     m_f, v_f = fast.mean_var(Z)
     m_s, v_s = slow.mean_var(Z)
     np.testing.assert_allclose(m_f, m_s, rtol=0, atol=1e-9)
     np.testing.assert_allclose(v_f, v_s, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(fast.gates(Z), slow.gates(Z), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast._stacked_gates(Z, F), slow.gates(Z), rtol=0, atol=1e-12)
 
 
 def test_gates_of_queries_whose_features_overflow_fall_back_to_the_nearest_expert():
