@@ -21,7 +21,8 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--repeat-check N] [--rank-check N] [--push-oracle K] [--scale-check A1,A2,...]
+        [--no-keep-balanced] [--no-bootstrap-mean] [--repeat-check N] [--rank-check N] [--push-oracle K]
+        [--scale-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -31,7 +32,9 @@ model's predictive variance with weight W (``MAPSettings.expected_balance``, 1 =
 expected cost). ``--stride K``: control steps per DBN slice (default 3).
 ``--no-keep-balanced``: the closed loop infers every constrained trial, also after one has
 balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
-that trial's actions again). ``--repeat-check N``: the final motion's joint targets executed
+that trial's actions again). ``--no-bootstrap-mean``: the closed loop draws every bootstrap
+trial (``LoopSettings.bootstrap_mean=False``; by default its first bootstrap trial executes
+the beliefs' mean, the human motion in the action space). ``--repeat-check N``: the final motion's joint targets executed
 N more times under sensor noise the loop never drew (column ``repeat_balanced``).
 ``--rank-check N``: does the final forward model rank action sequences by the balance they
 reach? N draws around the longest-balanced trial (its actions plus 0.3 times a deviation of
@@ -105,6 +108,9 @@ def extra(parser):
     parser.add_argument("--no-keep-balanced", action="store_true",
                         help="closed loop: infer every constrained trial, also after one has balanced "
                              "(LoopSettings.keep_balanced=False)")
+    parser.add_argument("--no-bootstrap-mean", action="store_true",
+                        help="closed loop: draw every bootstrap trial, the first too (LoopSettings.bootstrap_mean="
+                             "False; by default the first executes the beliefs' mean)")
     parser.add_argument("--stride", type=int, default=None,
                         help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
@@ -132,7 +138,8 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
                            forward_model=ForwardModelSettings(**fm),
                            nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq),
-                           loop=LoopSettings(mode=loop, keep_balanced=not getattr(args, "no_keep_balanced", False)))
+                           loop=LoopSettings(mode=loop, keep_balanced=not getattr(args, "no_keep_balanced", False),
+                                             bootstrap_mean=not getattr(args, "no_bootstrap_mean", False)))
 
 
 def run_one(motion, demos, seed, args, n_boot, n_con, loop):

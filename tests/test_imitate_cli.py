@@ -131,7 +131,7 @@ def test_imitate_keeps_a_balanced_trial_by_default(tmp_path, capsys):
                "--push-test", "0", "--no-progress", "--json", str(tmp_path / "log.json")])
     assert rc == 0
     log = json.loads((tmp_path / "log.json").read_text())
-    assert log["settings"]["keep_balanced"] is True
+    assert log["settings"]["keep_balanced"] is True and log["settings"]["bootstrap_mean"] is True
     boot = [t for t in log["trials"] if t["phase"] == "bootstrap"]
     assert any(t["balance_duration"] == 21 for t in boot)  # the short squat's bootstrap balances
     con = log["trials"][-1]

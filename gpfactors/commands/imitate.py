@@ -6,8 +6,9 @@ then constrained trials inferred in the DBN with the balance evidence
 remaining slices' actions from the measured state every ``--replan-every`` slices while a
 constrained trial runs (``gpfactors.control.closed_loop``) and, once a trial has balanced
 for the whole motion, executes that trial's actions again in the later constrained trials
-(``--no-keep-balanced``: infer every one); ``--loop open`` executes each plan as it is (the
-paper's). After learning, ``--push-test N`` (default 10, 0 skips)
+(``--no-keep-balanced``: infer every one); its first bootstrap trial executes the beliefs'
+mean instead of a draw (``--no-bootstrap-mean``: a draw). ``--loop open`` executes each
+plan as it is and draws every bootstrap trial (the paper's). After learning, ``--push-test N`` (default 10, 0 skips)
 executes the final motion under N fixed torso pushes in both loop modes.
 
 ``--motion`` is a built-in demonstration (``squat``, ``one-leg``, ``shallow-squat``,
@@ -80,6 +81,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--keep-balanced", action=argparse.BooleanOptionalAction, default=True,
                         help="closed loop: once a trial has balanced for the whole motion, execute its actions again "
                              "in the later constrained trials instead of inferring new ones (default: on)")
+    parser.add_argument("--bootstrap-mean", action=argparse.BooleanOptionalAction, default=True,
+                        help="closed loop: the first bootstrap trial executes the mean of the beliefs the others are "
+                             "drawn from (the human motion in the action space) instead of a draw (default: on)")
     parser.add_argument("--push-test", type=int, default=10, metavar="N",
                         help="after learning, execute the final motion under N fixed torso pushes, open and closed "
                              "loop (default: %(default)s; 0 skips)")
@@ -164,7 +168,8 @@ def run(args) -> int:
                              nbp=NBPSettings(particles=args.particles),
                              map=MAPSettings(expected_balance=args.expected_balance),
                              loop=LoopSettings(mode=args.loop, replan_every=args.replan_every,
-                                               keep_balanced=args.keep_balanced))
+                                               keep_balanced=args.keep_balanced,
+                                               bootstrap_mean=args.bootstrap_mean))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -197,7 +202,8 @@ def run(args) -> int:
                "settings": {"bootstrap": args.bootstrap, "trials": args.trials, "particles": args.particles,
                             "inference": args.inference, "stride": args.stride, "loop": args.loop,
                             "replan_every": args.replan_every, "push_test": args.push_test,
-                            "expected_balance": args.expected_balance, "keep_balanced": args.keep_balanced}}
+                            "expected_balance": args.expected_balance, "keep_balanced": args.keep_balanced,
+                            "bootstrap_mean": args.bootstrap_mean}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "

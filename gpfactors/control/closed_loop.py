@@ -36,7 +36,7 @@ __all__ = ["PUSH_DIRECTIONS", "PUSH_IMPULSE", "ClosedLoopTrial", "Push", "Stepwi
            "push_test", "run_closed_loop"]
 
 #: impulse of one push (N s): 1/30 s of 750 N on the torso (the 41 kg robot's centre of
-#: mass gets about 0.6 m/s). The learned squat and one-leg motions fall open loop after 4
+#: mass gets about 0.6 m/s). The learned squat and one-leg motions fall open loop after 5
 #: to 9 of the 10 pushes of ``push_schedule(10, 63)`` (BENCHMARKS.md, section imitation);
 #: the late ones, in the squat's rise, they survive.
 PUSH_IMPULSE = 25.0

@@ -5,7 +5,9 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
 2. Bootstrap trials: action sequences drawn from the beliefs given the human motion
    only, ``B(a_t) = P(a_t | m_1..m_T)`` (the human-only part of the DBN is linear-Gaussian,
    so they are drawn jointly from its exact posterior), mapped to joint targets
-   ``C a_t + mean`` and executed open-loop in the humanoid world (in parallel).
+   ``C a_t + mean`` and executed open-loop in the humanoid world (in parallel). In the
+   closed loop the first of them executes the beliefs' mean instead of a draw
+   (``LoopSettings.bootstrap_mean``; the paper draws every one, as the open loop does).
 3. After every trial the tuples ``(s_t, a_t) -> s_{t+1}`` join the data set
    (``gpfactors.models.imitation.records``); the GP forward model and the backward GPs
    are refitted (``ForwardModels``), their hyperparameters re-optimised every
@@ -224,6 +226,8 @@ def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None
         rng = np.random.default_rng(np.random.SeedSequence([state.seed, 3]))
         draws = sample_kinematic_posterior(state.prior_mean, state.prior_chol, cfg.trials.bootstrap, rng,
                                            scale=cfg.trials.exploration_scale)
+        if cfg.loop.mode == "closed" and cfg.loop.bootstrap_mean:
+            draws[0] = state.prior_mean  # the beliefs' mode first (LoopSettings.bootstrap_mean)
         idx = list(range(1, cfg.trials.bootstrap + 1))
         targets, results = execute(state, list(draws), idx)
         recs = []

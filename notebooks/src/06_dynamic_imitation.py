@@ -24,7 +24,8 @@
 #    (Eq. 1), action smoothness (Eq. 5), the GP forward model `P(s_{t+1} | s_t, a_t)` with
 #    `s_t = [k_t; d_t]` (sensed gyro + foot-pressure features, Eq. 2) and backward GPs, and
 #    the balance evidence `P(b_t = 1 | d_t)` (Eq. 3),
-# 3. run bootstrap trials drawn from the beliefs given the human motion only,
+# 3. run bootstrap trials drawn from the beliefs given the human motion only (the first
+#    executes the beliefs' mean),
 # 4. then constrained trials: inference with the balance evidence, execute the most
 #    probable actions, add the data, refit, repeat -- and plot Figs. 4 and 5.
 #
@@ -76,13 +77,14 @@ plt.show()
 # ## 2. The loop: kinematic replay, bootstrap, constrained trials
 #
 # `imitation_init` / `imitation_step` are the loop's init/step; the first step runs all
-# bootstrap trials (in parallel), each later step one constrained trial, executed closed
-# loop (the default, section 6): its actions are re-inferred from the measured state after
-# every slice. Once a trial has balanced for the whole motion, the later constrained trials
-# execute its actions again instead (`LoopSettings.keep_balanced`, on by default: a balanced
-# action sequence balances again under other sensor-noise seeds, where a re-inference
-# moves it out of the narrow set of sequences that balance; BENCHMARKS.md, section
-# imitation).
+# bootstrap trials (in parallel; the first executes the beliefs' mean, the human motion in
+# the action space: `LoopSettings.bootstrap_mean`), each later step one constrained trial,
+# executed closed loop (the default, section 6): its actions are re-inferred from the
+# measured state after every slice. Once a trial has balanced for the whole motion, the
+# later constrained trials execute its actions again instead (`LoopSettings.keep_balanced`,
+# on by default: a balanced action sequence balances again under other sensor-noise seeds,
+# where a re-inference moves it out of the narrow set of sequences that balance;
+# BENCHMARKS.md, section imitation).
 
 # %%
 config = ImitationConfig(trials=TrialSettings(bootstrap=BOOTSTRAP, constrained=CONSTRAINED, workers=0 if CI else None),

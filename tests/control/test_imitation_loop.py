@@ -76,6 +76,24 @@ def test_other_inferences_run_on_the_dbn(demos, selection):
     assert rec.phase == "constrained" and np.all(np.isfinite(state.actions[-1]))
 
 
+def test_closed_loop_executes_the_beliefs_mean_first(demos):
+    trials = replace(TINY.trials, bootstrap=3)
+    mean_first = replace(TINY, trials=trials, loop=replace(TINY.loop, bootstrap_mean=True))
+    draws_only = replace(TINY, trials=trials, loop=replace(TINY.loop, bootstrap_mean=False))
+    a, _ = imitation_step(imitation_init(demos, mean_first, seed=4))
+    b, _ = imitation_step(imitation_init(demos, draws_only, seed=4))
+    np.testing.assert_array_equal(a.actions[0], a.prior_mean)
+    assert np.abs(b.actions[0] - b.prior_mean).max() > 1e-3      # a draw
+    for x, y in zip(a.actions[1:], b.actions[1:]):               # the other draws are the same
+        np.testing.assert_array_equal(x, y)
+    # the open loop (the paper's) draws every bootstrap trial
+    c, _ = imitation_step(imitation_init(demos, replace(mean_first, loop=replace(mean_first.loop, mode="open")),
+                                         seed=4))
+    np.testing.assert_array_equal(c.actions[0], b.actions[0])
+    with pytest.raises(ValueError, match="bootstrap_mean"):
+        replace(TINY.loop, bootstrap_mean=1)
+
+
 def test_helpers(demos):
     m = human_motion(demos)
     np.testing.assert_allclose(m, np.mean(demos, axis=0))

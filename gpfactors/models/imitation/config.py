@@ -17,7 +17,7 @@ inference method (``inference``) and one small frozen dataclass per concern::
         sequence=SequenceSelection(candidates=100, anchor=True, rounds=3, variance_weight=4.0,
                                    beam=None),
         loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None,
-                          plan_sigma=None, keep_balanced=True),
+                          plan_sigma=None, keep_balanced=True, bootstrap_mean=True),
     )
 
 Every group checks its fields on construction (``ValueError`` naming the field), so a
@@ -263,6 +263,13 @@ class LoopSettings:
         the next trial afresh moves it out of the narrow set of sequences that balance
         (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
         The open loop (the paper's) always infers.
+    bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
+        the mode of the distribution the other bootstrap trials are drawn from (the human
+        motion as the action space and the smoothness prior represent it), instead of a
+        draw. The squat's balances for the whole motion on 23 of seeds 0-23 (its bootstrap
+        draws: 3 of 160 on 8 seeds), the one-legged balance's and the clips' fall
+        (BENCHMARKS.md, section imitation). False: every bootstrap trial is a draw, as the
+        open loop (the paper's) always draws them.
     """
 
     mode: str = "closed"
@@ -271,6 +278,7 @@ class LoopSettings:
     horizon: int | None = None
     plan_sigma: float | None = None
     keep_balanced: bool = True
+    bootstrap_mean: bool = True
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -282,6 +290,8 @@ class LoopSettings:
             _positive("plan_sigma", self.plan_sigma)
         if not isinstance(self.keep_balanced, (bool, np.bool_)):
             raise ValueError(f"keep_balanced: expected True or False, got {self.keep_balanced!r}")
+        if not isinstance(self.bootstrap_mean, (bool, np.bool_)):
+            raise ValueError(f"bootstrap_mean: expected True or False, got {self.bootstrap_mean!r}")
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``
