@@ -34,8 +34,9 @@ expected cost). ``--stride K``: control steps per DBN slice (default 3).
 balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
 that trial's actions again). ``--no-bootstrap-mean``: the closed loop draws every bootstrap
 trial (``LoopSettings.bootstrap_mean=False``; by default its first bootstrap trial executes
-the beliefs' mean, the human motion in the action space). ``--repeat-check N``: the final motion's joint targets executed
-N more times under sensor noise the loop never drew (column ``repeat_balanced``).
+the beliefs' mean, the human motion in the action space). ``--repeat-check N``: the final
+motion's joint targets executed N more times under sensor noise the loop never drew
+(column ``repeat_balanced``).
 ``--rank-check N``: does the final forward model rank action sequences by the balance they
 reach? N draws around the longest-balanced trial (its actions plus 0.3 times a deviation of
 the beliefs), each scored by the balance log-likelihood of the forward GP's mean rollout and

@@ -8,8 +8,9 @@ constrained trial runs (``gpfactors.control.closed_loop``) and, once a trial has
 for the whole motion, executes that trial's actions again in the later constrained trials
 (``--no-keep-balanced``: infer every one); its first bootstrap trial executes the beliefs'
 mean instead of a draw (``--no-bootstrap-mean``: a draw). ``--loop open`` executes each
-plan as it is and draws every bootstrap trial (the paper's). After learning, ``--push-test N`` (default 10, 0 skips)
-executes the final motion under N fixed torso pushes in both loop modes.
+plan as it is and draws every bootstrap trial (the paper's). After learning,
+``--push-test N`` (default 10, 0 skips) executes the final motion under N fixed torso
+pushes in both loop modes.
 
 ``--motion`` is a built-in demonstration (``squat``, ``one-leg``, ``shallow-squat``,
 ``weight-shift``: 3-5 noisy repetitions, ``gpfactors.sim.demonstrations``), a DeepMimic

@@ -266,9 +266,9 @@ class LoopSettings:
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
         motion as the action space and the smoothness prior represent it), instead of a
-        draw. The squat's balances for the whole motion on 23 of seeds 0-23 (its bootstrap
-        draws: 3 of 160 on 8 seeds), the one-legged balance's and the clips' fall
-        (BENCHMARKS.md, section imitation). False: every bootstrap trial is a draw, as the
+        draw. On the squat it balances for the whole motion on 23 of seeds 0-23 (the
+        squat's bootstrap draws: 3 of 160 on 8 seeds); on the one-legged balance and the
+        clips it falls (BENCHMARKS.md, section imitation). False: every bootstrap trial is a draw, as the
         open loop (the paper's) always draws them.
     """
 
