@@ -10,7 +10,8 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    (``LoopSettings.bootstrap_mean``; the paper draws every one, as the open loop does).
 3. After every trial the tuples ``(s_t, a_t) -> s_{t+1}`` join the data set
    (``gpfactors.models.imitation.records``); the GP forward model and the backward GPs
-   are refitted (``ForwardModels``), their hyperparameters re-optimised every
+   are refitted (``ForwardModels``) to the tuples of the trials whose actions were
+   inferred or drawn (``fit_data``), their hyperparameters re-optimised every
    ``forward_model.reoptimize_every`` fits (else kept), on a random subset once the data
    exceed ``forward_model.max_points``.
 4. Constrained trials: inference in the full DBN with the balance evidence b_t = 1 added
@@ -22,8 +23,8 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    (``LoopSettings.keep_balanced``, ``kept_trial``); open loop executes the plan as it is
    (the paper's).
 5. After the trials (``run_imitation``): the forward model's k-slice prediction error on
-   the last trials of their own actions, refitted without them and without the executions
-   of their actions again (``forward_model_error``, ``held_out_trials``), and the final motion
+   the last trials of their own actions, refitted without them (``forward_model_error``,
+   ``held_out_trials``), and the final motion
    under a fixed set of torso pushes in both loop modes (``push_test``).
 
 The parts: settings in ``gpfactors.models.imitation.config`` (``ImitationConfig``), trial
@@ -83,6 +84,7 @@ __all__ = [
     "action_candidates",
     "choose_final",
     "execute",
+    "fit_data",
     "held_out_error",
     "held_out_trials",
     "infer_actions",
@@ -201,11 +203,23 @@ def _slice_settings(state: ImitationState) -> dict:
     return {"n_slices": state.n_slices, "phase": bool(fm.phase_input), "local_linear": ll}
 
 
+def fit_data(state: ImitationState, leave_out: Sequence[int] = ()) -> TransitionData:
+    """The tuples the GPs are fitted to: those of the trials whose actions were inferred or
+    drawn, without the trials ``leave_out`` (indices). The executions of a kept trial's
+    actions again (``TrialRecord.kept_from``) stay in ``state.data`` but out of the fits:
+    they repeat a trajectory the fit holds already, and 20 of them would fill most of its
+    training subset (on the squat, 228 of 300 points) with one trajectory."""
+    drop = [t.index for t in state.trials if t.kept_from is not None] + list(leave_out)
+    if not drop:
+        return state.data
+    return state.data.subset(np.nonzero(~np.isin(state.data.trial, drop))[0])
+
+
 def _refit(state: ImitationState) -> None:
-    """Refit the GPs to the data (a subset once it exceeds ``forward_model.max_points``)."""
+    """Refit the GPs to ``fit_data`` (a subset once it exceeds ``forward_model.max_points``)."""
     fm = state.config.forward_model
     rng = np.random.default_rng(np.random.SeedSequence([state.seed, 11, len(state.trials)]))
-    data = training_subset(state.data, fm.max_points, rng)
+    data = training_subset(fit_data(state), fm.max_points, rng)
     optimise = state.models is None or state.fits % fm.reoptimize_every == 0
     saved = torch.get_num_threads()
     try:
@@ -355,17 +369,16 @@ def held_out_trials(state: ImitationState, held_out: int = 5) -> tuple[list[int]
 def held_out_error(state: ImitationState, held_out: int = 5, ks=(1, 5, 10)) -> dict:
     """The forward model's k-slice prediction error (``k_slice_errors``) on the last
     ``held_out`` trials whose actions were inferred or drawn (at most a quarter of those
-    trials, at least one), with the GPs refitted to the data of the trials that are neither
-    those nor executions of their actions again (``TrialRecord.kept_from``; the final
+    trials, at least one), with the GPs refitted to ``fit_data`` without them (so without
+    any execution of a kept trial's actions again, ``TrialRecord.kept_from``; the final
     hyperparameters, a training subset of at most ``forward_model.max_points``). Returns
     ``{str(k): rms}``."""
     if state.models is None or len(state.trials) < 2:
         raise ValueError("state: the held-out error needs a fitted model and at least 2 trials")
-    last, copies = held_out_trials(state, held_out)
-    keep = np.nonzero(~np.isin(state.data.trial, last + copies))[0]
+    last, _ = held_out_trials(state, held_out)
     fm = state.config.forward_model
     rng = np.random.default_rng(np.random.SeedSequence([state.seed, 17]))
-    train = training_subset(state.data.subset(keep), fm.max_points, rng)
+    train = training_subset(fit_data(state, last), fm.max_points, rng)
     saved = torch.get_num_threads()
     try:
         models = ForwardModels.fit(train, state.config.n_components, state.models, False, 0,

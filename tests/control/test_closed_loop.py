@@ -9,7 +9,7 @@ from imitation_setup import TINY, squat_demos
 from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
                                            run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
-from gpfactors.control.imitation_loop import (choose_final, held_out_error, held_out_trials, imitation_init,
+from gpfactors.control.imitation_loop import (choose_final, fit_data, held_out_error, held_out_trials, imitation_init,
                                               imitation_step, kept_trial, run_imitation)
 from gpfactors.models.imitation.config import ImitationConfig, LoopSettings
 from gpfactors.models.imitation.planning import infer_actions, replan_actions
@@ -196,6 +196,12 @@ def test_a_trial_balanced_for_the_whole_motion_is_executed_again(demos):
         np.testing.assert_array_equal(state.targets[-1], state.targets[k])
         ref = run_trial(state.targets[k], seed=trial_seed(5, rec.index), stop_on_fall=True)
         assert ref.balance_duration == rec.balance_duration
+    # the executions again join the data, not the GP fits (they repeat a fitted trajectory)
+    kept = [t.index for t in state.trials if t.kept_from is not None]
+    assert len(kept) == 2 and np.isin(kept, state.data.trial).all()
+    fit = fit_data(state)
+    assert not np.isin(fit.trial, kept).any() and len(fit) == np.sum(~np.isin(state.data.trial, kept))
+    assert state.models.gps["forward_k"].X.shape[0] == len(fit)    # below max_points: every tuple
     # the held-out forward-model error holds out trials of their own actions, and leaves
     # their executions again out of the fit
     last, copies = held_out_trials(state)

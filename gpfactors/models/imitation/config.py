@@ -257,8 +257,9 @@ class LoopSettings:
         corrects the plan where the measured state asks for it instead of re-deciding it.
     keep_balanced : closed loop: once a trial has balanced for the whole motion, every
         later constrained trial executes again the actions of the full-balance trial with
-        the smallest RMS joint error (no inference, no re-inference; the data still join
-        the training set); inference plans the trials until one balances. A balanced
+        the smallest RMS joint error (no inference, no re-inference; the data join the
+        data set, the GP fits leave them out: ``imitation_loop.fit_data``); inference
+        plans the trials until one balances. A balanced
         action sequence balances again under other sensor-noise seeds, while inferring
         the next trial afresh moves it out of the narrow set of sequences that balance
         (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
