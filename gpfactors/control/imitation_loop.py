@@ -24,8 +24,8 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    (the paper's).
 5. After the trials (``run_imitation``): the forward model's k-slice prediction error on
    the last trials of their own actions, refitted without them (``forward_model_error``,
-   ``held_out_trials``), and the final motion
-   under a fixed set of torso pushes in both loop modes (``push_test``).
+   ``held_out_trials``), and the final motion under a fixed set of torso pushes in both
+   loop modes (``push_test``).
 
 The parts: settings in ``gpfactors.models.imitation.config`` (``ImitationConfig``), trial
 records and data in ``...records``, the GPs in ``...forward_models``, the inference in
@@ -207,8 +207,8 @@ def fit_data(state: ImitationState, leave_out: Sequence[int] = ()) -> Transition
     """The tuples the GPs are fitted to: those of the trials whose actions were inferred or
     drawn, without the trials ``leave_out`` (indices). The executions of a kept trial's
     actions again (``TrialRecord.kept_from``) stay in ``state.data`` but out of the fits:
-    they repeat a trajectory the fit holds already, and 20 of them would fill most of its
-    training subset (on the squat, 228 of 300 points) with one trajectory."""
+    they repeat a trajectory the fit holds already, and 20 of them fill most of a training
+    subset with it (on the squat, 228 of 300 points)."""
     drop = [t.index for t in state.trials if t.kept_from is not None] + list(leave_out)
     if not drop:
         return state.data

@@ -259,10 +259,9 @@ class LoopSettings:
         later constrained trial executes again the actions of the full-balance trial with
         the smallest RMS joint error (no inference, no re-inference; the data join the
         data set, the GP fits leave them out: ``imitation_loop.fit_data``); inference
-        plans the trials until one balances. A balanced
-        action sequence balances again under other sensor-noise seeds, while inferring
-        the next trial afresh moves it out of the narrow set of sequences that balance
-        (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
+        plans the trials until one balances. A balanced action sequence balances again
+        under other sensor-noise seeds, while inferring the next trial afresh moves it out
+        of the narrow set of sequences that balance (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
         The open loop (the paper's) always infers.
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
