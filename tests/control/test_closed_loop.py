@@ -9,8 +9,8 @@ from imitation_setup import TINY, squat_demos
 from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
                                            run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
-from gpfactors.control.imitation_loop import (choose_final, fit_data, held_out_error, held_out_trials, imitation_init,
-                                              imitation_step, kept_trial, run_imitation)
+from gpfactors.control.imitation_loop import (choose_final, fit_data, held_out_error, held_out_trials,
+                                              imitation_init, imitation_step, kept_trial, run_imitation)
 from gpfactors.models.imitation.config import ImitationConfig, LoopSettings
 from gpfactors.models.imitation.planning import infer_actions, replan_actions
 from gpfactors.models.imitation.records import trial_states

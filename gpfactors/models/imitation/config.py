@@ -261,8 +261,9 @@ class LoopSettings:
         data set, the GP fits leave them out: ``imitation_loop.fit_data``); inference
         plans the trials until one balances. A balanced action sequence balances again
         under other sensor-noise seeds, while inferring the next trial afresh moves it out
-        of the narrow set of sequences that balance (BENCHMARKS.md, section imitation). False: every constrained trial is inferred.
-        The open loop (the paper's) always infers.
+        of the narrow set of sequences that balance (BENCHMARKS.md, section imitation).
+        False: every constrained trial is inferred. The open loop (the paper's) always
+        infers.
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
         motion as the action space and the smoothness prior represent it), instead of a
