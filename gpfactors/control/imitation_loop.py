@@ -209,7 +209,7 @@ def fit_data(state: ImitationState, leave_out: Sequence[int] = ()) -> Transition
     actions again (``TrialRecord.kept_from``) stay in ``state.data`` but out of the fits:
     they repeat a trajectory the fit holds already, and with 20 of them one trajectory
     holds more of the data than all the other trials together (the squat: 21 x 21 tuples
-    against at most 19 x 21 of the falling draws)."""
+    against at most 19 x 21 of the other draws)."""
     drop = [t.index for t in state.trials if t.kept_from is not None] + list(leave_out)
     if not drop:
         return state.data
