@@ -21,7 +21,8 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--no-bootstrap-mean] [--repeat-check N] [--rank-check N] [--push-oracle K]
+        [--no-keep-balanced] [--no-bootstrap-mean] [--replan-gate P] [--repeat-check N] [--rank-check N]
+        [--push-oracle K]
         [--scale-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
@@ -34,7 +35,10 @@ expected cost). ``--stride K``: control steps per DBN slice (default 3).
 balanced for the whole motion (``LoopSettings.keep_balanced=False``; by default it executes
 that trial's actions again). ``--no-bootstrap-mean``: the closed loop draws every bootstrap
 trial (``LoopSettings.bootstrap_mean=False``; by default its first bootstrap trial executes
-the beliefs' mean, the human motion in the action space). ``--repeat-check N``: the final
+the beliefs' mean, the human motion in the action space). ``--replan-gate P``: the closed
+loop re-infers a slice only where the measured state's normalized innovation against the
+forward model's one-step prediction exceeds the chi-square quantile 1 - P
+(``LoopSettings.replan_gate``). ``--repeat-check N``: the final
 motion's joint targets executed N more times under sensor noise the loop never drew
 (column ``repeat_balanced``).
 ``--rank-check N``: does the final forward model rank action sequences by the balance they
@@ -112,6 +116,9 @@ def extra(parser):
     parser.add_argument("--no-bootstrap-mean", action="store_true",
                         help="closed loop: draw every bootstrap trial, the first too (LoopSettings.bootstrap_mean="
                              "False; by default the first executes the beliefs' mean)")
+    parser.add_argument("--replan-gate", type=float, default=None, metavar="P",
+                        help="closed loop: re-infer only where the measured state's innovation exceeds the "
+                             "chi-square quantile 1 - P (LoopSettings.replan_gate; default: LoopSettings')")
     parser.add_argument("--stride", type=int, default=None,
                         help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
@@ -135,12 +142,13 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
         top["stride"] = args.stride
     if getattr(args, "expected_balance", None) is not None:
         top["map"] = MAPSettings(expected_balance=args.expected_balance)
+    gate = {} if getattr(args, "replan_gate", None) is None else {"replan_gate": args.replan_gate}
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
                            forward_model=ForwardModelSettings(**fm),
                            nbp=NBPSettings(particles=args.particles, **nbp), sequence=SequenceSelection(**seq),
                            loop=LoopSettings(mode=loop, keep_balanced=not getattr(args, "no_keep_balanced", False),
-                                             bootstrap_mean=not getattr(args, "no_bootstrap_mean", False)))
+                                             bootstrap_mean=not getattr(args, "no_bootstrap_mean", False), **gate))
 
 
 def run_one(motion, demos, seed, args, n_boot, n_con, loop):

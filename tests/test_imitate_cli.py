@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from gpfactors.cli import main
+from gpfactors.models.imitation.config import LoopSettings
 from gpfactors.sim.demonstrations import make_demonstration
 from gpfactors.sim.joint_trajectory import load_joint_trajectory, save_joint_trajectory
 
@@ -55,6 +56,8 @@ def test_imitate_rejects_bad_arguments(capsys):
     (["--loop", "half"], "argument --loop: "),
     (["--push-test", "-1"], "--push-test: "),
     (["--replan-every", "0"], "--replan-every: "),
+    (["--replan-gate", "1"], "--replan-gate: "),
+    (["--replan-gate", "-0.1"], "--replan-gate: "),
     (["--expected-balance", "-1"], "--expected-balance: "),
 ])
 def test_imitate_rejects_bad_loop_settings(capsys, argv, flag):
@@ -132,6 +135,7 @@ def test_imitate_keeps_a_balanced_trial_by_default(tmp_path, capsys):
     assert rc == 0
     log = json.loads((tmp_path / "log.json").read_text())
     assert log["settings"]["keep_balanced"] is True and log["settings"]["bootstrap_mean"] is True
+    assert log["settings"]["replan_gate"] is None and LoopSettings().replan_gate is None   # off by default
     boot = [t for t in log["trials"] if t["phase"] == "bootstrap"]
     assert any(t["balance_duration"] == 21 for t in boot)  # the short squat's bootstrap balances
     con = log["trials"][-1]

@@ -4,7 +4,9 @@ Bootstrap trials drawn from the beliefs given the human motion only (executed op
 then constrained trials inferred in the DBN with the balance evidence
 (``gpfactors.control.imitation_loop``). ``--loop closed`` (the default) re-infers the
 remaining slices' actions from the measured state every ``--replan-every`` slices while a
-constrained trial runs (``gpfactors.control.closed_loop``) and, once a trial has balanced
+constrained trial runs (``gpfactors.control.closed_loop``; with ``--replan-gate P`` only
+where the measured state is unlikely, at level P, under the forward model's one-step
+prediction) and, once a trial has balanced
 for the whole motion, executes that trial's actions again in the later constrained trials
 (``--no-keep-balanced``: infer every one); its first bootstrap trial executes the beliefs'
 mean instead of a draw (``--no-bootstrap-mean``: a draw). ``--loop open`` executes each
@@ -79,6 +81,10 @@ def add_arguments(parser) -> None:
                              "trial runs (closed, the default) or execute the plan as it is (open, the paper's)")
     parser.add_argument("--replan-every", type=int, default=1, metavar="K",
                         help="closed loop: slices executed between two re-inferences (default: %(default)s)")
+    parser.add_argument("--replan-gate", type=float, default=0.0, metavar="P",
+                        help="closed loop: re-infer only where the measured state's normalized innovation against "
+                             "the forward model's one-step prediction exceeds the chi-square quantile 1 - P "
+                             "(default: 0, off: at every --replan-every slice)")
     parser.add_argument("--keep-balanced", action=argparse.BooleanOptionalAction, default=True,
                         help="closed loop: once a trial has balanced for the whole motion, execute its actions again "
                              "in the later constrained trials instead of inferring new ones (default: on)")
@@ -156,6 +162,8 @@ def run(args) -> int:
                                                    TrialSettings, motion_preset)
 
     # bad input raises ValueError naming its argument: gpfactors.cli reports it with the flag
+    if not 0.0 <= args.replan_gate < 1.0:
+        raise ValueError(f"--replan-gate: expected a probability in [0, 1) (0: off), got {args.replan_gate}")
     for name in ("trials", "bootstrap", "particles", "stride", "replan_every", "push_test"):
         v = getattr(args, name)
         nonneg = name in ("trials", "push_test")
@@ -170,7 +178,8 @@ def run(args) -> int:
                              map=MAPSettings(expected_balance=args.expected_balance),
                              loop=LoopSettings(mode=args.loop, replan_every=args.replan_every,
                                                keep_balanced=args.keep_balanced,
-                                               bootstrap_mean=args.bootstrap_mean))
+                                               bootstrap_mean=args.bootstrap_mean,
+                                               replan_gate=args.replan_gate or None))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -204,7 +213,7 @@ def run(args) -> int:
                             "inference": args.inference, "stride": args.stride, "loop": args.loop,
                             "replan_every": args.replan_every, "push_test": args.push_test,
                             "expected_balance": args.expected_balance, "keep_balanced": args.keep_balanced,
-                            "bootstrap_mean": args.bootstrap_mean}}
+                            "bootstrap_mean": args.bootstrap_mean, "replan_gate": config.loop.replan_gate}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "

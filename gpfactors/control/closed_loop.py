@@ -9,7 +9,10 @@ them: ``records.trial_states``) -- conditions the DBN of the remaining slices, w
 actions are inferred again (``planning.replan_actions``: MAP warm-started from the current
 plan, NBP with ``inference="nbp"``) before the next slice is executed. The joint targets
 of a slice interpolate from the posture of the slice executed last to the new one
-(``records.slice_targets``), so an unchanged plan gives the open-loop targets.
+(``records.slice_targets``), so an unchanged plan gives the open-loop targets. With
+``LoopSettings.replan_gate`` a slice is re-inferred only where its measured state is
+unlikely under the forward model's one-step prediction (``innovation`` above
+``innovation_threshold``); elsewhere the plan is executed as it is.
 
 ``push_test`` executes the final motion with a fixed set of torso pushes (``push_schedule``)
 in both modes. A push is a force in the torso frame held for one control step
@@ -32,8 +35,8 @@ from gpfactors.control.imitation_trials import trial_seed
 from gpfactors.models.imitation.planning import replan_actions
 from gpfactors.models.imitation.records import trial_states
 
-__all__ = ["PUSH_DIRECTIONS", "PUSH_IMPULSE", "ClosedLoopTrial", "Push", "StepwiseTrial", "push_schedule",
-           "push_test", "run_closed_loop"]
+__all__ = ["PUSH_DIRECTIONS", "PUSH_IMPULSE", "ClosedLoopTrial", "Push", "StepwiseTrial", "innovation",
+           "innovation_threshold", "push_schedule", "push_test", "run_closed_loop"]
 
 #: impulse of one push (N s): 1/30 s of 750 N on the torso (the 41 kg robot's centre of
 #: mass gets about 0.6 m/s). The learned squat and one-leg motions fall open loop after 5
@@ -177,6 +180,30 @@ def _slice_steps(prev: np.ndarray, post: np.ndarray, stride: int) -> np.ndarray:
     return (prev[None, None] + frac * (post - prev)[None, None]).reshape(stride, -1)
 
 
+def innovation_threshold(p: float, n: int) -> float:
+    """The chi-square quantile ``1 - p`` with ``n`` degrees of freedom: the normalized
+    innovation squared of an ``n``-dimensional state exceeds it with probability ``p``
+    where the forward model's one-step prediction is right (``LoopSettings.replan_gate``)."""
+    from scipy.stats import chi2
+
+    return float(chi2.isf(p, n))
+
+
+def innovation(models, s_prev: np.ndarray, a_prev: np.ndarray, t_prev: int, s_now: np.ndarray) -> float:
+    """Normalized innovation squared ``sum_i (s_i - mu_i)^2 / var_i`` of the measured state
+    ``s_now: (n,)`` against the forward model's one-step prediction ``N(mu, var)`` from the
+    measured ``s_prev: (n,)`` under the executed action ``a_prev: (d,)`` of slice ``t_prev``."""
+    mu, var = models.predict(np.asarray(s_prev, dtype=np.float64)[None], np.asarray(a_prev, dtype=np.float64)[None],
+                             t_prev)
+    r = np.asarray(s_now, dtype=np.float64) - mu[0]
+    nis = float(np.sum(r * r / var[0]))
+    if not math.isfinite(nis):
+        from gpfactors.errors import NumericalError
+
+        raise NumericalError(f"innovation: the normalized innovation squared of slice {t_prev + 1} is not finite")
+    return nis
+
+
 def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pushes: Sequence[Push] = (),
                     rng: np.random.Generator | None = None, seed: int | None = None) -> ClosedLoopTrial:
     """Execute the slice actions ``plan: (T, d)`` from ``state.start_pose``, re-inferring the
@@ -200,13 +227,18 @@ def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pu
     prev = np.asarray(state.start_pose, dtype=np.float64)
     targets, executed, seconds, plans = [], [], [], [plan.copy()]
     posts = space.decode(plan)      # decoded as a whole, as slice_targets does (bit-identical targets)
+    gate = None
+    if closed and cfg.loop.replan_gate is not None and state.models is not None:
+        gate = innovation_threshold(cfg.loop.replan_gate, state.models.forward.output_dim)
     for t in range(T):
         if closed and t > 0 and t % k == 0 and not trial.fallen:
             s_all = trial_states(space, trial.q, trial.d, stride, cfg.forward_model.average_sensors)
-            plan, secs = replan_actions(state, t, s_all[-1], trial.q[-1], executed[-1], plan, rng)
-            seconds.append(secs)
-            plans.append(plan.copy())
-            posts = space.decode(plan)
+            # with the gate, a measurement the model predicted keeps the plan
+            if gate is None or innovation(state.models, s_all[-2], executed[-1], t - 1, s_all[-1]) > gate:
+                plan, secs = replan_actions(state, t, s_all[-1], trial.q[-1], executed[-1], plan, rng)
+                seconds.append(secs)
+                plans.append(plan.copy())
+                posts = space.decode(plan)
         post = posts[t]
         steps = _slice_steps(prev, post, stride)
         targets.append(steps)

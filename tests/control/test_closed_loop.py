@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from imitation_setup import TINY, squat_demos
 
-from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, push_schedule, push_test,
-                                           run_closed_loop)
+from gpfactors.control.closed_loop import (PUSH_IMPULSE, StepwiseTrial, innovation, innovation_threshold,
+                                           push_schedule, push_test, run_closed_loop)
 from gpfactors.control.imitation_trials import execute, trial_seed
 from gpfactors.control.imitation_loop import (choose_final, fit_data, held_out_error, held_out_trials,
                                               imitation_init, imitation_step, kept_trial, run_imitation)
@@ -73,6 +73,9 @@ def test_loop_settings_are_checked_and_closed_by_default():
         LoopSettings(replan_every=0)
     with pytest.raises(ValueError, match="loop"):
         ImitationConfig(loop="closed")
+    for bad in (0.0, 1.0, True, "0.01"):
+        with pytest.raises(ValueError, match="replan_gate"):
+            LoopSettings(replan_gate=bad)
 
 
 def test_an_unchanged_plan_executes_the_open_loop_targets(learned):
@@ -105,6 +108,42 @@ def test_closed_loop_replans_every_k_slices_from_the_measured_state(learned):
     run2 = run_closed_loop(st2, plan, 4, closed=True, rng=np.random.default_rng(0))
     n2 = min(T, run2.result.balance_duration // learned.config.stride + 1)
     assert run2.replans == (n2 - 1) // 2
+
+
+def test_the_replan_gate_re_infers_where_the_measurement_surprises_the_model(learned):
+    """replan_gate: the normalized innovation squared of each slice's measured state against
+    the forward model's one-step prediction decides whether the slice is re-inferred."""
+    from scipy.stats import chi2
+
+    n = learned.models.forward.output_dim
+    assert innovation_threshold(0.05, 1) == pytest.approx(1.959964 ** 2, rel=1e-6)
+    assert innovation_threshold(1e-3, n) > innovation_threshold(1e-2, n)
+    plan = learned.actions[0]
+    run = run_closed_loop(learned, plan, 2, closed=False)
+    cfg = learned.config
+    s = trial_states(learned.space, run.result.q, run.result.d, cfg.stride, cfg.forward_model.average_sensors)
+    nis = [innovation(learned.models, s[t - 1], plan[t - 1], t - 1, s[t]) for t in range(1, s.shape[0])]
+    mu, var = learned.models.predict(s[:1], plan[:1], 0)
+    assert nis[0] == pytest.approx(float(np.sum((s[1] - mu[0]) ** 2 / var[0])), rel=1e-12)
+    assert all(v > 0 for v in nis)
+
+    def gated(threshold):
+        loop = replace(cfg.loop, replan_gate=float(chi2.sf(threshold, n)))
+        return run_closed_loop(replace(learned, config=replace(cfg, loop=loop)), plan, 2, closed=True,
+                               rng=np.random.default_rng(0))
+    # nothing surprising: the plan is executed as it is, as open loop
+    calm = gated(1.01 * max(nis))
+    assert calm.replans == 0
+    np.testing.assert_array_equal(calm.targets, run.targets)
+    np.testing.assert_array_equal(calm.result.d, run.result.d)
+    # the first slice above the threshold is the first re-inference; the slices before it
+    # execute the plan
+    first = int(np.argmax(nis)) + 1
+    alarm = gated(0.5 * (max(nis[:first - 1], default=0.0) + nis[first - 1]))
+    assert alarm.replans >= 1
+    np.testing.assert_array_equal(alarm.actions[:first], plan[:first])
+    np.testing.assert_array_equal(alarm.plans[1][:first], plan[:first])
+    assert np.abs(alarm.plans[1][first:] - plan[first:]).max() > 0
 
 
 def test_replan_conditions_on_the_measured_state(learned):

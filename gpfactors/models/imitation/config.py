@@ -264,6 +264,12 @@ class LoopSettings:
         of the narrow set of sequences that balance (BENCHMARKS.md, section imitation).
         False: every constrained trial is inferred. The open loop (the paper's) always
         infers.
+    replan_gate : closed loop: None (re-infer at every ``replan_every``-th slice), or a
+        tail probability ``p`` in (0, 1): re-infer at such a slice only where the measured
+        state is unlikely under the forward model's one-step prediction from the previous
+        slice's measured state and executed action -- its normalized innovation squared
+        ``sum_i (s_i - mu_i)^2 / var_i`` exceeds the chi-square quantile ``1 - p`` with
+        ``n`` degrees of freedom -- and otherwise keep executing the plan.
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
         motion as the action space and the smoothness prior represent it), instead of a
@@ -280,6 +286,7 @@ class LoopSettings:
     plan_sigma: float | None = None
     keep_balanced: bool = True
     bootstrap_mean: bool = True
+    replan_gate: float | None = None
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -293,6 +300,9 @@ class LoopSettings:
             raise ValueError(f"keep_balanced: expected True or False, got {self.keep_balanced!r}")
         if not isinstance(self.bootstrap_mean, (bool, np.bool_)):
             raise ValueError(f"bootstrap_mean: expected True or False, got {self.bootstrap_mean!r}")
+        if self.replan_gate is not None and (isinstance(self.replan_gate, bool) or not isinstance(
+                self.replan_gate, (int, float)) or not 0.0 < self.replan_gate < 1.0):
+            raise ValueError(f"replan_gate: expected None or a probability in (0, 1), got {self.replan_gate!r}")
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``
