@@ -118,7 +118,7 @@ def extra(parser):
                              "False; by default the first executes the beliefs' mean)")
     parser.add_argument("--replan-gate", type=float, default=None, metavar="P",
                         help="closed loop: re-infer only where the measured state's innovation exceeds the "
-                             "chi-square quantile 1 - P (LoopSettings.replan_gate; default: LoopSettings')")
+                             "chi-square quantile 1 - P (LoopSettings.replan_gate; default: off, every slice)")
     parser.add_argument("--stride", type=int, default=None,
                         help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",

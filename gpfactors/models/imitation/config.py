@@ -269,7 +269,11 @@ class LoopSettings:
         state is unlikely under the forward model's one-step prediction from the previous
         slice's measured state and executed action -- its normalized innovation squared
         ``sum_i (s_i - mu_i)^2 / var_i`` exceeds the chi-square quantile ``1 - p`` with
-        ``n`` degrees of freedom -- and otherwise keep executing the plan.
+        ``n`` degrees of freedom -- and otherwise keep executing the plan. With ``1e-3``
+        a balanced final motion under pushes keeps the open loop's balance (re-inferring
+        at every slice moves it out of balance); the loop's balanced trials do not rise
+        (one-legged balance, seeds 0-23: 416 against 415 of 480; kick, seeds 0-10: 164
+        against 180 of 220; BENCHMARKS.md, section imitation), so it is off by default.
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
         motion as the action space and the smoothness prior represent it), instead of a
