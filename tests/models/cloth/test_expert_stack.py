@@ -175,13 +175,15 @@ def test_stack_means_and_variances_equal_each_expert():
     # unselected experts add exactly nothing: gates on one expert give that expert's prediction
     P = np.zeros((Z.shape[0], len(experts)))
     P[:, 2] = 1.0
+    # (the variances k(z,z) - |v|^2 cancel digits: 1e-10 relative is round-off of products
+    # summed in another order, which differs between BLAS builds)
     m, v = stack.predict(stack.features(Z), P)
     np.testing.assert_allclose(m, means[2], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(v, var[2], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(v, var[2], rtol=1e-10, atol=0)
     for s in range(Z.shape[0]):
         m1, v1 = stack.predict_one(stack.features_one(Z[s]), [2], [1.0])
         np.testing.assert_allclose(m1, means[2, s], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(v1, var[2, s], rtol=1e-12, atol=0)
+        np.testing.assert_allclose(v1, var[2, s], rtol=1e-10, atol=0)
 
 
 def test_unsupported_kernels_keep_the_per_expert_path():
