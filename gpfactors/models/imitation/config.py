@@ -272,8 +272,8 @@ class LoopSettings:
         ``n`` degrees of freedom -- and otherwise keep executing the plan. With ``1e-3``
         a balanced final motion under pushes keeps the open loop's balance (re-inferring
         at every slice moves it out of balance); the loop's balanced trials do not rise
-        (one-legged balance, seeds 0-23: 416 against 415 of 480; kick, seeds 0-10: 164
-        against 180 of 220; BENCHMARKS.md, section imitation), so it is off by default.
+        (one-legged balance, seeds 0-23: 416 against 426 of 480; kick, seeds 0-10: 164
+        against 193 of 220; BENCHMARKS.md, section imitation), so it is off by default.
     bootstrap_mean : closed loop: the first bootstrap trial executes the beliefs' mean,
         the mode of the distribution the other bootstrap trials are drawn from (the human
         motion as the action space and the smoothness prior represent it), instead of a
