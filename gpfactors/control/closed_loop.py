@@ -207,7 +207,8 @@ def innovation(models, s_prev: np.ndarray, a_prev: np.ndarray, t_prev: int, s_no
 def run_closed_loop(state, plan: np.ndarray, index: int, closed: bool = True, pushes: Sequence[Push] = (),
                     rng: np.random.Generator | None = None, seed: int | None = None) -> ClosedLoopTrial:
     """Execute the slice actions ``plan: (T, d)`` from ``state.start_pose``, re-inferring the
-    remaining slices every ``LoopSettings.replan_every`` slices when ``closed``.
+    remaining slices every ``LoopSettings.replan_every`` slices when ``closed`` (with
+    ``LoopSettings.replan_gate``, only at those where the measured state passes the gate).
 
     state : the loop's ``ImitationState`` (fitted models); index : the trial's index (its
     noise seed ``trial_seed(state.seed, index)`` unless ``seed`` is given); pushes : torso
