@@ -22,8 +22,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
         [--no-keep-balanced] [--no-bootstrap-mean] [--replan-gate P] [--repeat-check N] [--rank-check N]
-        [--push-oracle K]
-        [--scale-check A1,A2,...]
+        [--push-oracle K] [--scale-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of

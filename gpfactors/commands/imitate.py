@@ -60,8 +60,8 @@ HELP = "learn a balanced imitation of a motion by inference in the DBN (bootstra
 LOOP_MODES = ("closed", "open")
 
 #: library argument names -> the flags that feed them (for error messages)
-FLAGS = {"constrained": "--trials", "replan_every": "--replan-every", "push_test": "--push-test",
-         "mode": "--loop", "expected_balance": "--expected-balance"}
+FLAGS = {"constrained": "--trials", "replan_every": "--replan-every", "replan_gate": "--replan-gate",
+         "push_test": "--push-test", "mode": "--loop", "expected_balance": "--expected-balance"}
 
 
 def add_arguments(parser) -> None:
@@ -162,8 +162,6 @@ def run(args) -> int:
                                                    TrialSettings, motion_preset)
 
     # bad input raises ValueError naming its argument: gpfactors.cli reports it with the flag
-    if not 0.0 <= args.replan_gate < 1.0:
-        raise ValueError(f"--replan-gate: expected a probability in [0, 1) (0: off), got {args.replan_gate}")
     for name in ("trials", "bootstrap", "particles", "stride", "replan_every", "push_test"):
         v = getattr(args, name)
         nonneg = name in ("trials", "push_test")
