@@ -21,8 +21,8 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--clip kick,punch] [--runs M:S,...] [--inference map|nbp] [--push-test N] [--nbp-timing]
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
-        [--no-keep-balanced] [--no-bootstrap-mean] [--replan-gate P] [--repeat-check N] [--rank-check N]
-        [--push-oracle K] [--scale-check A1,A2,...]
+        [--no-keep-balanced] [--no-bootstrap-mean] [--replan-gate P] [--bootstrap-probes A] [--repeat-check N]
+        [--rank-check N] [--push-oracle K] [--scale-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -37,7 +37,9 @@ trial (``LoopSettings.bootstrap_mean=False``; by default its first bootstrap tri
 the beliefs' mean, the human motion in the action space). ``--replan-gate P``: the closed
 loop re-infers a slice only where the measured state's normalized innovation against the
 forward model's one-step prediction exceeds the chi-square quantile 1 - P
-(``LoopSettings.replan_gate``). ``--repeat-check N``: the final
+(``LoopSettings.replan_gate``). ``--bootstrap-probes A``: the closed loop's bootstrap trials
+after the beliefs' mean execute the mean offset by +A and -A standard deviations along each
+action component in turn (``LoopSettings.bootstrap_probes``). ``--repeat-check N``: the final
 motion's joint targets executed N more times under sensor noise the loop never drew
 (column ``repeat_balanced``).
 ``--rank-check N``: does the final forward model rank action sequences by the balance they
@@ -118,6 +120,10 @@ def extra(parser):
     parser.add_argument("--replan-gate", type=float, default=None, metavar="P",
                         help="closed loop: re-infer only where the measured state's innovation exceeds the "
                              "chi-square quantile 1 - P (LoopSettings.replan_gate; default: off, every slice)")
+    parser.add_argument("--bootstrap-probes", type=float, default=None, metavar="A",
+                        help="closed loop: bootstrap trials 2..2d+1 execute the beliefs' mean offset by +-A standard "
+                             "deviations along each action component (LoopSettings.bootstrap_probes; default: "
+                             "LoopSettings'; 0: draws)")
     parser.add_argument("--stride", type=int, default=None,
                         help="control steps per DBN slice (ImitationConfig.stride; default: ImitationConfig's)")
     parser.add_argument("--forward-variants", action="store_true",
@@ -142,6 +148,8 @@ def make_config(args, n_boot: int = 20, n_con: int = 20, motion: str | None = No
     if getattr(args, "expected_balance", None) is not None:
         top["map"] = MAPSettings(expected_balance=args.expected_balance)
     gate = {} if getattr(args, "replan_gate", None) is None else {"replan_gate": args.replan_gate}
+    if getattr(args, "bootstrap_probes", None) is not None:
+        gate["bootstrap_probes"] = args.bootstrap_probes or None
     return ImitationConfig(**top, noise=motion_preset(motion or ""),
                            trials=TrialSettings(bootstrap=n_boot, constrained=n_con, workers=2),
                            forward_model=ForwardModelSettings(**fm),

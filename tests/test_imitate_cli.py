@@ -58,6 +58,8 @@ def test_imitate_rejects_bad_arguments(capsys):
     (["--replan-every", "0"], "--replan-every: "),
     (["--replan-gate", "1"], "--replan-gate: "),
     (["--replan-gate", "-0.1"], "--replan-gate: "),
+    (["--bootstrap-probes", "-2"], "--bootstrap-probes: "),
+    (["--bootstrap-probes", "nan"], "--bootstrap-probes: "),
     (["--expected-balance", "-1"], "--expected-balance: "),
 ])
 def test_imitate_rejects_bad_loop_settings(capsys, argv, flag):
@@ -136,6 +138,7 @@ def test_imitate_keeps_a_balanced_trial_by_default(tmp_path, capsys):
     log = json.loads((tmp_path / "log.json").read_text())
     assert log["settings"]["keep_balanced"] is True and log["settings"]["bootstrap_mean"] is True
     assert log["settings"]["replan_gate"] is None and LoopSettings().replan_gate is None   # off by default
+    assert log["settings"]["bootstrap_probes"] == 3.0 == LoopSettings().bootstrap_probes
     boot = [t for t in log["trials"] if t["phase"] == "bootstrap"]
     assert any(t["balance_duration"] == 21 for t in boot)  # the short squat's bootstrap balances
     con = log["trials"][-1]

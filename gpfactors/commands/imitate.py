@@ -9,7 +9,9 @@ where the measured state is unlikely, at level P, under the forward model's one-
 prediction) and, once a trial has balanced
 for the whole motion, executes that trial's actions again in the later constrained trials
 (``--no-keep-balanced``: infer every one); its first bootstrap trial executes the beliefs'
-mean instead of a draw (``--no-bootstrap-mean``: a draw). ``--loop open`` executes each
+mean instead of a draw (``--no-bootstrap-mean``: a draw) and the next 2 d that mean offset
+by plus and minus ``--bootstrap-probes A`` (default 3) standard deviations along each action
+component (0: draws). ``--loop open`` executes each
 plan as it is and draws every bootstrap trial (the paper's). After learning,
 ``--push-test N`` (default 10, 0 skips) executes the final motion under N fixed torso
 pushes in both loop modes.
@@ -61,7 +63,8 @@ LOOP_MODES = ("closed", "open")
 
 #: library argument names -> the flags that feed them (for error messages)
 FLAGS = {"constrained": "--trials", "replan_every": "--replan-every", "replan_gate": "--replan-gate",
-         "push_test": "--push-test", "mode": "--loop", "expected_balance": "--expected-balance"}
+         "push_test": "--push-test", "mode": "--loop", "expected_balance": "--expected-balance",
+         "bootstrap_probes": "--bootstrap-probes"}
 
 
 def add_arguments(parser) -> None:
@@ -91,6 +94,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bootstrap-mean", action=argparse.BooleanOptionalAction, default=True,
                         help="closed loop: the first bootstrap trial executes the mean of the beliefs the others are "
                              "drawn from (the human motion in the action space) instead of a draw (default: on)")
+    parser.add_argument("--bootstrap-probes", type=float, default=3.0, metavar="A",
+                        help="closed loop: the 2 d bootstrap trials after the beliefs' mean execute it offset by +A "
+                             "and -A standard deviations along each action component, the same at every slice "
+                             "(default: %(default)s; 0: draws)")
     parser.add_argument("--push-test", type=int, default=10, metavar="N",
                         help="after learning, execute the final motion under N fixed torso pushes, open and closed "
                              "loop (default: %(default)s; 0 skips)")
@@ -177,7 +184,8 @@ def run(args) -> int:
                              loop=LoopSettings(mode=args.loop, replan_every=args.replan_every,
                                                keep_balanced=args.keep_balanced,
                                                bootstrap_mean=args.bootstrap_mean,
-                                               replan_gate=args.replan_gate or None))
+                                               replan_gate=args.replan_gate or None,
+                                               bootstrap_probes=args.bootstrap_probes or None))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -211,7 +219,8 @@ def run(args) -> int:
                             "inference": args.inference, "stride": args.stride, "loop": args.loop,
                             "replan_every": args.replan_every, "push_test": args.push_test,
                             "expected_balance": args.expected_balance, "keep_balanced": args.keep_balanced,
-                            "bootstrap_mean": args.bootstrap_mean, "replan_gate": config.loop.replan_gate}}
+                            "bootstrap_mean": args.bootstrap_mean, "replan_gate": config.loop.replan_gate,
+                            "bootstrap_probes": config.loop.bootstrap_probes}}
     first = summary["first_full_balance_trial"]
     print(f"{args.motion}: {result.motion_length} steps; kinematic replay of {replayed} balanced "
           f"{result.kinematic_replay_duration}; first full-balance trial: {first if first is not None else 'none'}; "

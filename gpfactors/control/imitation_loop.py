@@ -7,7 +7,9 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    so they are drawn jointly from its exact posterior), mapped to joint targets
    ``C a_t + mean`` and executed open-loop in the humanoid world (in parallel). In the
    closed loop the first of them executes the beliefs' mean instead of a draw
-   (``LoopSettings.bootstrap_mean``; the paper draws every one, as the open loop does).
+   (``LoopSettings.bootstrap_mean``; the paper draws every one, as the open loop does),
+   and with ``LoopSettings.bootstrap_probes`` the next ``2 d`` the mean offset along each
+   action component (``dbn.kinematic_probes``).
 3. After every trial the tuples ``(s_t, a_t) -> s_{t+1}`` join the data set
    (``gpfactors.models.imitation.records``); the GP forward model and the backward GPs
    are refitted (``ForwardModels``) to the tuples of the trials whose actions were
@@ -51,7 +53,8 @@ from gpfactors.control.imitation_trials import execute, kinematic_replay, trial_
 from gpfactors.models.imitation.action_space import ActionSpace
 from gpfactors.models.imitation.config import (ForwardModelSettings, ImitationConfig, LoopSettings, MAPSettings,
                                                NBPSettings, SequenceSelection, TrialSettings, motion_preset)
-from gpfactors.models.imitation.dbn import DYNAMICS_DIM, kinematic_posterior, sample_kinematic_posterior
+from gpfactors.models.imitation.dbn import (DYNAMICS_DIM, kinematic_posterior, kinematic_probes,
+                                           sample_kinematic_posterior)
 from gpfactors.models.imitation.forward_models import ForwardModels, k_slice_errors
 from gpfactors.models.imitation.planning import best_trial, infer_actions
 from gpfactors.models.imitation.records import (PHASES, TransitionData, TrialRecord, balance_loglik, human_motion,
@@ -241,8 +244,15 @@ def imitation_step(state: ImitationState, progress: Callable[[TrialRecord], None
         rng = np.random.default_rng(np.random.SeedSequence([state.seed, 3]))
         draws = sample_kinematic_posterior(state.prior_mean, state.prior_chol, cfg.trials.bootstrap, rng,
                                            scale=cfg.trials.exploration_scale)
-        if cfg.loop.mode == "closed" and cfg.loop.bootstrap_mean:
-            draws[0] = state.prior_mean  # the beliefs' mode first (LoopSettings.bootstrap_mean)
+        if cfg.loop.mode == "closed":
+            first = 0
+            if cfg.loop.bootstrap_mean:
+                draws[0] = state.prior_mean  # the beliefs' mode first (LoopSettings.bootstrap_mean)
+                first = 1
+            if cfg.loop.bootstrap_probes is not None:  # then the star design (LoopSettings.bootstrap_probes)
+                probes = kinematic_probes(state.prior_mean, state.prior_chol, cfg.loop.bootstrap_probes)
+                n = min(len(probes), len(draws) - first)
+                draws[first:first + n] = probes[:n]
         idx = list(range(1, cfg.trials.bootstrap + 1))
         targets, results = execute(state, list(draws), idx)
         recs = []

@@ -25,7 +25,7 @@
 #    `s_t = [k_t; d_t]` (sensed gyro + foot-pressure features, Eq. 2) and backward GPs, and
 #    the balance evidence `P(b_t = 1 | d_t)` (Eq. 3),
 # 3. run bootstrap trials drawn from the beliefs given the human motion only (the first
-#    executes the beliefs' mean),
+#    executes the beliefs' mean, the next 8 that mean offset along each action component),
 # 4. then constrained trials: inference with the balance evidence, execute the most
 #    probable actions, add the data, refit, repeat -- and plot Figs. 4 and 5.
 #
@@ -78,7 +78,9 @@ plt.show()
 #
 # `imitation_init` / `imitation_step` are the loop's init/step; the first step runs all
 # bootstrap trials (in parallel; the first executes the beliefs' mean, the human motion in
-# the action space: `LoopSettings.bootstrap_mean`), each later step one constrained trial,
+# the action space: `LoopSettings.bootstrap_mean`; the next 8 that mean plus and minus 3
+# standard deviations along each action component, the same offset at every slice:
+# `LoopSettings.bootstrap_probes`), each later step one constrained trial,
 # executed closed loop (the default, section 6): its actions are re-inferred from the
 # measured state after every slice. Once a trial has balanced for the whole motion, the
 # later constrained trials execute its actions again instead (`LoopSettings.keep_balanced`,

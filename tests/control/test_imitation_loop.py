@@ -7,7 +7,7 @@ import pytest
 from imitation_setup import TINY, squat_demos
 
 from gpfactors.control.imitation_loop import imitation_init, imitation_step, run_imitation
-from gpfactors.models.imitation.config import SequenceSelection
+from gpfactors.models.imitation.config import LoopSettings, SequenceSelection
 from gpfactors.models.imitation.dbn import state_key
 from gpfactors.models.imitation.planning import infer_actions
 from gpfactors.models.imitation.records import balance_loglik, human_motion, slice_targets
@@ -78,8 +78,9 @@ def test_other_inferences_run_on_the_dbn(demos, selection):
 
 def test_closed_loop_executes_the_beliefs_mean_first(demos):
     trials = replace(TINY.trials, bootstrap=3)
-    mean_first = replace(TINY, trials=trials, loop=replace(TINY.loop, bootstrap_mean=True))
-    draws_only = replace(TINY, trials=trials, loop=replace(TINY.loop, bootstrap_mean=False))
+    loop = replace(TINY.loop, bootstrap_probes=None)      # the other bootstrap trials draws
+    mean_first = replace(TINY, trials=trials, loop=replace(loop, bootstrap_mean=True))
+    draws_only = replace(TINY, trials=trials, loop=replace(loop, bootstrap_mean=False))
     a, _ = imitation_step(imitation_init(demos, mean_first, seed=4))
     b, _ = imitation_step(imitation_init(demos, draws_only, seed=4))
     np.testing.assert_array_equal(a.actions[0], a.prior_mean)
@@ -92,6 +93,32 @@ def test_closed_loop_executes_the_beliefs_mean_first(demos):
     np.testing.assert_array_equal(c.actions[0], b.actions[0])
     with pytest.raises(ValueError, match="bootstrap_mean"):
         replace(TINY.loop, bootstrap_mean=1)
+
+
+def test_closed_loop_probes_the_beliefs_mean_along_each_component(demos):
+    # a 2-D action space: trial 1 the beliefs' mean, trials 2-5 the probes, trial 6 a draw
+    plain = replace(TINY, n_components=2, trials=replace(TINY.trials, bootstrap=6),
+                    loop=replace(TINY.loop, bootstrap_probes=None))
+    probing = replace(plain, loop=replace(plain.loop, bootstrap_probes=2.0))
+    assert LoopSettings().bootstrap_probes == 3.0                                # on by default
+    a, _ = imitation_step(imitation_init(demos, probing, seed=4))
+    b, _ = imitation_step(imitation_init(demos, plain, seed=4))
+    np.testing.assert_array_equal(a.actions[0], a.prior_mean)
+    for k in range(2):
+        plus, minus = a.actions[1 + 2 * k] - a.prior_mean, a.actions[2 + 2 * k] - a.prior_mean
+        assert np.all(plus[:, k] > 0.0) and np.ptp(plus[:, k]) < 1e-12      # the same offset at every slice
+        np.testing.assert_allclose(np.delete(plus, k, axis=1), 0.0, atol=1e-15)
+        np.testing.assert_allclose(minus, -plus, atol=1e-15)
+        assert np.abs(b.actions[1 + 2 * k] - a.actions[1 + 2 * k]).max() > 1e-3   # without probes: draws
+    np.testing.assert_array_equal(a.actions[5], b.actions[5])                    # the draw after them
+    # the open loop (the paper's) draws every bootstrap trial
+    c, _ = imitation_step(imitation_init(demos, replace(probing, loop=replace(probing.loop, mode="open")), seed=4))
+    assert np.abs(c.actions[0] - c.prior_mean).max() > 1e-3
+    for x, y in zip(c.actions[1:], b.actions[1:]):
+        np.testing.assert_array_equal(x, y)
+    for bad in (0, -1.0, True, "2"):
+        with pytest.raises(ValueError, match="bootstrap_probes"):
+            replace(TINY.loop, bootstrap_probes=bad)
 
 
 def test_helpers(demos):

@@ -17,7 +17,8 @@ inference method (``inference``) and one small frozen dataclass per concern::
         sequence=SequenceSelection(candidates=100, anchor=True, rounds=3, variance_weight=4.0,
                                    beam=None),
         loop=LoopSettings(mode="closed", replan_every=1, max_iterations=8, horizon=None,
-                          plan_sigma=None, keep_balanced=True, bootstrap_mean=True),
+                          plan_sigma=None, keep_balanced=True, bootstrap_mean=True,
+                          replan_gate=None, bootstrap_probes=3.0),
     )
 
 Every group checks its fields on construction (``ValueError`` naming the field), so a
@@ -281,6 +282,16 @@ class LoopSettings:
         squat's bootstrap draws: 3 of 160 on 8 seeds); on the one-legged balance and the
         clips it falls (BENCHMARKS.md, section imitation). False: every bootstrap trial is a draw, as the
         open loop (the paper's) always draws them.
+    bootstrap_probes : closed loop: an amplitude ``a`` > 0 (default 3): the ``2 d``
+        bootstrap trials after the beliefs' mean (as many as there are) execute the mean
+        offset by ``+a`` and ``-a`` marginal standard deviations along each action
+        component in turn, the same offset at every slice (``dbn.kinematic_probes``), and
+        the rest are draws; None: every one a draw. A draw deviates from the mean by a
+        different amount at every slice and seldom far along one direction for the whole
+        motion, which is what the one-legged balance needs to stay up: with the probes the
+        loop balances it in at least 18 of 20 constrained trials on each of seeds 0-23
+        (without them on 16 of 24 seeds); the squat stays at 20 on every seed and the kick
+        clip's counts move both ways from seed to seed (BENCHMARKS.md, section imitation).
     """
 
     mode: str = "closed"
@@ -291,6 +302,7 @@ class LoopSettings:
     keep_balanced: bool = True
     bootstrap_mean: bool = True
     replan_gate: float | None = None
+    bootstrap_probes: float | None = 3.0
 
     def __post_init__(self):
         _choice("mode", self.mode, LOOP_MODES)
@@ -307,6 +319,8 @@ class LoopSettings:
         if self.replan_gate is not None and (isinstance(self.replan_gate, bool) or not isinstance(
                 self.replan_gate, (int, float)) or not 0.0 < self.replan_gate < 1.0):
             raise ValueError(f"replan_gate: expected None or a probability in (0, 1), got {self.replan_gate!r}")
+        if self.bootstrap_probes is not None:
+            _positive("bootstrap_probes", self.bootstrap_probes)
 
 
 #: deprecated flat keyword -> (group, field) of ``ImitationConfig``

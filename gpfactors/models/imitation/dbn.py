@@ -54,6 +54,7 @@ __all__ = [
     "build_imitation_graph",
     "kinematic_marginals",
     "kinematic_posterior",
+    "kinematic_probes",
     "state_key",
 ]
 
@@ -337,6 +338,26 @@ def kinematic_marginals(space: ActionSpace, human_motion, noise: ImitationNoise 
     cov = Linv.T @ Linv
     blocks = np.stack([cov[t * d:(t + 1) * d, t * d:(t + 1) * d] for t in range(T)])
     return mean, 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+
+
+def kinematic_probes(mean: np.ndarray, L: np.ndarray, amplitude: float) -> np.ndarray:
+    """The ``2 d`` action sequences ``(2 d, T, d)`` of a star design around the kinematic
+    posterior's mean ``mean: (T, d)``: sequence ``2 k`` is the mean plus ``amplitude``
+    standard deviations of component k at every slice, sequence ``2 k + 1`` the mean minus
+    them (a constant offset). The standard deviation of component k is the median over the
+    slices of its marginal one (``L``: the Cholesky factor of the joint precision, as
+    ``kinematic_posterior`` returns)."""
+    mean = np.asarray(mean, dtype=np.float64)
+    T, d = mean.shape
+    if not (np.isfinite(amplitude) and amplitude > 0):
+        raise ValueError(f"amplitude: expected a positive number, got {amplitude!r}")
+    L_inv = np.linalg.solve(L, np.eye(T * d))          # Lambda^-1 = L^-T L^-1
+    sd = np.median(np.sqrt((L_inv ** 2).sum(0)).reshape(T, d), axis=0)
+    out = np.repeat(mean[None], 2 * d, axis=0)
+    for k in range(d):
+        out[2 * k, :, k] += amplitude * sd[k]
+        out[2 * k + 1, :, k] -= amplitude * sd[k]
+    return out
 
 
 def sample_kinematic_posterior(mean: np.ndarray, L: np.ndarray, n: int, rng: np.random.Generator,

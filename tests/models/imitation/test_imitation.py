@@ -16,6 +16,7 @@ from gpfactors.models.imitation.dbn import (
     action_key,
     build_imitation_graph,
     kinematic_posterior,
+    kinematic_probes,
     sample_kinematic_posterior,
     state_key,
 )
@@ -112,6 +113,30 @@ def test_kinematic_posterior_matches_gtsam_map_and_marginals():
     f = LinearGaussianFactor(action_key(0), space.C, noise.human_covariance(D), measured=space.decode(mean[0]),
                              mean=space.mean)
     assert f.log_potential({action_key(0): mean[:1]})[0] == pytest.approx(0.0, abs=1e-20)
+
+
+def test_kinematic_probes_are_the_mean_offset_along_each_component():
+    space, m = _space(T=9)
+    noise = ImitationNoise(sigma_w=0.1, sigma_a=0.05)
+    mean, L = kinematic_posterior(space, m, noise)
+    # the marginal standard deviations from gtsam's marginals at the MAP (an independent path)
+    dbn = build_imitation_graph(space, m, noise)
+    result = gtsam.LevenbergMarquardtOptimizer(dbn.graph, dbn.initial, gtsam.LevenbergMarquardtParams()).optimize()
+    marg = gtsam.Marginals(dbn.graph, result)
+    sd = np.median([np.sqrt(np.diag(marg.marginalCovariance(action_key(t)))) for t in range(9)], axis=0)
+    probes = kinematic_probes(mean, L, 2.5)
+    assert probes.shape == (2 * d, 9, d)
+    for k in range(d):
+        step = np.zeros(d)
+        step[k] = 2.5 * sd[k]
+        np.testing.assert_allclose(probes[2 * k], mean + step, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(probes[2 * k + 1], mean - step, rtol=0, atol=1e-9)
+    # the chain's end slices are less certain than its middle: the median is a middle slice's
+    ends = np.sqrt(np.diag(marg.marginalCovariance(action_key(0))))
+    assert np.all(ends > sd)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="amplitude"):
+            kinematic_probes(mean, L, bad)
 
 
 def test_dynamics_factor_samples_every_key_from_its_gp():
