@@ -467,6 +467,7 @@ def main():
     print(f"whole benchmark {total:.0f} s")
     config = make_config(args, n_boot, n_con)
     cfg = {k: v for k, v in asdict(config).items() if k not in ("noise", "loop")}
+    cfg["loop"] = {k: v for k, v in asdict(config.loop).items() if k != "mode"}  # the mode is per row
     write_json(args.json, {"rows": rows, "bootstrap_trials": n_boot, "constrained_trials": n_con,
                            "inference": config.inference, "loops": loops, "config": cfg, "targets": met,
                            "total_seconds": total})

@@ -8,8 +8,8 @@ r"""The learning loop of dynamic imitation (imitation paper Sec. VI): init, step
    ``C a_t + mean`` and executed open-loop in the humanoid world (in parallel). In the
    closed loop the first of them executes the beliefs' mean instead of a draw
    (``LoopSettings.bootstrap_mean``; the paper draws every one, as the open loop does),
-   and with ``LoopSettings.bootstrap_probes`` the next ``2 d`` the mean offset along each
-   action component (``dbn.kinematic_probes``).
+   and the next ``2 d`` the mean offset along each action component
+   (``LoopSettings.bootstrap_probes``, ``dbn.kinematic_probes``).
 3. After every trial the tuples ``(s_t, a_t) -> s_{t+1}`` join the data set
    (``gpfactors.models.imitation.records``); the GP forward model and the backward GPs
    are refitted (``ForwardModels``) to the tuples of the trials whose actions were

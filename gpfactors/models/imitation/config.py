@@ -289,9 +289,10 @@ class LoopSettings:
         the rest are draws; None: every one a draw. A draw deviates from the mean by a
         different amount at every slice and seldom far along one direction for the whole
         motion, which is what the one-legged balance needs to stay up: with the probes the
-        loop balances it in at least 18 of 20 constrained trials on each of seeds 0-23
-        (without them on 16 of 24 seeds); the squat stays at 20 on every seed and the kick
-        clip's counts move both ways from seed to seed (BENCHMARKS.md, section imitation).
+        loop balances it in at least 18 of 20 constrained trials on each of seeds 0-23,
+        without them on 16-18 of the 24 (by machine); the squat stays at 20 on every seed
+        and the kick clip's counts move both ways from seed to seed (BENCHMARKS.md, section
+        imitation).
     """
 
     mode: str = "closed"
