@@ -22,7 +22,7 @@ balance in at least 80% of the pushes closed loop and at least twice as many as 
         [--nbp-selection marginal|sequence] [--nbp-rounds R] [--nbp-variance-weight W] [--nbp-iterations N]
         [--phase-input] [--local-linear-width W] [--forward-variants] [--expected-balance W] [--stride K]
         [--no-keep-balanced] [--no-bootstrap-mean] [--replan-gate P] [--bootstrap-probes A] [--repeat-check N]
-        [--rank-check N] [--push-oracle K] [--scale-check A1,A2,...]
+        [--rank-check N] [--push-oracle K] [--scale-check A1,A2,...] [--probe-check A1,A2,...]
 
 ``--phase-input`` / ``--local-linear-width W``: the forward model's slice settings
 (``ForwardModelSettings``); ``--forward-variants``: after each loop, the k-slice errors of
@@ -60,6 +60,11 @@ clip, 0: standing still), every joint and the legs alone (hips, knees, ankles; t
 body keeps the clip's motion): the balance duration, the fall's cause and the RMS joint
 error to the clip over the balanced steps (the loops' ``final_rms``). Whether attenuating
 a clip's motion can keep the balance within the targets' RMS bound.
+``--probe-check A1,A2,...``: instead of the loops, for every motion and seed of the run
+the closed loop's bootstrap probes (``dbn.kinematic_probes``) at each amplitude A executed
+open loop as the loop executes them (trials 2 to 2d+1): which of them balance for the
+whole motion, and per amplitude the runs with at least one that does. Whether the probes'
+result holds near the amplitude the loop uses (``LoopSettings.bootstrap_probes``).
 """
 
 from __future__ import annotations
@@ -109,6 +114,9 @@ def extra(parser):
     parser.add_argument("--push-oracle", type=int, default=0, metavar="K",
                         help="after each loop, K random plans per scale after each push the final motion falls "
                              "under, executed open loop (column push_oracle; 0 skips)")
+    parser.add_argument("--probe-check", default="", metavar="A1,A2,...",
+                        help="execute the bootstrap probes at each amplitude open loop for every run (no loops; "
+                             "module docstring)")
     parser.add_argument("--scale-check", default="", metavar="A1,A2,...",
                         help="replay each --clip scaled towards standing by each factor (no loops; module docstring)")
     parser.add_argument("--no-keep-balanced", action="store_true",
@@ -376,6 +384,29 @@ def scale_check(clip: str, factors) -> list[dict]:
     return rows
 
 
+def probe_check(motion: str, demos, seed: int, args, amplitudes) -> list[dict]:
+    """``--probe-check``: the loop's bootstrap probes at each amplitude, executed open loop as
+    bootstrap trials 2..2d+1 of seed ``seed`` -> rows of ``motion, seed, amplitude, T,
+    durations`` (per probe: component 1 +, component 1 -, component 2 +, ...) and
+    ``balanced`` (the probes balanced for the whole motion, as "2+")."""
+    from gpfactors.control.imitation_loop import imitation_init
+    from gpfactors.control.imitation_trials import execute
+    from gpfactors.models.imitation.dbn import kinematic_probes
+
+    state = imitation_init(demos, make_config(args, motion=motion), seed=seed)
+    T = state.motion_length
+    rows = []
+    for a in amplitudes:
+        probes = kinematic_probes(state.prior_mean, state.prior_chol, a)
+        _, results = execute(state, list(probes), list(range(2, 2 + len(probes))))
+        durations = [int(r.balance_duration) for r in results]
+        names = [f"{k // 2 + 1}{'+-'[k % 2]}" for k in range(len(probes))]
+        rows.append({"motion": motion, "seed": seed, "amplitude": float(a), "T": T, "durations": durations,
+                     "balanced": " ".join(n for n, du in zip(names, durations) if du >= T) or "none"})
+        print(rows[-1], flush=True)
+    return rows
+
+
 def targets(rows, n_boot):
     """The issue's targets from the rows (None where no row measures it)."""
     closed = [r for r in rows if r["loop"] == "closed"]
@@ -442,6 +473,30 @@ def main():
     if args.runs:
         # motion:seed (every loop of --loops) or motion:seed:loop
         jobs = [(r.split(":")[0], int(r.split(":")[1]), r.split(":")[2:] or loops) for r in args.runs.split(",")]
+    if args.probe_check:
+        try:
+            amplitudes = [float(a) for a in args.probe_check.split(",")]
+        except ValueError:
+            amplitudes = []
+        if not amplitudes or not all(np.isfinite(a) and a > 0 for a in amplitudes):
+            print(f"benchmarks/imitation.py: --probe-check: expected comma-separated amplitudes > 0, "
+                  f"got {args.probe_check!r}", file=sys.stderr)
+            return 2
+        rows = []
+        for motion, seed, _ in jobs:
+            with limited_threads(1):
+                rows += probe_check(motion, load_demonstrations(motion, seed)[0], seed, args, amplitudes)
+        print_table(rows, ["motion", "seed", "amplitude", "T", "balanced"])
+        per = {}
+        for r in rows:
+            key = (r["motion"], r["amplitude"])
+            per[key] = per.get(key, 0) + (r["balanced"] != "none")
+        summary = [{"motion": m, "amplitude": a, "runs_with_a_balanced_probe": k,
+                    "runs": sum(1 for r in rows if r["motion"] == m and r["amplitude"] == a)}
+                   for (m, a), k in per.items()]
+        print_table(summary, ["motion", "amplitude", "runs_with_a_balanced_probe", "runs"])
+        write_json(args.json, {"probe_check": rows, "summary": summary})
+        return 0
     rows = []
     t0 = time.perf_counter()
     for motion, seed, job_loops in jobs:
