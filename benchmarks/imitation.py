@@ -387,7 +387,8 @@ def scale_check(clip: str, factors) -> list[dict]:
 def probe_check(motion: str, demos, seed: int, args, amplitudes) -> list[dict]:
     """``--probe-check``: the loop's bootstrap probes at each amplitude, executed open loop as
     bootstrap trials 2..2d+1 of seed ``seed`` -> rows of ``motion, seed, amplitude, T,
-    durations`` (per probe: component 1 +, component 1 -, component 2 +, ...) and
+    sd`` (the standard deviation of each component one unit of amplitude stands for),
+    ``durations`` (per probe: component 1 +, component 1 -, component 2 +, ...) and
     ``balanced`` (the probes balanced for the whole motion, as "2+")."""
     from gpfactors.control.imitation_loop import imitation_init
     from gpfactors.control.imitation_trials import execute
@@ -401,7 +402,8 @@ def probe_check(motion: str, demos, seed: int, args, amplitudes) -> list[dict]:
         _, results = execute(state, list(probes), list(range(2, 2 + len(probes))))
         durations = [int(r.balance_duration) for r in results]
         names = [f"{k // 2 + 1}{'+-'[k % 2]}" for k in range(len(probes))]
-        rows.append({"motion": motion, "seed": seed, "amplitude": float(a), "T": T, "durations": durations,
+        sd = [round(float(probes[2 * k, 0, k] - state.prior_mean[0, k]) / a, 5) for k in range(len(probes) // 2)]
+        rows.append({"motion": motion, "seed": seed, "amplitude": float(a), "T": T, "sd": sd, "durations": durations,
                      "balanced": " ".join(n for n, du in zip(names, durations) if du >= T) or "none"})
         print(rows[-1], flush=True)
     return rows
@@ -486,14 +488,14 @@ def main():
         for motion, seed, _ in jobs:
             with limited_threads(1):
                 rows += probe_check(motion, load_demonstrations(motion, seed)[0], seed, args, amplitudes)
-        print_table(rows, ["motion", "seed", "amplitude", "T", "balanced"])
-        per = {}
+        print_table(rows, ["motion", "seed", "amplitude", "T", "sd", "balanced"])
+        per: dict = {}  # (motion, amplitude) -> [runs with a balanced probe, runs]
         for r in rows:
-            key = (r["motion"], r["amplitude"])
-            per[key] = per.get(key, 0) + (r["balanced"] != "none")
-        summary = [{"motion": m, "amplitude": a, "runs_with_a_balanced_probe": k,
-                    "runs": sum(1 for r in rows if r["motion"] == m and r["amplitude"] == a)}
-                   for (m, a), k in per.items()]
+            count = per.setdefault((r["motion"], r["amplitude"]), [0, 0])
+            count[0] += r["balanced"] != "none"
+            count[1] += 1
+        summary = [{"motion": m, "amplitude": a, "runs_with_a_balanced_probe": k, "runs": n}
+                   for (m, a), (k, n) in per.items()]
         print_table(summary, ["motion", "amplitude", "runs_with_a_balanced_probe", "runs"])
         write_json(args.json, {"probe_check": rows, "summary": summary})
         return 0
